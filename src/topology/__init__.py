@@ -1,1 +1,47 @@
-"""topology package."""
+"""Communication graphs and ADMM activation schedules (pure, no I/O)."""
+
+from topology.graph import (
+    GRAPH_KINDS,
+    Edge,
+    Graph,
+    build,
+    complete,
+    from_edges,
+    incidence_sign,
+    incident_edges,
+    line,
+    neighbours,
+    other_end,
+    ring,
+    star,
+)
+from topology.schedule import (
+    SCHEDULE_KINDS,
+    Schedule,
+    activations_of,
+    colour_classes,
+    edge_colouring,
+    schedule,
+)
+
+__all__ = [
+    "GRAPH_KINDS",
+    "SCHEDULE_KINDS",
+    "Edge",
+    "Graph",
+    "Schedule",
+    "activations_of",
+    "build",
+    "colour_classes",
+    "complete",
+    "edge_colouring",
+    "from_edges",
+    "incidence_sign",
+    "incident_edges",
+    "line",
+    "neighbours",
+    "other_end",
+    "ring",
+    "schedule",
+    "star",
+]
