@@ -1,0 +1,167 @@
+"""The asynchronous-ADMM consensus step of MATRPO in closed form (paper eq. 19, Appendix B).
+
+Notation for agent q: x = θ^q − θ^q_old; its incident links e ∈ E(q) with incidence signs C_e^q
+(±1); per link and head n the estimator z_e^{qn} ∈ R^M and dual y_e^{qn} ∈ R^M, stacked here
+as tensors of shape (L, N, M) for the L = |E(q)| incident links, in a fixed link order.
+Nothing in this module knows about the bus: messages are just tensors.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+def admm_weights(adv: Tensor, y: Tensor, z: Tensor, signs: Tensor, beta: float) -> Tensor:
+    """wⁿ = Â − Σ_e C_e y_eⁿ + β Σ_e C_e z_eⁿ, the per-head weights inside V (eq. 19).
+
+    Args:
+        adv: (M,) the agent's advantages Â^q.
+        y, z: (L, N, M) duals and estimators of the incident links.
+        signs: (L,) incidence signs C_e^q.
+        beta: ADMM penalty β.
+    Returns:
+        (N, M) weights; V = (1/M) Σₙ Jⁿᵀwⁿ.
+    """
+    c = signs.to(y.dtype).view(-1, 1, 1)
+    return adv.unsqueeze(0) - (c * y).sum(0) + beta * (c * z).sum(0)
+
+
+@dataclass(frozen=True)
+class PrimalStep:
+    """x = θ^q − θ^q_old from the closed-form primal update."""
+
+    x: Tensor
+    """(D,) the step."""
+    multiplier: float
+    """λ ≥ 0 of the trust-region constraint; 0 when the constraint is inactive."""
+    on_boundary: bool
+    """True when ½xᵀH̄x = δ/N (λ > 0)."""
+
+
+def admm_primal_step(v: Tensor, s: Tensor, n_links: int, beta: float, max_kl: float) -> PrimalStep:
+    """argmin of the linearised augmented Lagrangian (18) over ½xᵀH̄x ≤ δ/N (problem 28).
+
+    With H̄ ≈ (1/M) Σₙ JⁿᵀJⁿ the minimiser is x = s / (λ + |E(q)|β) with s = H̄⁻¹V (eq. 33).
+    The paper's closed form (eqs. 36–37) sets λ = sqrt(Vᵀs / (2δ/N)) − |E(q)|β, which is valid
+    only when that is ≥ 0; otherwise the constraint is inactive (λ = 0) and the minimiser
+    s / (|E(q)|β) lies strictly inside the trust region. Hence
+    x = s / max(|E(q)|β, sqrt(Vᵀs / (2δ/N))).
+
+    Args:
+        v: (D,) V of eq. (19).
+        s: (D,) H̄⁻¹V (from conjugate gradient).
+        n_links: |E(q)| ≥ 1.
+        beta: penalty β > 0.
+        max_kl: δ/N > 0.
+    """
+    if n_links < 1 or beta <= 0 or max_kl <= 0:
+        raise ValueError(
+            f"need n_links >= 1, beta > 0, max_kl > 0; got {n_links}, {beta}, {max_kl}"
+        )
+    vs = max(float(torch.dot(v, s)), 0.0)
+    boundary_scale = math.sqrt(vs / (2.0 * max_kl))
+    penalty_scale = n_links * beta
+    scale = max(penalty_scale, boundary_scale)
+    return PrimalStep(
+        s / scale,
+        boundary_scale - penalty_scale if scale > penalty_scale else 0.0,
+        scale > penalty_scale,
+    )
+
+
+def link_update(
+    y_own: Tensor, y_other: Tensor, r_own: Tensor, r_other: Tensor, beta: float
+) -> tuple[Tensor, Tensor]:
+    """The estimator and dual updates of link e at one endpoint (eq. 19).
+
+    ν = ½(y_own + y_other) + ½β(r_own + r_other);  z_own = (y_own − ν)/β + r_own;  y_own ← ν,
+    where r = C_e^q log Υ(θ^q) (N, M) is the endpoint's signed log-ratio after its primal step.
+    z_own is computed in the algebraically equal antisymmetric form
+    ½((y_own − y_other)/β + (r_own − r_other)), so z^i + z^j = 0 holds exactly in floating
+    point, and ν is symmetric in the two endpoints, so both ends hold the same y bit for bit.
+
+    Args:
+        y_own, y_other: (N, M) the link's dual as held by each endpoint (equal in practice).
+        r_own, r_other: (N, M) signed log-ratios of the two endpoints.
+        beta: penalty β.
+    Returns:
+        (z_own, y_new), each (N, M).
+    """
+    nu = 0.5 * (y_own + y_other) + (0.5 * beta) * (r_own + r_other)
+    z_own = 0.5 * ((y_own - y_other) / beta + (r_own - r_other))
+    return z_own, nu
+
+
+def consensus_residual(r_own: Tensor, r_other: Tensor) -> float:
+    """‖r^i + r^j‖ / ‖r^i‖: how far two neighbours' signed log-ratios are from agreement."""
+    denom = float(torch.linalg.vector_norm(r_own))
+    num = float(torch.linalg.vector_norm(r_own + r_other))
+    return num / denom if denom > 0 else (0.0 if num == 0 else math.inf)
+
+
+def local_lagrangian(
+    adv: Tensor, lr: Tensor, y: Tensor, z: Tensor, signs: Tensor, beta: float
+) -> float:
+    """Agent q's share of the augmented Lagrangian (18), for given log-ratios.
+
+    (1/M)[−Σₙ Âᵀlrⁿ + Σ_e Σₙ y_eⁿᵀ(C_e lrⁿ − z_eⁿ) + (β/2)‖C_e lrⁿ − z_eⁿ‖²].
+    With lr = Jx this is the model the closed form minimises; with exact log-ratios it is
+    the merit the backtracking guard checks.
+
+    Args:
+        adv: (M,); lr: (N, M); y, z: (L, N, M); signs: (L,).
+    """
+    c = signs.to(lr.dtype).view(-1, 1, 1)
+    gap = c * lr.unsqueeze(0) - z
+    total = -(adv.unsqueeze(0) * lr).sum() + (y * gap).sum() + 0.5 * beta * (gap * gap).sum()
+    return float(total) / adv.shape[0]
+
+
+@dataclass(frozen=True)
+class GuardResult:
+    """Outcome of the backtracking guard."""
+
+    theta: Tensor
+    """(D,) the accepted parameters (the previous ones when nothing was accepted)."""
+    fraction: float
+    """the fraction of the proposed step taken (0 when the previous θ was kept)."""
+    kl: float
+    """mean KL of the accepted θ from θ_old."""
+
+
+def backtracking_guard(
+    theta_old: Tensor,
+    x: Tensor,
+    theta_prev: Tensor,
+    merit: Callable[[Tensor], float],
+    kl: Callable[[Tensor], float],
+    max_kl: float,
+    kl_factor: float,
+    shrink: float,
+    max_backtracks: int,
+) -> GuardResult:
+    """Shrink the ADMM step until the exact KL and merit are acceptable (DESIGN §1 step 4).
+
+    Tries θ = θ_old + shrink^k · x for k = 0..max_backtracks−1 and accepts the first with
+    kl(θ) ≤ kl_factor·max_kl and merit(θ) ≤ merit(theta_prev); if none passes, keeps theta_prev.
+
+    Args:
+        theta_old: (D,) the trust region's centre; x: (D,) proposed step;
+        theta_prev: (D,) the agent's parameters before this activation.
+        merit: θ → local augmented Lagrangian with exact log-ratios.
+        kl: θ → mean KL from θ_old.
+    """
+    reference = merit(theta_prev)
+    fraction = 1.0
+    for _ in range(max_backtracks):
+        candidate = theta_old + fraction * x
+        candidate_kl = kl(candidate)
+        if candidate_kl <= kl_factor * max_kl and merit(candidate) <= reference:
+            return GuardResult(candidate, fraction, candidate_kl)
+        fraction *= shrink
+    return GuardResult(theta_prev, 0.0, kl(theta_prev))

@@ -1,0 +1,93 @@
+"""Hyperparameters of one agent's learning, one frozen dataclass per concern.
+
+Defaults follow the paper's Table I for Cooperative Navigation N = 3 and, where the paper is
+silent, the authors' public code (DESIGN §3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class UpdateConfig:
+    """The policy update: trust region, ADMM consensus, conjugate gradient, guards."""
+
+    max_kl: float = 0.003
+    """δ/N: each agent's KL bound (the joint policy's bound δ split over N agents, eq. 7)."""
+    beta: float = 1.0
+    """β: ADMM penalty parameter (eq. 11)."""
+    admm_activations: int = 100
+    """K: ADMM rounds per policy iteration (the paper's 'ADMM iter.')."""
+    cg_iters: int = 10
+    """conjugate-gradient iterations per solve (an upper bound)."""
+    cg_tol: float = 1e-10
+    """stop CG once the relative residual is below this."""
+    cg_damping: float = 1e-2
+    """multiple of the identity added to the Fisher matrix."""
+    fisher_stride: int = 5
+    """use every k-th sample in Fisher-vector products."""
+    warm_start: bool = True
+    """start each CG solve from the agent's previous solution."""
+    link_values: str = "exact"
+    """'exact': r is the exact log-ratio at the new θ; 'linear': Jx as in eq. 17/19."""
+    guard: bool = True
+    """backtrack the ADMM step when its exact KL or merit is worse (DESIGN §1 step 4)."""
+    guard_kl_factor: float = 1.5
+    """the guard accepts KL ≤ guard_kl_factor·δ/N."""
+    line_search_shrink: float = 0.5
+    """step fraction multiplier per backtrack (ADMM guard and TRPO line search)."""
+    line_search_backtracks: int = 10
+    """maximum backtracks (ADMM guard and TRPO line search)."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "max_kl": self.max_kl > 0,
+            "beta": self.beta > 0,
+            "admm_activations": self.admm_activations >= 0,
+            "cg_iters": self.cg_iters >= 1,
+            "cg_damping": self.cg_damping >= 0,
+            "fisher_stride": self.fisher_stride >= 1,
+            "link_values": self.link_values in ("exact", "linear"),
+            "guard_kl_factor": self.guard_kl_factor >= 1,
+            "line_search_shrink": 0 < self.line_search_shrink < 1,
+            "line_search_backtracks": self.line_search_backtracks >= 1,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"invalid UpdateConfig fields: {', '.join(bad)} ({self})")
+
+
+@dataclass(frozen=True)
+class CriticConfig:
+    """Fitting the private critic V^q(o^q) and estimating advantages."""
+
+    gamma: float = 0.995
+    """discount γ."""
+    gae_lambda: float = 0.95
+    """GAE λ (eq. 15)."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    epochs: int = 3
+    """passes over the iteration's samples."""
+    minibatch: int = 64
+    """samples per Adam step."""
+    adv_scale: str = "pooled"
+    """'pooled': one std over all agents (team-consistent); 'none': centre only; 'own': per-agent
+    std (re-weights the team objective; kept for comparison)."""
+
+    def __post_init__(self) -> None:
+        if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
+            raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1 ({self})")
+        if self.lr <= 0 or self.epochs < 0 or self.minibatch < 1:
+            raise ValueError(f"need lr > 0, epochs >= 0, minibatch >= 1 ({self})")
+        if self.adv_scale not in ("pooled", "none", "own"):
+            raise ValueError(f"adv_scale must be pooled, none or own, got {self.adv_scale!r}")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Sizes of the policy and critic networks."""
+
+    hidden: tuple[int, ...] = field(default=(128, 128))
+    """hidden layer widths (SELU units)."""

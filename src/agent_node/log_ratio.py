@@ -1,0 +1,74 @@
+"""Per-head log-likelihood ratios and their first-order model (paper §V-B, eqs. 16–18).
+
+Agent q's consensus variables are the N×M log-ratios log Υⁿ(θ) = log π(aⁿ|o;θ) − log π(aⁿ|o;θ_old).
+Jⁿ ∈ R^{M×D} is their Jacobian at θ_old; the ADMM step needs Jⁿx (a Jacobian-vector product) and
+V = (1/M) Σₙ Jⁿᵀwⁿ (one vector-Jacobian product). Neither ever forms Jⁿ.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+from torch.func import jvp, vjp
+
+from agent_node.policy import FactoredPolicy, head_log_probs
+
+
+def log_ratios(
+    policy: FactoredPolicy, theta: Tensor, obs: Tensor, actions: Tensor, logp_old: Tensor
+) -> Tensor:
+    """Exact log Υⁿ(θ) for every head and sample (eq. 16 without linearisation).
+
+    Args:
+        theta: (D,) parameters; obs: (M, obs_dim); actions: (M, N) int64;
+        logp_old: (N, M) log π(aⁿ|o;θ_old).
+    Returns:
+        (N, M) log-ratios.
+    """
+    with torch.no_grad():
+        return head_log_probs(policy, theta, obs, actions) - logp_old
+
+
+def linearised_log_ratios(
+    policy: FactoredPolicy, theta_old: Tensor, obs: Tensor, actions: Tensor, x: Tensor
+) -> Tensor:
+    """Jⁿx for every head by one Jacobian-vector product (eq. 17).
+
+    Args:
+        theta_old: (D,) linearisation point; x: (D,) step θ − θ_old.
+    Returns:
+        (N, M): row n is Jⁿx.
+    """
+    _, jx = jvp(lambda th: head_log_probs(policy, th, obs, actions), (theta_old,), (x,))
+    return jx
+
+
+def make_weighted_jacobian_transpose(
+    policy: FactoredPolicy, theta_old: Tensor, obs: Tensor, actions: Tensor
+) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
+    """Build w ↦ V = (1/M) Σₙ Jⁿᵀwⁿ at θ_old, reusable across ADMM activations (eq. 19's V).
+
+    Returns:
+        logp_old: (N, M) log π(aⁿ|o;θ_old), the forward pass the operator was built on.
+        apply: w (N, M) → V (D,), one backward pass per call.
+    """
+    logp_old, vjp_fn = vjp(lambda th: head_log_probs(policy, th, obs, actions), theta_old)
+    n_samples = obs.shape[0]
+
+    def apply(w: Tensor) -> Tensor:
+        if w.shape != logp_old.shape:
+            raise ValueError(f"weights must be {tuple(logp_old.shape)}, got {tuple(w.shape)}")
+        (v,) = vjp_fn(w / n_samples)
+        return v
+
+    return logp_old.detach(), apply
+
+
+def weighted_jacobian_transpose(
+    policy: FactoredPolicy, theta_old: Tensor, obs: Tensor, actions: Tensor, w: Tensor
+) -> Tensor:
+    """V = (1/M) Σₙ Jⁿᵀwⁿ by one vector-Jacobian product. w: (N, M) → (D,)."""
+    _, apply = make_weighted_jacobian_transpose(policy, theta_old, obs, actions)
+    return apply(w)

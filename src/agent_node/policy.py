@@ -1,0 +1,119 @@
+"""Agent q's networks: the factored local policy π^q(a | o^q) = Π_n π^q(aⁿ | o^q) and the critic.
+
+The policy maps the agent's own observation to N categorical heads, one per agent (paper §IV-A,
+the factored form of Theorem 1). The agent *acts* with its own head; the other heads exist only
+to reach consensus on log-likelihood ratios with its neighbours.
+
+All maths in this package treats the policy as a function of a flat parameter vector θ ∈ R^D
+(`flat_params`, `set_flat_params`, `head_logits`), so solvers can work on plain tensors.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
+    """A feed-forward network with SELU hidden units (the paper's two layers of 128 by default)."""
+    layers: list[nn.Module] = []
+    last = in_dim
+    for width in hidden:
+        layers += [nn.Linear(last, width), nn.SELU()]
+        last = width
+    layers.append(nn.Linear(last, out_dim))
+    return nn.Sequential(*layers)
+
+
+class FactoredPolicy(nn.Module):
+    """Observation (M, obs_dim) → logits (M, N, A): N categorical heads over A actions each.
+
+    Args:
+        obs_dim: size of the agent's own observation.
+        n_heads: N, the number of agents whose actions are modelled.
+        n_actions: A, actions per agent (5 in the particle tasks).
+        hidden: hidden layer widths.
+    """
+
+    def __init__(
+        self, obs_dim: int, n_heads: int, n_actions: int, hidden: Sequence[int] = (128, 128)
+    ) -> None:
+        super().__init__()
+        if obs_dim < 1 or n_heads < 1 or n_actions < 2:
+            raise ValueError(
+                f"need obs_dim >= 1, n_heads >= 1, n_actions >= 2; got {obs_dim}, {n_heads}, "
+                f"{n_actions}"
+            )
+        self.obs_dim, self.n_heads, self.n_actions = obs_dim, n_heads, n_actions
+        self.body = mlp(obs_dim, hidden, n_heads * n_actions)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return self.body(obs).view(*obs.shape[:-1], self.n_heads, self.n_actions)
+
+
+class Critic(nn.Module):
+    """State-value estimate V(o): observation (M, obs_dim) → (M,)."""
+
+    def __init__(self, obs_dim: int, hidden: Sequence[int] = (128, 128)) -> None:
+        super().__init__()
+        self.body = mlp(obs_dim, hidden, 1)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return self.body(obs).squeeze(-1)
+
+
+def flat_params(module: nn.Module) -> Tensor:
+    """All parameters of `module` as one detached vector θ of shape (D,)."""
+    return torch.cat([p.detach().reshape(-1) for p in module.parameters()])
+
+
+def set_flat_params(module: nn.Module, theta: Tensor) -> None:
+    """Write the vector θ (D,) into `module`'s parameters, in `parameters()` order."""
+    total = sum(p.numel() for p in module.parameters())
+    if theta.shape != (total,):
+        raise ValueError(
+            f"expected a parameter vector of shape ({total},), got {tuple(theta.shape)}"
+        )
+    offset = 0
+    with torch.no_grad():
+        for p in module.parameters():
+            p.copy_(theta[offset : offset + p.numel()].view_as(p))
+            offset += p.numel()
+
+
+def unflatten(module: nn.Module, theta: Tensor) -> dict[str, Tensor]:
+    """θ (D,) → {name: tensor} shaped like `module`'s parameters (differentiable in θ)."""
+    names, shapes = zip(*[(n, p.shape) for n, p in module.named_parameters()], strict=True)
+    chunks = torch.split(theta, [s.numel() for s in shapes])
+    return {n: c.view(s) for n, c, s in zip(names, chunks, shapes, strict=True)}
+
+
+def head_logits(policy: FactoredPolicy, theta: Tensor, obs: Tensor) -> Tensor:
+    """Logits of every head at parameters θ: θ (D,), obs (M, obs_dim) → (M, N, A)."""
+    return functional_call(policy, unflatten(policy, theta), (obs,))
+
+
+def head_log_probs(policy: FactoredPolicy, theta: Tensor, obs: Tensor, actions: Tensor) -> Tensor:
+    """log π(aⁿ_m | o_m; θ) for every head n and sample m.
+
+    Args:
+        theta: (D,) policy parameters.
+        obs: (M, obs_dim) the agent's own observations.
+        actions: (M, N) int64 joint actions (column n is agent n's action).
+    Returns:
+        (N, M) log-probabilities.
+    """
+    logp = torch.log_softmax(head_logits(policy, theta, obs), dim=-1)
+    return logp.gather(-1, actions.unsqueeze(-1)).squeeze(-1).T
+
+
+def sample_own_actions(
+    policy: FactoredPolicy, theta: Tensor, obs: Tensor, head: int, generator: torch.Generator
+) -> Tensor:
+    """Act with the agent's own head: obs (B, obs_dim) → actions (B,) int64 drawn from head q."""
+    with torch.no_grad():
+        probs = torch.softmax(head_logits(policy, theta, obs)[:, head, :], dim=-1)
+    return torch.multinomial(probs, 1, generator=generator).squeeze(-1)

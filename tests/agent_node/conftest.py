@@ -1,0 +1,28 @@
+"""Tiny float64 problems for checking the maths against dense references."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from agent_node.policy import FactoredPolicy, flat_params
+
+N_HEADS, N_ACTIONS, OBS_DIM = 3, 5, 4
+
+
+@pytest.fixture(autouse=True)
+def _float64():
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
+
+
+def tiny_problem(seed: int = 0, n_samples: int = 24, hidden: tuple[int, ...] = (6,)):
+    """A random tiny factored policy with samples: (policy, θ, obs (M, 4), actions (M, 3))."""
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    policy = FactoredPolicy(OBS_DIM, N_HEADS, N_ACTIONS, hidden).double()
+    obs = torch.randn(n_samples, OBS_DIM, generator=gen)
+    actions = torch.randint(0, N_ACTIONS, (n_samples, N_HEADS), generator=gen)
+    return policy, flat_params(policy), obs, actions
