@@ -1,1 +1,34 @@
-"""env_server package."""
+"""Environment server: the paper's two tasks as PettingZoo envs and a batched stepper.
+
+Public interface:
+
+* :func:`make_env` -- ``make_env("navigation", n_agents=3, reward_mode="paper",
+  max_cycles=100)`` or ``make_env("treasure", hunters=6, banks=2, reward_mode="paper",
+  max_cycles=100)``: a PettingZoo ``ParallelEnv``.
+* :class:`BatchedEnv` -- B copies stepped in lockstep (``backend="vector"`` or ``"mpe2"``),
+  returning :class:`StepResult`.
+* :func:`save_png`, :func:`save_gif` -- write frames from :meth:`BatchedEnv.render_rgb`.
+
+See ``docs/environments.md`` for observation layouts, sizes and reward definitions.
+"""
+
+from env_server.batched import BACKENDS, BatchedEnv, StepResult, copy_seed
+from env_server.factory import TASKS, make_aec_env, make_env, make_raw_env
+from env_server.navigation import navigation_obs_dim
+from env_server.render import save_gif, save_png
+from env_server.treasure import treasure_obs_dims
+
+__all__ = [
+    "BACKENDS",
+    "TASKS",
+    "BatchedEnv",
+    "StepResult",
+    "copy_seed",
+    "make_aec_env",
+    "make_env",
+    "make_raw_env",
+    "navigation_obs_dim",
+    "save_gif",
+    "save_png",
+    "treasure_obs_dims",
+]
