@@ -1,0 +1,107 @@
+"""The dynamics are mpe2's: same seed and actions give mpe2's unmodified trajectories."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from env_helpers import greedy_nav_actions, greedy_treasure_actions, world_state
+from mpe2 import collect_treasure_v1, simple_spread_v3
+
+from env_server import BatchedEnv, copy_seed, make_env
+
+TOL = 1e-6
+
+
+def _mpe2_env(task: str, kwargs: dict, max_cycles: int):
+    if task == "navigation":
+        return simple_spread_v3.parallel_env(N=kwargs["n_agents"], max_cycles=max_cycles)
+    h, k = kwargs["hunters"], kwargs["banks"]
+    return collect_treasure_v1.parallel_env(
+        num_collectors=h, num_deposits=k, num_treasures=h, max_cycles=max_cycles
+    )
+
+
+def _greedy(task: str):
+    return greedy_nav_actions if task == "navigation" else greedy_treasure_actions
+
+
+def _assert_same_world(ours: dict, theirs: dict, atol: float = 0.0) -> None:
+    assert ours.keys() <= theirs.keys()
+    for key, value in ours.items():
+        np.testing.assert_allclose(value, theirs[key], atol=atol, rtol=0, err_msg=key)
+
+
+CASES = [
+    ("navigation", {"n_agents": 3}),
+    ("navigation", {"n_agents": 6}),
+    ("treasure", {"hunters": 6, "banks": 2}),
+]
+
+
+@pytest.mark.parametrize(("task", "kwargs"), CASES)
+def test_env_matches_unmodified_mpe2(task: str, kwargs: dict) -> None:
+    """Our PettingZoo env vs mpe2's: states, observations and (shared) rewards."""
+    ours = make_env(task, reward_mode="shared", max_cycles=100, **kwargs)
+    theirs = _mpe2_env(task, kwargs, max_cycles=100)
+    obs_o, _ = ours.reset(seed=21)
+    obs_t, _ = theirs.reset(seed=21)
+    rng = np.random.default_rng(0)
+    names_o, names_t = ours.possible_agents, theirs.possible_agents
+    while ours.agents:
+        wo, wt = world_state(ours.unwrapped.world), world_state(theirs.unwrapped.world)
+        _assert_same_world(wo, wt)
+        for a, b in zip(names_o, names_t):  # ours drops mpe2's trailing comm slots only
+            np.testing.assert_array_equal(obs_o[a], obs_t[b][: obs_o[a].shape[0]])
+        acts = _greedy(task)({k: v[None] for k, v in wo.items()}, rng)[0].tolist()
+        obs_o, rew_o, _, trunc_o, _ = ours.step(dict(zip(names_o, acts)))
+        obs_t, rew_t, _, trunc_t, _ = theirs.step(dict(zip(names_t, acts)))
+        assert [rew_o[a] for a in names_o] == [rew_t[b] for b in names_t]
+        assert list(trunc_o.values()) == list(trunc_t.values())
+    assert not theirs.agents
+
+
+def _stack(states: list[dict]) -> dict:
+    return {k: np.stack([s[k] for s in states]) for k in states[0]}
+
+
+def _mpe2_reference_rollout(task, kwargs, n_envs, seed, max_cycles, actions_fn, n_steps):
+    """Step n_envs unmodified mpe2 envs one by one (auto-reset), yielding world states."""
+    envs = [_mpe2_env(task, kwargs, max_cycles) for _ in range(n_envs)]
+    for b, env in enumerate(envs):
+        env.reset(seed=copy_seed(seed, b))
+    states = [world_state(e.unwrapped.world) for e in envs]
+    yield states
+    for t in range(n_steps):
+        acts = actions_fn(t, _stack(states))
+        for b, env in enumerate(envs):
+            env.step(dict(zip(env.possible_agents, acts[b].tolist())))
+            if not env.agents:
+                env.reset()
+        states = [world_state(e.unwrapped.world) for e in envs]
+        yield states
+
+
+@pytest.mark.parametrize(
+    ("task", "kwargs"),
+    CASES + [("treasure", {"hunters": 9, "banks": 3})],
+)
+def test_vector_backend_reproduces_mpe2(task: str, kwargs: dict) -> None:
+    """The numpy stepper follows unmodified mpe2 to 1e-6, across automatic resets."""
+    n_envs, seed, max_cycles, n_steps = 3, 17, 40, 90
+    vec = BatchedEnv(task, n_envs, seed, backend="vector", max_cycles=max_cycles, **kwargs)
+    vec.reset()
+    rng = np.random.default_rng(5)
+    log = []
+
+    def actions_fn(t, snap):
+        acts = _greedy(task)(snap, rng)
+        log.append(acts)
+        return acts
+
+    ref = _mpe2_reference_rollout(task, kwargs, n_envs, seed, max_cycles, actions_fn, n_steps)
+    first = next(ref)
+    _assert_same_world(vec.snapshot(), _stack(first), TOL)
+    for t, states in enumerate(ref):
+        vec.step(log[t])
+        _assert_same_world(vec.snapshot(), _stack(states), TOL)
+    assert len(log) == n_steps
