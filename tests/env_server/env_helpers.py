@@ -52,7 +52,7 @@ def treasure_paper_rewards(before: dict, after: dict, hunter_radius: float) -> l
         if holding[h] >= 0:
             shaping += float(np.hypot(*(pos[n_h + holding[h]] - pos[h])))
         else:
-            live = [t for t, a in zip(after["landmark_pos"], after["alive"]) if a]
+            live = [t for t, a in zip(after["landmark_pos"], after["alive"], strict=True) if a]
             if live:
                 shaping += min(float(np.hypot(*(t - pos[h]))) for t in live)
         hits = sum(
@@ -87,7 +87,7 @@ def toward(src: np.ndarray, dst: np.ndarray) -> int:
 def greedy_nav_actions(snap: dict, rng: np.random.Generator, eps: float = 0.2) -> np.ndarray:
     """(B, N) actions: every agent heads for landmark 0 (forcing collisions), some random."""
     pos, lms = snap["agent_pos"], snap["landmark_pos"]
-    acts = np.array([[toward(p, lm[0]) for p in ps] for ps, lm in zip(pos, lms)])
+    acts = np.array([[toward(p, lm[0]) for p in ps] for ps, lm in zip(pos, lms, strict=True)])
     noise = rng.random(acts.shape) < eps
     return np.where(noise, rng.integers(0, 5, acts.shape), acts)
 

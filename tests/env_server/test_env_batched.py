@@ -26,7 +26,7 @@ def _reference(task, kwargs, n_envs, seed, max_cycles, actions):
     for acts in actions:
         rewards, finals, dones = [], [], []
         for b, env in enumerate(envs):
-            o, r, _, trunc, _ = env.step(dict(zip(names, acts[b].tolist())))
+            o, r, _, trunc, _ = env.step(dict(zip(names, acts[b].tolist(), strict=True)))
             rewards.append([r[a] for a in names])
             finals.append(o)
             dones.append(all(trunc.values()))
@@ -57,7 +57,7 @@ def test_batched_equals_independent_envs(task: str, kwargs: dict, backend: str) 
     tol = {"atol": 1e-6, "rtol": 0} if backend == "vector" else {"atol": 0, "rtol": 0}
     for q in range(env.n_agents):
         np.testing.assert_allclose(obs0[q], ref[0][0][q], **tol)
-    for res, (obs, rew, final, done) in zip(results, ref[1:]):
+    for res, (obs, rew, final, done) in zip(results, ref[1:], strict=True):
         rew_tol = {"atol": 1e-5, "rtol": 0} if backend == "vector" else tol
         assert res.rewards.dtype == np.float32
         np.testing.assert_allclose(res.rewards, rew.astype(np.float32), **rew_tol)
@@ -96,7 +96,7 @@ def test_determinism_and_seeding(task: str) -> None:
         return first, np.stack([s.rewards for s in steps]), np.concatenate(steps[-1].obs, 1)
 
     a, b, c = rollout(1), rollout(1), rollout(2)
-    for x, y in zip(a[0], b[0]):
+    for x, y in zip(a[0], b[0], strict=True):
         np.testing.assert_array_equal(x, y)
     np.testing.assert_array_equal(a[1], b[1])
     np.testing.assert_array_equal(a[2], b[2])
@@ -125,7 +125,7 @@ def test_final_obs_at_episode_end() -> None:
     env.reset()
     for t in range(4):
         res = env.step(np.ones((2, 3), dtype=int))
-        same = all(np.array_equal(o, f) for o, f in zip(res.obs, res.final_obs))
+        same = all(np.array_equal(o, f) for o, f in zip(res.obs, res.final_obs, strict=True))
         assert same == (t < 3)
         assert res.truncated.all() == (t == 3)
     # After the reset velocities are zero again; before it they were not.

@@ -50,11 +50,13 @@ def test_env_matches_unmodified_mpe2(task: str, kwargs: dict) -> None:
     while ours.agents:
         wo, wt = world_state(ours.unwrapped.world), world_state(theirs.unwrapped.world)
         _assert_same_world(wo, wt)
-        for a, b in zip(names_o, names_t):  # ours drops mpe2's trailing comm slots only
+        for a, b in zip(
+            names_o, names_t, strict=True
+        ):  # ours drops mpe2's trailing comm slots only
             np.testing.assert_array_equal(obs_o[a], obs_t[b][: obs_o[a].shape[0]])
         acts = _greedy(task)({k: v[None] for k, v in wo.items()}, rng)[0].tolist()
-        obs_o, rew_o, _, trunc_o, _ = ours.step(dict(zip(names_o, acts)))
-        obs_t, rew_t, _, trunc_t, _ = theirs.step(dict(zip(names_t, acts)))
+        obs_o, rew_o, _, trunc_o, _ = ours.step(dict(zip(names_o, acts, strict=True)))
+        obs_t, rew_t, _, trunc_t, _ = theirs.step(dict(zip(names_t, acts, strict=True)))
         assert [rew_o[a] for a in names_o] == [rew_t[b] for b in names_t]
         assert list(trunc_o.values()) == list(trunc_t.values())
     assert not theirs.agents
@@ -74,7 +76,7 @@ def _mpe2_reference_rollout(task, kwargs, n_envs, seed, max_cycles, actions_fn, 
     for t in range(n_steps):
         acts = actions_fn(t, _stack(states))
         for b, env in enumerate(envs):
-            env.step(dict(zip(env.possible_agents, acts[b].tolist())))
+            env.step(dict(zip(env.possible_agents, acts[b].tolist(), strict=True)))
             if not env.agents:
                 env.reset()
         states = [world_state(e.unwrapped.world) for e in envs]

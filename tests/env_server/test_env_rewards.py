@@ -20,11 +20,11 @@ STAY = 0
 
 def _place(world, agent_pos, landmark_pos=None) -> None:
     """Put agents (and landmarks) at given positions with zero velocity."""
-    for agent, p in zip(world.agents, agent_pos):
+    for agent, p in zip(world.agents, agent_pos, strict=True):
         agent.state.p_pos = np.array(p, dtype=float)
         agent.state.p_vel = np.zeros(2)
     if landmark_pos is not None:
-        for lm, p in zip(world.landmarks, landmark_pos):
+        for lm, p in zip(world.landmarks, landmark_pos, strict=True):
             lm.state.p_pos = np.array(p, dtype=float)
 
 
@@ -165,7 +165,7 @@ def test_nav_rollout_rewards(n: int) -> None:
     while env.agents:
         snap = {k: v[None] for k, v in world_state(world).items()}
         acts = greedy_nav_actions(snap, rng)[0]
-        _, rew, _, _, _ = env.step(dict(zip(env.possible_agents, acts.tolist())))
+        _, rew, _, _, _ = env.step(dict(zip(env.possible_agents, acts.tolist(), strict=True)))
         s = world_state(world)
         expected = nav_paper_rewards(s["agent_pos"], s["landmark_pos"], world.agents[0].size)
         np.testing.assert_allclose(_as_list(env, rew), expected, atol=1e-9)
@@ -182,7 +182,7 @@ def test_treasure_rollout_rewards() -> None:
     while env.agents:
         before = world_state(world)
         acts = greedy_treasure_actions({k: v[None] for k, v in before.items()}, rng)[0]
-        _, rew, _, _, _ = env.step(dict(zip(env.possible_agents, acts.tolist())))
+        _, rew, _, _, _ = env.step(dict(zip(env.possible_agents, acts.tolist(), strict=True)))
         after = world_state(world)
         expected = treasure_paper_rewards(before, after, world.agents[0].size)
         np.testing.assert_allclose(_as_list(env, rew), expected, atol=1e-9)
