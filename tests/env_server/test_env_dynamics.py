@@ -107,3 +107,30 @@ def test_vector_backend_reproduces_mpe2(task: str, kwargs: dict) -> None:
         vec.step(log[t])
         _assert_same_world(vec.snapshot(), _stack(states), TOL)
     assert len(log) == n_steps
+
+
+@pytest.mark.parametrize(("task", "kwargs"), [CASES[1], CASES[2]])
+def test_vector_physics_on_extreme_states(task: str, kwargs: dict) -> None:
+    """One step from crowded, fast states (contacts, speed limit) equals mpe2's world step."""
+    n_envs = 5
+    vec = BatchedEnv(task, n_envs, 0, backend="vector", **kwargs)
+    vec.reset()
+    rng = np.random.default_rng(7)
+    shape = (n_envs, vec.n_agents, 2)
+    start_pos = rng.uniform(-0.2, 0.2, shape)  # agents overlap
+    start_vel = rng.uniform(-3.0, 3.0, shape)  # beyond any max_speed
+    vec._backend.pos[:] = start_pos
+    vec._backend.vel[:] = start_vel
+    actions = rng.integers(0, 5, (n_envs, vec.n_agents))
+    vec.step(actions)
+    ours = vec.snapshot()
+    for b in range(n_envs):
+        env = make_env(task, **kwargs)
+        env.reset(seed=0)
+        for i, agent in enumerate(env.unwrapped.world.agents):
+            agent.state.p_pos = start_pos[b, i].copy()
+            agent.state.p_vel = start_vel[b, i].copy()
+        env.step(dict(zip(env.possible_agents, actions[b].tolist(), strict=True)))
+        theirs = world_state(env.unwrapped.world)
+        np.testing.assert_allclose(ours["agent_pos"][b], theirs["agent_pos"], atol=TOL, rtol=0)
+        np.testing.assert_allclose(ours["agent_vel"][b], theirs["agent_vel"], atol=TOL, rtol=0)
