@@ -31,12 +31,14 @@ from bus.schemas import (
     decode,
     encode,
 )
+from bus.session import Bus
 
 __all__ = [
     "DEFAULT_ENDPOINT",
     "REASONS",
     "SCHEMA_VERSION",
     "ActionMsg",
+    "Bus",
     "CtlMsg",
     "DecodeError",
     "DropCounter",

@@ -1,0 +1,98 @@
+"""A standalone Zenoh router: a Python session in ``router`` mode that routes for clients.
+
+Run it as ``python -m bus.router --listen tcp/127.0.0.1:7447`` (console script entry point
+``bus.router:main``). It serves until SIGTERM or SIGINT, then closes and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+
+import zenoh
+
+from bus.config import DEFAULT_ENDPOINT, router_config
+
+log = logging.getLogger("bus.router")
+
+
+def run_router(
+    listen: str,
+    stop_event: threading.Event,
+    *,
+    extra: dict | None = None,
+    ready: threading.Event | None = None,
+) -> None:
+    """Serve a router session on ``listen`` until ``stop_event`` is set.
+
+    ``extra`` is merged into the router config (e.g. access control); ``ready`` is set once
+    the router listens. Raises ``zenoh.ZError`` if the endpoint cannot be opened.
+    """
+    session = zenoh.open(router_config(listen, extra=extra))
+    try:
+        log.info("zenoh router %s listening on %s", session.zid(), listen)
+        if ready is not None:
+            ready.set()
+        stop_event.wait()
+        log.info("zenoh router on %s stopping", listen)
+    finally:
+        session.close()
+
+
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="bus.router", description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--listen",
+        default=DEFAULT_ENDPOINT,
+        help=f"zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument("--log-level", default="INFO", help="python log level (default INFO)")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point: run the router until SIGTERM/SIGINT; 0 on a clean stop."""
+    args = _parse(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    zenoh.try_init_log_from_env()
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("received %s", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    # stop.wait() in the main thread would block signal delivery in a C call on some
+    # platforms; run the router in a thread and wake up periodically instead.
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            run_router(args.listen, stop)
+        except BaseException as exc:  # reported below, the thread must not die silently
+            errors.append(exc)
+            stop.set()
+
+    worker = threading.Thread(target=serve, name="zenoh-router", daemon=True)
+    worker.start()
+    while not stop.wait(0.2):
+        pass
+    worker.join(timeout=10)
+    if errors:
+        log.error("router on %s failed: %s", args.listen, errors[0])
+        return 1
+    if worker.is_alive():
+        log.error("router on %s did not stop within 10 s", args.listen)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

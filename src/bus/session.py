@@ -1,0 +1,283 @@
+"""A small wrapper around one Zenoh session: reliable blocking puts, queued subscriptions and
+liveliness tokens.
+
+Pitfalls handled here (DESIGN §2):
+
+- a session inherited over ``fork()`` silently delivers nothing: open the :class:`Bus` in the
+  process that uses it (after start); using it from a forked child raises ``RuntimeError``;
+- a session with callback subscribers that is not closed hangs the interpreter at exit: use
+  ``with Bus(...) as bus:`` (or call :meth:`Bus.close`);
+- ``CongestionControl.DROP`` (zenoh's default) loses bursts through a router: every publisher
+  here is declared with ``CongestionControl.BLOCK`` and ``Reliability.RELIABLE``;
+- a put before the subscriber is declared is lost: declare subscriptions first, then wait for
+  the peers' liveliness tokens (:meth:`Bus.wait_for_tokens`) before the first put.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable
+
+import zenoh
+
+from bus.config import client_config
+
+log = logging.getLogger("bus")
+
+TokenCallback = Callable[[str, bool], None]
+
+
+class Bus:
+    """One Zenoh session (context manager).
+
+    >>> with Bus(client_config("tcp/127.0.0.1:7447")) as bus:   # doctest: +SKIP
+    ...     bus.subscribe("matrpo/run/env/obs/0")
+    ...     bus.put("matrpo/run/agent/0/action", payload)
+    ...     got = bus.recv("matrpo/run/env/obs/0", timeout=1.0)
+    """
+
+    def __init__(self, config: zenoh.Config, name: str = "bus") -> None:
+        self.name = name
+        self._config = config
+        self._session: zenoh.Session | None = None
+        self._pid: int | None = None
+        self._lock = threading.Lock()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._queues: dict[str, queue.Queue[tuple[str, bytes]]] = {}
+        self._subscribers: list[zenoh.Subscriber] = []
+        self._tokens: dict[str, zenoh.LivelinessToken] = {}
+        self._tracked: set[str] = set()
+        self._live: dict[str, bool] = {}
+        self._live_cond = threading.Condition()
+
+    @classmethod
+    def client(cls, connect: str, name: str = "bus", **auth: str) -> Bus:
+        """A (not yet open) client bus connecting to the router at ``connect``."""
+        return cls(client_config(connect, **auth), name=name)
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def open(self, retry_s: float = 0.0) -> Bus:
+        """Open the session in the calling process.
+
+        A client whose router is not (yet) reachable fails at once with ``zenoh.ZError``;
+        ``retry_s`` keeps retrying for that many seconds (for processes started together with
+        the router) before re-raising the last error.
+        """
+        if self._session is not None:
+            raise RuntimeError(f"{self.name}: session already open")
+        deadline = time.monotonic() + retry_s
+        while True:
+            try:
+                self._session = zenoh.open(self._config)
+                break
+            except zenoh.ZError as exc:
+                if time.monotonic() >= deadline:
+                    raise
+                log.debug("%s: open failed (%s), retrying", self.name, exc)
+                time.sleep(0.1)
+        self._pid = os.getpid()
+        log.debug("%s: session %s open", self.name, self._session.zid())
+        return self
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        session, self._session = self._session, None
+        if session is None:
+            return
+        if self._pid != os.getpid():  # a forked copy must not touch the parent's session
+            return
+        for token in self._tokens.values():
+            _quietly(token.undeclare)
+        for sub in self._subscribers:
+            _quietly(sub.undeclare)
+        for pub in self._publishers.values():
+            _quietly(pub.undeclare)
+        self._tokens.clear()
+        self._subscribers.clear()
+        self._publishers.clear()
+        self._tracked.clear()
+        self._live.clear()
+        _quietly(session.close)
+        log.debug("%s: session closed", self.name)
+
+    def __enter__(self) -> Bus:
+        return self.open() if self._session is None else self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The open zenoh session (raises if closed or inherited over fork)."""
+        if self._session is None:
+            raise RuntimeError(f"{self.name}: session is not open")
+        if self._pid != os.getpid():
+            raise RuntimeError(
+                f"{self.name}: session was opened in process {self._pid}, not this one "
+                "(a session inherited over fork delivers nothing; open it after start)"
+            )
+        return self._session
+
+    @property
+    def is_open(self) -> bool:
+        return self._session is not None
+
+    # ------------------------------------------------------------------ publish
+
+    def publisher(self, key: str) -> zenoh.Publisher:
+        """The (cached) reliable, blocking publisher for ``key``."""
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    key,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE,
+                )
+                self._publishers[key] = pub
+            return pub
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``key`` (blocks rather than drops under congestion)."""
+        self.publisher(key).put(payload)
+
+    # ------------------------------------------------------------------ subscribe
+
+    def subscribe(self, key_expr: str) -> None:
+        """Subscribe to ``key_expr``; samples queue up for :meth:`recv` with the same string."""
+        with self._lock:
+            if key_expr in self._queues:
+                return
+            q: queue.Queue[tuple[str, bytes]] = queue.Queue()
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                q.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+            sub = self.session.declare_subscriber(key_expr, on_sample)
+            self._queues[key_expr] = q
+            self._subscribers.append(sub)
+
+    def recv(self, key_expr: str, timeout: float | None = None) -> tuple[str, bytes] | None:
+        """The next ``(key, payload)`` of subscription ``key_expr``, or None after ``timeout``.
+
+        ``timeout=None`` waits forever; ``0`` polls.
+        """
+        q = self._queues.get(key_expr)
+        if q is None:
+            raise KeyError(f"{self.name}: not subscribed to {key_expr!r}")
+        try:
+            if timeout is not None and timeout <= 0:
+                return q.get_nowait()
+            return q.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def pending(self, key_expr: str) -> int:
+        """Number of samples queued on subscription ``key_expr``."""
+        return self._queues[key_expr].qsize()
+
+    # ------------------------------------------------------------------ liveliness
+
+    def declare_token(self, key: str) -> zenoh.LivelinessToken:
+        """Declare a liveliness token on ``key`` (alive until :meth:`close` or process death)."""
+        with self._lock:
+            if key not in self._tokens:
+                self._tokens[key] = self.session.liveliness().declare_token(key)
+            return self._tokens[key]
+
+    def undeclare_token(self, key: str) -> None:
+        """Withdraw the token on ``key`` (peers see it lost)."""
+        with self._lock:
+            token = self._tokens.pop(key, None)
+        if token is not None:
+            token.undeclare()
+
+    def alive(self, key_expr: str, timeout: float = 1.0) -> set[str]:
+        """Keys of the liveliness tokens matching ``key_expr`` now (one ``liveliness().get``).
+
+        Caveat (measured, zenoh 1.10.2, client mode): once this session also holds a liveliness
+        *subscriber*, a get occasionally (~3 %) answers empty although the token exists. Use
+        :meth:`wait_for_tokens` / :meth:`watch_tokens` (subscriber based) for decisions.
+        """
+        replies = self.session.liveliness().get(key_expr, timeout=timeout)
+        keys: set[str] = set()
+        for reply in replies:
+            if reply.ok is not None:
+                keys.add(str(reply.ok.key_expr))
+        return keys
+
+    def wait_for_tokens(self, keys: Iterable[str], timeout: float) -> bool:
+        """True once every token in ``keys`` (exact keys, no wildcards) is alive; False if
+        ``timeout`` seconds pass first (the missing ones are logged).
+
+        Tracked with a liveliness subscriber per key (history on), not by polling ``get``.
+        """
+        wanted = set(keys)
+        for key in wanted:
+            if any(c in key for c in "*$"):
+                raise ValueError(f"wait_for_tokens needs exact keys, got {key!r}")
+            self._track(key)
+        with self._live_cond:
+            ok = self._live_cond.wait_for(
+                lambda: all(self._live.get(k, False) for k in wanted), timeout=timeout
+            )
+            missing = sorted(k for k in wanted if not self._live.get(k, False))
+        if not ok:
+            log.warning("%s: liveliness tokens still missing: %s", self.name, missing)
+        return ok
+
+    def _track(self, key: str) -> None:
+        """Follow token ``key`` into ``self._live`` (once per key)."""
+        with self._lock:
+            if key in self._tracked:
+                return
+            self._tracked.add(key)
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                alive = sample.kind == zenoh.SampleKind.PUT
+                with self._live_cond:
+                    self._live[str(sample.key_expr)] = alive
+                    self._live_cond.notify_all()
+
+            sub = self.session.liveliness().declare_subscriber(key, on_sample, history=True)
+            self._subscribers.append(sub)
+
+    def watch_tokens(self, key_expr: str, callback: TokenCallback, history: bool = True) -> None:
+        """Call ``callback(key, alive)`` whenever a token matching ``key_expr`` appears
+        (``alive=True``) or is lost (``alive=False``: undeclared, session closed, process died).
+
+        With ``history`` the tokens already present are reported first. Only changes are
+        reported: zenoh may deliver the same token twice (history and live declaration, cf.
+        eclipse-zenoh/zenoh#2523), so repeats are filtered per key. The callback runs on a zenoh
+        thread: keep it short (e.g. set an Event or push to a queue); exceptions are logged.
+        """
+        state: dict[str, bool] = {}
+        state_lock = threading.Lock()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            alive = sample.kind == zenoh.SampleKind.PUT
+            with state_lock:
+                if state.get(key, False) == alive:
+                    return
+                state[key] = alive
+            try:
+                callback(key, alive)
+            except Exception:  # a buggy callback must not kill the zenoh thread
+                log.exception("%s: liveliness callback failed for %s", self.name, key)
+
+        sub = self.session.liveliness().declare_subscriber(key_expr, on_sample, history=history)
+        with self._lock:
+            self._subscribers.append(sub)
+
+
+def _quietly(fn: Callable[[], object]) -> None:
+    try:
+        fn()
+    except Exception as exc:  # closing must never raise
+        log.debug("ignored error while closing: %s", exc)
