@@ -39,6 +39,12 @@ def _norm(delta: np.ndarray) -> np.ndarray:
     return np.sqrt(np.square(delta[..., 0]) + np.square(delta[..., 1]))
 
 
+def _split_agents(obs: np.ndarray) -> list[np.ndarray]:
+    """(B, N, D) float64 observations -> per agent a contiguous (B, D) float32 array."""
+    obs = obs.astype(np.float32)
+    return [np.ascontiguousarray(obs[:, q]) for q in range(obs.shape[1])]
+
+
 class _Physics:
     """Per-entity constants of the movable agents of an mpe2 world and its integrator."""
 
@@ -235,8 +241,7 @@ class VectorNavigation(_VectorBase):
         rel_other = pos[:, self._others] - pos[:, :, None, :]
         flat = [self.vel, pos, rel_lm.reshape(self.n_envs, self.n, -1)]
         flat.append(rel_other.reshape(self.n_envs, self.n, -1))
-        obs = np.concatenate(flat, axis=2).astype(np.float32)
-        return [obs[:, q] for q in range(self.n)]
+        return _split_agents(np.concatenate(flat, axis=2))
 
     def snapshot(self) -> dict[str, np.ndarray]:
         """Positions and velocities of every copy (see ``world_snapshot``)."""
@@ -415,33 +420,32 @@ class VectorTreasure(_VectorBase):
         return enc
 
     def _observe(self) -> list[np.ndarray]:
-        pos, vel = self.pos, self.vel
+        pos = self.pos
         b_idx = np.arange(self.n_envs)[:, None, None]
-        # Other agents sorted by distance (stable, like Python's sorted).
-        others = np.broadcast_to(self._others, (self.n_envs, self.n, self.n - 1))
-        d_other = _norm(pos[b_idx, others] - pos[:, :, None, :])
-        order = np.take_along_axis(others, np.argsort(d_other, axis=2, kind="stable"), 2)
-        enc = self._encodings()
-        rel = pos[b_idx, order] - pos[:, :, None, :]
-        other_feats = np.concatenate([rel, vel[b_idx, order], enc[b_idx, order]], axis=3)
-        # Treasures: live ones by distance, picked-up ones last and zeroed.
-        t_rel = self.tpos[:, None, :, :] - pos[:, :, None, :]
-        key = np.where(self.alive[:, None, :], _norm(t_rel), DEAD_SORT_KEY)
+        own = pos[:, :, None, :]
+        # Other agents nearest first; Python's sorted is stable, so is this. Giving each
+        # agent distance -1 to itself sorts it first, and the first column is dropped.
+        d_agents = _norm(pos[:, None, :, :] - own)
+        d_agents[:, np.arange(self.n), np.arange(self.n)] = -1.0
+        order = np.argsort(d_agents, axis=2, kind="stable")[:, :, 1:]
+        table = np.concatenate([pos, self.vel, self._encodings()], axis=2)
+        others = table[b_idx, order]
+        others[..., :2] -= own
+        # Treasures: live ones nearest first, then picked-up ones, zeroed.
+        key = np.where(self.alive[:, None, :], _norm(self.tpos[:, None, :, :] - own), DEAD_SORT_KEY)
         t_order = np.argsort(key, axis=2, kind="stable")
-        onehot = (self.ttype[..., None] == np.arange(self.k)).astype(np.float64)
-        t_feats = np.concatenate(
-            [t_rel, np.broadcast_to(onehot[:, None], t_rel.shape[:3] + (self.k,))], 3
-        )
-        t_feats = t_feats * self.alive[:, None, :, None]
-        t_feats = np.take_along_axis(t_feats, t_order[..., None], axis=2)
-        held = (self.holding[..., None] == np.arange(self.k)).astype(np.float64)
+        onehot = self.ttype[..., None] == np.arange(self.k)
+        t_table = np.concatenate([self.tpos, onehot], axis=2)
+        treasures = t_table[b_idx, t_order]
+        treasures[..., :2] -= own
+        treasures = np.where(self.alive[b_idx, t_order][..., None], treasures, 0.0)
         shape = (self.n_envs, self.n, -1)
-        tail = np.concatenate([other_feats.reshape(shape), t_feats.reshape(shape)], axis=2)
-        obs = []
-        for q in range(self.n):
-            parts = [pos[:, q], vel[:, q]] + ([held[:, q]] if q < self.h else []) + [tail[:, q]]
-            obs.append(np.concatenate(parts, axis=1).astype(np.float32))
-        return obs
+        tail = np.concatenate([others.reshape(shape), treasures.reshape(shape)], axis=2)
+        held = self.holding[..., None] == np.arange(self.k)
+        h = self.h
+        hunters = np.concatenate([pos[:, :h], self.vel[:, :h], held, tail[:, :h]], axis=2)
+        banks = np.concatenate([pos[:, h:], self.vel[:, h:], tail[:, h:]], axis=2)
+        return _split_agents(hunters) + _split_agents(banks)
 
     def snapshot(self) -> dict[str, np.ndarray]:
         """Positions, velocities, holdings and treasure state (see ``world_snapshot``)."""
