@@ -282,3 +282,59 @@ def test_second_router_on_a_busy_port_exits_nonzero():
     finally:
         kill(second)
         kill(first)
+
+
+_EXIT_SCRIPT = """
+import os, sys
+from bus import Bus
+bus = Bus.client(sys.argv[1], name="exit").open()
+bus.subscribe("x/**")
+bus.watch_tokens("x/alive/**", lambda k, a: None)
+bus.declare_token("x/alive/me")
+if sys.argv[2] == "fork":
+    pid = os.fork()
+    if pid == 0:
+        try:
+            bus.put("x/y", b"from a forked child")
+        except RuntimeError as exc:
+            os._exit(0 if "fork" in str(exc) else 3)
+        os._exit(4)
+    _, status = os.waitpid(pid, 0)
+    bus.close()
+    sys.exit(os.waitstatus_to_exitcode(status))
+bus.close()
+"""
+
+
+@pytest.mark.parametrize("mode", ["close", "fork"])
+def test_process_with_callback_subscribers_exits_after_close(router, mode):
+    """A closed Bus lets the interpreter exit; a forked child cannot use the parent's session."""
+    proc = spawn("-c", _EXIT_SCRIPT, router, mode)
+    try:
+        rc = proc.wait(timeout=15)
+        assert rc == 0, proc.communicate(timeout=5)
+    finally:
+        kill(proc)
+
+
+def test_run_router_in_a_thread_routes_and_stops():
+    import threading
+
+    from bus.router import run_router
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    stop, ready = threading.Event(), threading.Event()
+    worker = threading.Thread(target=run_router, args=(endpoint, stop), kwargs={"ready": ready})
+    worker.start()
+    try:
+        assert ready.wait(10)
+        with Bus.client(endpoint, name="a") as a, Bus.client(endpoint, name="b") as b:
+            _ready(a, "th/x", "th/alive/a", b)
+            b.put("th/x", b"via thread router")
+            assert a.recv("th/x", timeout=5) == ("th/x", b"via thread router")
+    finally:
+        stop.set()
+        worker.join(timeout=10)
+    assert not worker.is_alive()
+    assert wait_until(lambda: not port_open(port), 5)
