@@ -134,3 +134,44 @@ def test_vector_physics_on_extreme_states(task: str, kwargs: dict) -> None:
         theirs = world_state(env.unwrapped.world)
         np.testing.assert_allclose(ours["agent_pos"][b], theirs["agent_pos"], atol=TOL, rtol=0)
         np.testing.assert_allclose(ours["agent_vel"][b], theirs["agent_vel"], atol=TOL, rtol=0)
+
+
+def _load(world, snap: dict, b: int) -> None:
+    """Write copy b of a vector snapshot into an mpe2 world."""
+    for i, agent in enumerate(world.agents):
+        agent.state.p_pos = snap["agent_pos"][b, i].copy()
+        agent.state.p_vel = snap["agent_vel"][b, i].copy()
+        if "holding" in snap and i < len(snap["holding"][b]):
+            held = int(snap["holding"][b, i])
+            agent.holding = None if held < 0 else held
+    for i, lm in enumerate(world.landmarks):
+        lm.state.p_pos = snap["landmark_pos"][b, i].copy()
+        if "alive" in snap:
+            lm.alive = bool(snap["alive"][b, i])
+            lm.type = int(snap["landmark_type"][b, i])
+
+
+@pytest.mark.parametrize(("task", "kwargs"), CASES)
+def test_vector_observations_on_odd_states(task: str, kwargs: dict) -> None:
+    """Coincident agents, held treasures and dead treasures are observed as mpe2 does."""
+    n_envs = 4
+    vec = BatchedEnv(task, n_envs, 1, backend="vector", **kwargs)
+    vec.reset()
+    backend = vec._backend
+    rng = np.random.default_rng(3)
+    backend.vel[:] = rng.normal(size=backend.vel.shape)
+    backend.pos[:, 0] = backend.pos[:, -1]  # first and last agent coincide
+    backend.pos[:, 1] = backend.pos[:, 2]
+    if task == "treasure":
+        backend.holding[:] = rng.integers(-1, kwargs["banks"], backend.holding.shape)
+        dead = rng.random(backend.alive.shape) < 0.4
+        backend.alive[dead] = False
+        backend.tpos[dead] = -999.0
+    obs = backend._observe()
+    snap = vec.snapshot()
+    for b in range(n_envs):
+        env = make_env(task, **kwargs)
+        env.reset(seed=0)
+        _load(env.unwrapped.world, snap, b)
+        for q, name in enumerate(env.possible_agents):
+            np.testing.assert_array_equal(obs[q][b], env.unwrapped.observe(name))
