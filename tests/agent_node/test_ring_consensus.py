@@ -1,0 +1,68 @@
+"""Three tiny agents on a ring, in one process: ADMM reaches consensus inside the trust regions."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from agent_node.config import UpdateConfig
+from agent_node.learner import MatrpoLearner, run_admm
+from agent_node.log_ratio import log_ratios
+from agent_node.policy import FactoredPolicy, flat_params
+from topology import incident_edges, ring, schedule
+
+N, A, M, STATE = 3, 5, 16, 4
+# Over-parameterised like real policies (D = 655 > N·M = 48), so that the agents' log-ratio
+# spaces overlap and consensus is reachable; β is large against the unit-scale advantages
+# (ADMM is invariant to scaling Â, β and y together).
+HIDDEN, BETA = (32,), 10.0
+
+
+def ring_of_learners(cfg: UpdateConfig, seed: int = 0) -> dict[int, MatrpoLearner]:
+    """Aligned samples: one joint action and one world state per sample; each agent sees its
+    own (linearly mixed) view of the state, has its own network and its own advantages."""
+    gen = torch.Generator().manual_seed(seed)
+    actions = torch.randint(0, A, (M, N), generator=gen)
+    state = torch.randn(M, STATE, generator=gen)
+    graph = ring(N)
+    learners = {}
+    for q in range(N):
+        torch.manual_seed(seed + 10 + q)
+        policy = FactoredPolicy(STATE, N, A, hidden=HIDDEN).double()
+        obs = state @ torch.randn(STATE, STATE, generator=gen)
+        adv = torch.randn(M, generator=gen)
+        learners[q] = MatrpoLearner(
+            q, policy, flat_params(policy), obs, actions, adv, incident_edges(graph, q), cfg
+        )
+    return learners
+
+
+@pytest.mark.parametrize("kind", ["cyclic", "matching"])
+def test_ring_reaches_consensus_within_trust_region(kind):
+    cfg = UpdateConfig(max_kl=0.003, beta=BETA, cg_iters=20, cg_damping=1e-3, fisher_stride=1)
+    learners = ring_of_learners(cfg)
+    rounds = schedule(ring(N), kind, 90)
+    stats = run_admm(learners, rounds)
+    per_edge: dict = {}
+    for round_stats in stats:
+        for s in round_stats:
+            per_edge.setdefault(s.edge, []).append(s.residual)
+    for edge, residuals in per_edge.items():
+        assert residuals[-1] < 0.1 * residuals[0], (edge, residuals[0], residuals[-1])
+    for q, learner in learners.items():
+        assert learner.kl(learner.theta) <= cfg.guard_kl_factor * cfg.max_kl, q
+        assert not torch.equal(learner.theta, learner.theta_old), q
+
+
+def test_consensus_means_the_heads_agree():
+    """After ADMM every agent's head-n log-ratio is close to every other agent's."""
+    cfg = UpdateConfig(max_kl=0.003, beta=BETA, cg_iters=20, cg_damping=1e-3, fisher_stride=1)
+    learners = ring_of_learners(cfg, seed=1)
+    run_admm(learners, schedule(ring(N), "cyclic", 90))
+    ratios = [
+        log_ratios(lr.policy, lr.theta, lr.obs, lr.actions, lr.logp_old) for lr in learners.values()
+    ]
+    spread = max(float((ratios[i] - ratios[j]).norm()) for i in range(N) for j in range(N))
+    size = max(float(r.norm()) for r in ratios)
+    # independent steps would leave a spread of order the size itself (≈ 1.4×)
+    assert size > 0 and spread < 0.3 * size, (spread, size)
