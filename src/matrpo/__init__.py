@@ -1,0 +1,1 @@
+"""The application around the processes: run configuration, launcher, plots."""

@@ -1,0 +1,139 @@
+"""The resolved configuration of one run, shared by every process of it.
+
+The launcher writes it as `<run-dir>/config.json`; every process loads that file (`--config`),
+so all of them derive the same schedule, seeds and sizes. It holds no private data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from agent_node.config import CriticConfig, NetworkConfig, UpdateConfig
+
+TASKS = ("navigation", "treasure")
+MODES = ("matrpo", "independent", "centralized")
+RUN_ID = re.compile(r"[A-Za-z0-9_.-]+")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that defines a run; every field is a plain JSON value or a nested config."""
+
+    run_id: str = "demo"
+    """names the run's key space: matrpo/<run_id>/**."""
+    task: str = "navigation"
+    """'navigation' (Cooperative Navigation) or 'treasure' (Cooperative Treasure Collection)."""
+    n_agents: int = 3
+    """navigation: number of agents (and landmarks)."""
+    hunters: int = 6
+    """treasure: number of hunters."""
+    banks: int = 2
+    """treasure: number of banks."""
+    reward_mode: str = "paper"
+    """'paper' (private rewards of the paper's modified tasks) or 'shared' (mpe2's own)."""
+    max_cycles: int = 100
+    """episode length of the environment."""
+    env_backend: str = "vector"
+    """'vector' (numpy, batched) or 'mpe2' (mpe2's own per-env loop)."""
+    mode: str = "matrpo"
+    """'matrpo', 'independent' (independent TRPO) or 'centralized' (one TRPO learner)."""
+    iterations: int = 10
+    """policy iterations."""
+    episodes: int = 20
+    """B: episodes stepped in lockstep per iteration."""
+    steps: int = 100
+    """T: steps per episode per iteration (M = B·T samples)."""
+    seed: int = 0
+    """run seed: environment resets, network initialisation, action sampling, schedules."""
+    topology: str = "ring"
+    """communication graph: ring, line, star, complete or edges."""
+    edges: tuple[tuple[int, int], ...] = ()
+    """the edge list when topology == 'edges'."""
+    schedule: str = "cyclic"
+    """ADMM activation schedule: cyclic, random or matching."""
+    update: UpdateConfig = field(default_factory=UpdateConfig)
+    """the policy update."""
+    critic: CriticConfig = field(default_factory=CriticConfig)
+    """the critic and advantages."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """network sizes."""
+    torch_threads: int = 1
+    """torch intra-op threads per process (N processes share the machine's cores)."""
+    step_timeout_s: float = 60.0
+    """how long the env server waits for all actions of one step, and an agent for its obs."""
+    link_timeout_s: float = 120.0
+    """how long an agent waits for a neighbour's link message."""
+    start_timeout_s: float = 120.0
+    """how long processes wait for every peer's liveliness token at start."""
+
+    def __post_init__(self) -> None:
+        problems = []
+        if not RUN_ID.fullmatch(self.run_id):
+            problems.append(f"run_id {self.run_id!r} may only use letters, digits, '_', '.', '-'")
+        if self.task not in TASKS:
+            problems.append(f"task must be one of {TASKS}, got {self.task!r}")
+        if self.mode not in MODES:
+            problems.append(f"mode must be one of {MODES}, got {self.mode!r}")
+        for name in ("iterations", "episodes", "steps", "max_cycles", "torch_threads"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be >= 1")
+        if self.task == "navigation" and self.n_agents < 2:
+            problems.append("navigation needs n_agents >= 2")
+        if self.task == "treasure" and (self.hunters < 1 or self.banks < 1):
+            problems.append("treasure needs hunters >= 1 and banks >= 1")
+        if self.seed < 0:
+            problems.append("seed must be >= 0")
+        if problems:
+            raise ValueError("invalid run config: " + "; ".join(problems))
+
+    @property
+    def agents(self) -> int:
+        """N, the number of agents in the task."""
+        return self.n_agents if self.task == "navigation" else self.hunters + self.banks
+
+    @property
+    def samples(self) -> int:
+        """M = B·T samples per iteration."""
+        return self.episodes * self.steps
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for env_server.make_env / BatchedEnv beyond the task name."""
+        common = {"reward_mode": self.reward_mode, "max_cycles": self.max_cycles}
+        if self.task == "navigation":
+            return {"n_agents": self.n_agents, **common}
+        return {"hunters": self.hunters, "banks": self.banks, **common}
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        data = dict(data)
+        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown run config fields: {sorted(unknown)}")
+        nested = {"update": UpdateConfig, "critic": CriticConfig, "network": NetworkConfig}
+        for name, kind in nested.items():
+            if name in data and isinstance(data[name], dict):
+                sub = dict(data[name])
+                if kind is NetworkConfig and "hidden" in sub:
+                    sub["hidden"] = tuple(sub["hidden"])
+                data[name] = kind(**sub)
+        if "edges" in data:
+            data["edges"] = tuple(tuple(e) for e in data["edges"])
+        return cls(**data)
+
+    def save(self, path: Path) -> None:
+        """Write atomically as JSON."""
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True))
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> RunConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))
