@@ -299,7 +299,6 @@ class VectorTreasure(_VectorBase):
         self.alive = np.ones((n_envs, treasures), dtype=bool)
         self.holding = np.full((n_envs, hunters), -1, dtype=np.int64)
         self.treasure_size = float(self._ref_world.landmarks[0].size)
-        self._others = np.array([[j for j in range(self.n) if j != i] for i in range(self.n)])
         # Encoding of each agent seen by others: [bank colour one-hot, held colour one-hot].
         self._bank_enc = np.eye(banks)
 
@@ -367,8 +366,8 @@ class VectorTreasure(_VectorBase):
         """Positions (B, H, 2) of the agents ``index`` (B, H) in each copy."""
         return self.pos[np.arange(self.n_envs)[:, None], index]
 
-    def _hunter_distance(self) -> tuple[np.ndarray, np.ndarray]:
-        """Each hunter's shaping distance and whether it has a target (B, H)."""
+    def _hunter_distance(self) -> np.ndarray:
+        """(B, H) each hunter's distance to its nearest live treasure, or to its bank."""
         hunters = self.pos[:, : self.h]
         to_t = _norm(self.tpos[:, None, :, :] - hunters[:, :, None, :])
         to_t = np.where(self.alive[:, None, :], to_t, np.inf).min(axis=2)
@@ -377,7 +376,7 @@ class VectorTreasure(_VectorBase):
         holds = self.holding >= 0
         dist = np.where(holds, to_bank, to_t)
         has_target = holds | self.alive.any(axis=1)[:, None]
-        return np.where(has_target, dist, 0.0), has_target
+        return np.where(has_target, dist, 0.0)
 
     def _hunter_collisions(self) -> np.ndarray:
         hunters = self.pos[:, : self.h]
@@ -387,7 +386,7 @@ class VectorTreasure(_VectorBase):
         return hit.sum(axis=2).astype(np.float64)
 
     def _rewards(self, global_reward: np.ndarray) -> np.ndarray:
-        dist, _ = self._hunter_distance()
+        dist = self._hunter_distance()
         collisions = self._hunter_collisions()
         rewards = np.zeros((self.n_envs, self.n))
         if self.reward_mode == "paper":
