@@ -70,6 +70,14 @@ class BatchedEnv:
         self.max_cycles: int = int(self._backend.max_cycles)
         self._pending_seed: int | None = seed
         self._needs_reset = True
+        logger.debug(
+            "BatchedEnv(%s): %d copies, backend %s, agents %s, obs dims %s",
+            task,
+            n_envs,
+            backend,
+            self.agent_names,
+            self.obs_dims,
+        )
 
     def reset(self, seed: int | None = None) -> list[np.ndarray]:
         """Reset every copy; return per agent a (B, obs_dim_q) float32 array.
