@@ -1,0 +1,441 @@
+"""The env server process: B copies of the task stepped in lockstep for the agents over the bus.
+
+Run it as ``python -m env_server.server --config <run-dir>/config.json --run-dir <run-dir>
+--connect tcp/127.0.0.1:PORT`` (docs/protocol.md). Per iteration k it resets its B copies with
+seed ``seed * 1_000_003 + k``, publishes to agent q only q's own observation slice and reward
+(plus done flags and the last joint action), collects every agent's action for each step and
+appends one line to ``<run-dir>/env_server/returns.jsonl``.
+
+Exit codes: 0 after the last iteration; 1 on a run failure (an agent lost, a step timeout, an
+error reported by a peer, bad configuration); 128 + signal number on SIGTERM / SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from bus import (
+    ActionMsg,
+    Bus,
+    CtlMsg,
+    DecodeError,
+    DropCounter,
+    ObsMsg,
+    action_key,
+    alive_key,
+    all_action_keys,
+    all_alive_keys,
+    ctl_key,
+    obs_key,
+)
+from bus.schemas import SENDER, STALE, VALUE
+from env_server.batched import BatchedEnv, StepResult
+from matrpo.config import RunConfig
+
+log = logging.getLogger("env_server")
+
+SOURCE = "env"
+"""``source`` of the control messages this process publishes."""
+POLL_S = 0.1
+"""Longest uninterrupted wait: every blocking wait is sliced so signals act promptly."""
+SEED_STRIDE = 1_000_003
+"""Iteration k resets the copies with seed ``seed * SEED_STRIDE + k``."""
+LINGER_S = 2.0
+"""After the last iteration, wait at most this long for the agents to leave (lets the last
+messages drain before the session closes)."""
+
+
+class RunFailure(RuntimeError):
+    """The run cannot go on (agent lost, timeout, peer error); the message names the cause."""
+
+
+class StopFlag:
+    """Set by the SIGTERM / SIGINT handler; remembers which signal."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum = 0
+
+    def set(self, signum: int) -> None:
+        self.signum = signum
+        self.event.set()
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+
+class Stopped(RuntimeError):
+    """A signal asked the process to stop."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def iteration_seed(seed: int, iteration: int) -> int:
+    """The reset seed of iteration ``iteration`` of a run with seed ``seed``."""
+    return seed * SEED_STRIDE + iteration
+
+
+def agent_name(q: int) -> str:
+    """How processes and logs name agent q (``agent_<q>``, as its run-dir folder)."""
+    return f"agent_{q}"
+
+
+class Peers:
+    """Liveliness of the processes the env server serves (agents or the central learner).
+
+    Fed by a :meth:`bus.Bus.watch_tokens` callback on a zenoh thread; read by the main loop.
+    """
+
+    def __init__(self, keys: dict[str, str]) -> None:
+        self.names = keys  # token key -> process name
+        self._present: set[str] = set()
+        self._lost: list[str] = []
+        self._lock = threading.Lock()
+        self.finished = False  # after the last iteration, leaving is expected
+
+    def on_token(self, key: str, alive: bool) -> None:
+        """Liveliness callback: record an expected token appearing or disappearing."""
+        if key not in self.names:
+            return
+        with self._lock:
+            if alive:
+                self._present.add(key)
+            elif key in self._present:
+                self._present.discard(key)
+                self._lost.append(key)
+        level = logging.INFO if alive or self.finished else logging.WARNING
+        log.log(level, "%s %s", self.names[key], "is alive" if alive else "left")
+
+    def missing(self) -> list[str]:
+        """Names of the expected processes whose token is not present now."""
+        with self._lock:
+            return sorted(self.names[k] for k in self.names if k not in self._present)
+
+    def lost(self) -> list[str]:
+        """Names of the processes whose token disappeared after it had been seen."""
+        with self._lock:
+            return [self.names[k] for k in self._lost]
+
+
+class EnvServer:
+    """The server loop over an open :class:`bus.Bus` (see the module docstring)."""
+
+    def __init__(self, cfg: RunConfig, run_dir: Path, bus: Bus, stop: StopFlag) -> None:
+        self.cfg = cfg
+        self.run = cfg.run_id
+        self.n = cfg.agents
+        self.b = cfg.episodes
+        self.bus = bus
+        self.stop = stop
+        self.drops = DropCounter("env_server")
+        self.out_dir = run_dir / "env_server"
+        self.env = BatchedEnv(
+            cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs()
+        )
+        if self.env.n_agents != self.n:
+            raise ValueError(f"env has {self.env.n_agents} agents, config says {self.n}")
+        self.action_sub = all_action_keys(self.run)
+        self.error_sub = ctl_key(self.run, "error")
+        self.peers = Peers(self._peer_keys())
+        self.t0 = 0.0
+
+    # ------------------------------------------------------------------ set-up
+
+    def _peer_keys(self) -> dict[str, str]:
+        if self.cfg.mode == "centralized":
+            return {alive_key(self.run, "central", 0): "central"}
+        return {alive_key(self.run, "agent", q): agent_name(q) for q in range(self.n)}
+
+    def _peer_role(self) -> str:
+        return "central" if self.cfg.mode == "centralized" else "agent"
+
+    def start(self) -> None:
+        """Subscribe, declare ``alive/env/0``, and wait until every peer's token is present."""
+        self.bus.subscribe(self.action_sub)
+        self.bus.subscribe(self.error_sub)
+        self.bus.watch_tokens(all_alive_keys(self.run, self._peer_role()), self.peers.on_token)
+        self.bus.declare_token(alive_key(self.run, "env", 0))
+        log.info("waiting for %s (start_timeout_s=%s)", ", ".join(self.peers.missing()),
+                 self.cfg.start_timeout_s)  # fmt: skip
+        deadline = time.monotonic() + self.cfg.start_timeout_s
+        while self.peers.missing():
+            self._check_stop()
+            self._check_peer_errors()
+            if time.monotonic() >= deadline:
+                raise RunFailure(
+                    f"start timeout: {', '.join(self.peers.missing())} not alive after "
+                    f"{self.cfg.start_timeout_s} s"
+                )
+            time.sleep(POLL_S / 2)
+        log.info("all %d peers alive, starting", len(self.peers.names))
+
+    # ------------------------------------------------------------------ checks
+
+    def _check_stop(self) -> None:
+        if self.stop.is_set():
+            raise Stopped(self.stop.signum or signal.SIGTERM)
+
+    def _check_peer_errors(self) -> None:
+        """Raise RunFailure if a peer published ``ctl/error`` (malformed ones are drops)."""
+        while (item := self.bus.recv(self.error_sub, timeout=0)) is not None:
+            key, payload = item
+            msg = self.drops.decode(payload, CtlMsg, key)
+            if msg is None or msg.source == SOURCE:
+                continue
+            if msg.op != "error":
+                self.drops.drop(DecodeError(VALUE, f"op {msg.op!r} on ctl/error"), key)
+                continue
+            raise RunFailure(f"{msg.source or 'a peer'} reported an error: {msg.body['reason']}")
+
+    def _check_alive(self, k: int, t: int) -> None:
+        lost = self.peers.lost()
+        if lost:
+            raise RunFailure(
+                f"lost {', '.join(lost)} (liveliness token disappeared) at iteration {k} step {t}"
+            )
+
+    # ------------------------------------------------------------------ actions
+
+    def _sender_of_key(self, key: str) -> int | None:
+        parts = key.split("/")
+        try:
+            return int(parts[-2])
+        except (IndexError, ValueError):
+            return None
+
+    def _decode_action(self, key: str, payload: bytes, k: int, t: int) -> ActionMsg | None:
+        """A valid action of step (k, t), or None after counting the drop."""
+        msg = self.drops.decode(
+            payload,
+            ActionMsg,
+            key,
+            shape={"action": (self.b,)},
+            senders=range(self.n),
+            match={"iteration": k, "step": t},
+        )
+        if msg is None:
+            return None
+        if key != action_key(self.run, msg.sender):
+            what = f"sender {msg.sender} on key of agent {self._sender_of_key(key)}"
+            self.drops.drop(DecodeError(SENDER, what), key)
+            return None
+        if np.any(msg.action >= self.env.n_actions[msg.sender]):
+            limit = self.env.n_actions[msg.sender]
+            self.drops.drop(DecodeError(VALUE, f"action >= {limit}"), key)
+            return None
+        return msg
+
+    def collect(self, k: int, t: int, timeout: float) -> np.ndarray:
+        """The joint action (B, N) of step t of iteration k: one action message per agent."""
+        actions = np.full((self.b, self.n), -1, dtype=np.int64)
+        got: set[int] = set()
+        deadline = time.monotonic() + timeout
+        while len(got) < self.n:
+            self._check_stop()
+            self._check_peer_errors()
+            self._check_alive(k, t)
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                missing = ", ".join(agent_name(q) for q in range(self.n) if q not in got)
+                raise RunFailure(
+                    f"step timeout: no action from {missing} at iteration {k} step {t} "
+                    f"within {timeout:g} s"
+                )
+            item = self.bus.recv(self.action_sub, timeout=min(POLL_S, remaining))
+            if item is None:
+                continue
+            msg = self._decode_action(*item, k, t)
+            if msg is None:
+                continue
+            if msg.sender in got:
+                self.drops.drop(DecodeError(STALE, f"duplicate action of step {t}"), item[0])
+                continue
+            actions[:, msg.sender] = msg.action
+            got.add(msg.sender)
+        return actions
+
+    # ------------------------------------------------------------------ observations
+
+    def publish(self, k: int, t: int, res: StepResult, last_action: np.ndarray) -> None:
+        """Send agent q only its own slice of step t (outcome of step t-1, obs to act on)."""
+        for q in range(self.n):
+            msg = ObsMsg(
+                iteration=k,
+                step=t,
+                obs=res.obs[q],
+                reward=res.rewards[:, q],
+                terminated=res.terminated,
+                truncated=res.truncated,
+                final_obs=res.final_obs[q],
+                last_action=last_action,
+            )
+            self.bus.put(obs_key(self.run, q), msg.encode())
+
+    def _reset(self, k: int) -> StepResult:
+        obs = self.env.reset(seed=iteration_seed(self.cfg.seed, k))
+        zeros = np.zeros((self.b, self.n), dtype=np.float32)
+        false = np.zeros(self.b, dtype=bool)
+        return StepResult(obs, zeros, false, false, obs)
+
+    def _step_timeout(self, t: int) -> float:
+        """Step 0 waits for the agents' update too (ADMM), so it gets the update budget."""
+        if t > 0:
+            return self.cfg.step_timeout_s
+        activations = max(1, self.cfg.update.admm_activations)
+        return self.cfg.step_timeout_s + activations * self.cfg.link_timeout_s
+
+    # ------------------------------------------------------------------ iterations
+
+    def iteration(self, k: int) -> np.ndarray:
+        """Run iteration k; return the (B, N) sums of rewards within it."""
+        res = self._reset(k)
+        last_action = np.full((self.b, self.n), -1, dtype=np.int64)
+        totals = np.zeros((self.b, self.n), dtype=np.float64)
+        for t in range(self.cfg.steps):
+            self.publish(k, t, res, last_action)
+            last_action = self.collect(k, t, self._step_timeout(t))
+            res = self.env.step(last_action)
+            totals += res.rewards
+        self.publish(k, self.cfg.steps, res, last_action)
+        return totals
+
+    def record(self, out: IO[str], k: int, totals: np.ndarray) -> dict[str, Any]:
+        """Append iteration k's line to returns.jsonl (flushed) and return it."""
+        line = {
+            "iteration": k,
+            "team_return": float(totals.sum(axis=1).mean()),
+            "agent_returns": [float(x) for x in totals.mean(axis=0)],
+            "env_steps": self.b * self.cfg.steps * (k + 1),
+            "wall_s": round(time.monotonic() - self.t0, 4),
+            "drops": self.drops.counts,
+        }
+        out.write(json.dumps(line) + "\n")
+        out.flush()
+        return line
+
+    def loop(self) -> None:
+        """Every iteration, one returns line and one ``ctl/done`` each."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.t0 = time.monotonic()
+        with open(self.out_dir / "returns.jsonl", "w", encoding="utf-8") as out:
+            for k in range(self.cfg.iterations):
+                line = self.record(out, k, self.iteration(k))
+                self.bus.put(ctl_key(self.run, "done"), CtlMsg.done(k, SOURCE).encode())
+                log.info("iteration %d: team_return %.4f, env_steps %d, drops %d",
+                         k, line["team_return"], line["env_steps"], self.drops.total)  # fmt: skip
+
+    def linger(self) -> None:
+        """Wait (at most LINGER_S) until the peers have left, so the last messages drain."""
+        self.peers.finished = True
+        deadline = time.monotonic() + LINGER_S
+        while len(self.peers.missing()) < len(self.peers.names) and time.monotonic() < deadline:
+            if self.stop.is_set():
+                return
+            time.sleep(POLL_S / 2)
+
+    def fail(self, reason: str) -> None:
+        """Log the failure and tell every process on ``ctl/error``."""
+        log.error("%s", reason)
+        try:
+            self.bus.put(self.error_sub, CtlMsg.error(reason, SOURCE).encode())
+        except Exception as exc:  # the session may be gone; the exit code still tells
+            log.debug("could not publish the error: %s", exc)
+
+    def run_all(self) -> int:
+        """Start, run every iteration; the process exit code."""
+        try:
+            self.start()
+            self.loop()
+        except Stopped as stop:
+            log.warning("stopping on %s", stop)
+            return 128 + stop.signum
+        except RunFailure as exc:
+            self.fail(str(exc))
+            return 1
+        self.linger()
+        log.info("done: %d iterations, %d dropped messages %s", self.cfg.iterations,
+                 self.drops.total, self.drops.counts)  # fmt: skip
+        return 0
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="env_server.server",
+        description="MATRPO env server: steps B episodes in lockstep for the agents over Zenoh "
+        "(docs/protocol.md).",
+    )
+    p.add_argument("--config", required=True, type=Path, help="the run's config.json (RunConfig)")
+    p.add_argument("--run-dir", required=True, type=Path, help="run directory for outputs")
+    p.add_argument(
+        "--connect", required=True, help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447"
+    )
+    p.add_argument("--log-level", default="INFO", help="python log level (default INFO)")
+    return p.parse_args(argv)
+
+
+def _install_signals(stop: StopFlag) -> None:
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set(signum)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point (see the module docstring for exit codes)."""
+    args = parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    stop = StopFlag()
+    _install_signals(stop)
+    try:
+        cfg = RunConfig.load(args.config)
+    except (OSError, ValueError, TypeError) as exc:
+        log.error("cannot load config %s: %s", args.config, exc)
+        return 1
+    log.info("resolved config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
+    bus = Bus.client(args.connect, name="env_server")
+    try:
+        bus.open(retry_s=min(10.0, cfg.start_timeout_s))
+    except Exception as exc:
+        log.error("cannot connect to %s: %s", args.connect, exc)
+        return 1
+    server = None
+    try:
+        server = EnvServer(cfg, args.run_dir, bus, stop)
+        code = server.run_all()
+    except ValueError as exc:
+        log.error("bad configuration: %s", exc)
+        code = 1
+    finally:
+        if server is not None:
+            server.close()
+        bus.close()
+    if stop.is_set():
+        log.warning("exited on %s", signal.Signals(stop.signum).name)
+        return 128 + stop.signum
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
