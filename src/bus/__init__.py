@@ -15,6 +15,7 @@ from bus.keys import (
     obs_key,
     prefix,
     scale_key,
+    scale_total_key,
     validate_run,
 )
 from bus.schemas import (
@@ -60,5 +61,6 @@ __all__ = [
     "prefix",
     "router_config",
     "scale_key",
+    "scale_total_key",
     "validate_run",
 ]

@@ -90,6 +90,11 @@ def scale_key(run: str, sender: int) -> str:
     return f"{prefix(run)}/scale/{_check_index('agent id', sender)}"
 
 
+def scale_total_key(run: str) -> str:
+    """``matrpo/<run>/scale/total``: agent 0's broadcast of the unmasked total."""
+    return f"{prefix(run)}/scale/total"
+
+
 def ctl_key(run: str, name: str) -> str:
     """``matrpo/<run>/ctl/<name>``: a control channel (e.g. ``start``, ``stop``, ``status``)."""
     return f"{prefix(run)}/ctl/{_check_chunk('control name', name)}"

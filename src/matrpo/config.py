@@ -101,6 +101,10 @@ class RunConfig:
         """M = B·T samples per iteration."""
         return self.episodes * self.steps
 
+    def reset_seed(self, iteration: int) -> int:
+        """Seed of the env server's reset at the start of `iteration` (docs/protocol.md)."""
+        return self.seed * 1_000_003 + iteration
+
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for env_server.make_env / BatchedEnv beyond the task name."""
         common = {"reward_mode": self.reward_mode, "max_cycles": self.max_cycles}

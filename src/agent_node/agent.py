@@ -1,0 +1,332 @@
+"""Everything private to one learner: networks, optimiser, random streams, rollout buffer.
+
+`Agent` is transport-free. The agent process (`agent_node.process`) feeds it messages from the
+bus; the in-process runner (`agent_node.inprocess`) feeds it a BatchedEnv directly. Both call
+the same methods in the same order, so both compute the same parameters.
+
+Three roles share the class:
+- `matrpo`: agent q, N heads on its own observation, acts with head q, ADMM consensus;
+- `independent`: agent q, one head (its own action) on its own observation, plain TRPO;
+- `centralized`: one learner, N heads on the concatenated observations, the team reward,
+  plain TRPO, acts with every head.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from agent_node.advantages import centre, flatten_time_major, gae
+from agent_node.config import CriticConfig, NetworkConfig, UpdateConfig
+from agent_node.fisher import make_fisher_vector_product, mean_kl
+from agent_node.learner import MatrpoLearner
+from agent_node.log_ratio import log_ratios, make_weighted_jacobian_transpose
+from agent_node.policy import (
+    Critic,
+    FactoredPolicy,
+    flat_params,
+    head_logits,
+    set_flat_params,
+)
+from agent_node.trpo import trpo_step
+from topology import Edge
+
+log = logging.getLogger("agent_node")
+
+N_ACTIONS = 5
+"""{stay, left, right, down, up} in both particle tasks."""
+
+
+def derive_seed(*parts: int) -> int:
+    """A 63-bit seed from integers (run seed, agent id, purpose...), stable across processes."""
+    return int(np.random.SeedSequence(list(parts)).generate_state(2, np.uint64)[0] >> np.uint64(1))
+
+
+SEED_INIT, SEED_ACT, SEED_CRITIC = 1, 2, 3
+
+
+class Rollout:
+    """Per-step records of one iteration: T steps of B episodes, laid out (T, B, ...)."""
+
+    def __init__(self) -> None:
+        self.obs: list[np.ndarray] = []
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[np.ndarray] = []
+        self.terminated: list[np.ndarray] = []
+        self.ends: list[np.ndarray] = []
+        self.next_obs: list[np.ndarray] = []
+
+    def add(
+        self,
+        obs: np.ndarray,
+        joint_action: np.ndarray,
+        reward: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        next_obs: np.ndarray,
+    ) -> None:
+        """Record step t: o_t (B, obs), a_t (B, N), r_t (B,), flags (B,), o_{t+1} before reset."""
+        self.obs.append(obs)
+        self.actions.append(joint_action)
+        self.rewards.append(reward)
+        self.terminated.append(terminated)
+        self.ends.append(np.logical_or(terminated, truncated))
+        self.next_obs.append(next_obs)
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+
+@dataclass
+class IterationStats:
+    """What one agent logs for one iteration (metric names of the README)."""
+
+    metrics: dict[str, float] = field(default_factory=dict)
+
+    def __setitem__(self, key: str, value: float) -> None:
+        self.metrics[key] = float(value)
+
+
+class Agent:
+    """One learner's private state and its per-iteration steps.
+
+    Args:
+        role: 'matrpo', 'independent' or 'centralized'.
+        agent_id: q (0 for the centralized learner).
+        obs_dim: size of the observation this learner sees.
+        n_agents: N.
+        seed: the run seed.
+        update, critic, network: hyperparameters.
+    """
+
+    def __init__(
+        self,
+        role: str,
+        agent_id: int,
+        obs_dim: int,
+        n_agents: int,
+        seed: int,
+        update: UpdateConfig,
+        critic: CriticConfig,
+        network: NetworkConfig,
+    ) -> None:
+        if role not in ("matrpo", "independent", "centralized"):
+            raise ValueError(f"unknown role {role!r}")
+        self.role, self.q, self.n_agents = role, agent_id, n_agents
+        self.update_cfg, self.critic_cfg = update, critic
+        n_heads = 1 if role == "independent" else n_agents
+        # which columns of the joint action the policy models, and which heads it acts with
+        self.action_columns = [agent_id] if role == "independent" else list(range(n_agents))
+        self.act_heads = (
+            list(range(n_agents))
+            if role == "centralized"
+            else ([0] if role == "independent" else [agent_id])
+        )
+        torch.manual_seed(derive_seed(seed, agent_id, SEED_INIT))
+        self.policy = FactoredPolicy(obs_dim, n_heads, N_ACTIONS, network.hidden)
+        self.critic = Critic(obs_dim, network.hidden)
+        self.optimizer = torch.optim.Adam(self.critic.parameters(), lr=critic.lr)
+        self.act_gen = torch.Generator().manual_seed(derive_seed(seed, agent_id, SEED_ACT))
+        self.critic_gen = torch.Generator().manual_seed(derive_seed(seed, agent_id, SEED_CRITIC))
+        self.theta = flat_params(self.policy)
+        self.iteration = 0
+        self.rollout = Rollout()
+        self._batch: dict[str, Tensor] = {}
+        self.stats = IterationStats()
+
+    # ------------------------------------------------------------------ acting
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Sample actions for B parallel episodes: obs (B, obs_dim) → (B, len(act_heads))."""
+        with torch.no_grad():
+            logits = head_logits(self.policy, self.theta, torch.from_numpy(obs))
+            probs = torch.softmax(logits[:, self.act_heads, :], dim=-1)
+            flat = probs.reshape(-1, N_ACTIONS)
+            acts = torch.multinomial(flat, 1, generator=self.act_gen).view(obs.shape[0], -1)
+        return acts.numpy().astype(np.int64)
+
+    # ------------------------------------------------------------------ advantages
+
+    def prepare(self) -> float:
+        """Values, GAE and centring from the rollout; returns Σ(centred Â)² for the scale."""
+        r = self.rollout
+        if not len(r):
+            raise RuntimeError("prepare() called with an empty rollout")
+        obs = torch.from_numpy(np.stack(r.obs))  # (T, B, obs)
+        next_obs = torch.from_numpy(np.stack(r.next_obs))
+        with torch.no_grad():
+            values, next_values = self.critic(obs), self.critic(next_obs)
+        adv, targets = gae(
+            torch.from_numpy(np.stack(r.rewards)),
+            values,
+            next_values,
+            torch.from_numpy(np.stack(r.terminated)),
+            torch.from_numpy(np.stack(r.ends)),
+            self.critic_cfg.gamma,
+            self.critic_cfg.gae_lambda,
+        )
+        actions = torch.from_numpy(np.stack(r.actions))[..., self.action_columns]
+        centred, sum_squares = centre(flatten_time_major(adv))
+        self._batch = {
+            "obs": flatten_time_major(obs),
+            "actions": flatten_time_major(actions),
+            "adv": centred,
+            "targets": flatten_time_major(targets),
+        }
+        self.stats["rollout/own_return"] = float(np.stack(r.rewards).sum(0).mean())
+        return sum_squares
+
+    def set_scale(self, scale: float) -> None:
+        """Divide the centred advantages by the (common or own) scale factor."""
+        if not scale > 0:
+            raise ValueError(f"advantage scale must be positive, got {scale}")
+        self._batch["adv"] = self._batch["adv"] / scale
+
+    # ------------------------------------------------------------------ critic
+
+    def fit_critic(self) -> float:
+        """Adam on ½(V(o) − target)² over minibatches; returns the last epoch's mean loss."""
+        cfg, batch = self.critic_cfg, self._batch
+        obs, targets = batch["obs"], batch["targets"]
+        n = obs.shape[0]
+        mean_loss = float("nan")
+        for _ in range(cfg.epochs):
+            order = torch.randperm(n, generator=self.critic_gen)
+            total = 0.0
+            for start in range(0, n, cfg.minibatch):
+                idx = order[start : start + cfg.minibatch]
+                loss = 0.5 * (self.critic(obs[idx]) - targets[idx]).pow(2).mean()
+                self.optimizer.zero_grad()
+                loss.backward()
+                self.optimizer.step()
+                total += float(loss) * idx.numel()
+            mean_loss = total / n
+        self.stats["critic/loss"] = mean_loss
+        return mean_loss
+
+    # ------------------------------------------------------------------ policy update
+
+    def learner(self, links: Sequence[Edge]) -> MatrpoLearner:
+        """The ADMM solver for this iteration (MATRPO role)."""
+        b = self._batch
+        return MatrpoLearner(
+            self.q,
+            self.policy,
+            self.theta,
+            b["obs"],
+            b["actions"],
+            b["adv"],
+            links,
+            self.update_cfg,
+        )
+
+    def finish_admm(self, learner: MatrpoLearner) -> None:
+        """Adopt the learner's final θ and record the iteration's ADMM metrics."""
+        hist = learner.history
+        self.stats["trpo/kl"] = learner.kl(learner.theta)
+        self.stats["admm/activations"] = len(hist)
+        if hist:
+            self.stats["admm/residual_first"] = hist[0].residual
+            self.stats["admm/residual_last"] = hist[-1].residual
+            self.stats["cg/residual"] = hist[-1].cg_residual
+            self.stats["cg/iterations"] = float(np.mean([h.cg_iterations for h in hist]))
+            self.stats["admm/guard_fraction"] = float(np.mean([h.guard_fraction for h in hist]))
+            self.stats["admm/on_boundary"] = float(np.mean([h.on_boundary for h in hist]))
+        self.theta = learner.theta.clone()
+        set_flat_params(self.policy, self.theta)
+
+    def trpo_update(self) -> None:
+        """Plain TRPO on this learner's own heads (independent and centralized roles)."""
+        cfg, b = self.update_cfg, self._batch
+        obs, actions, adv = b["obs"], b["actions"], b["adv"]
+        logp_old, jt = make_weighted_jacobian_transpose(self.policy, self.theta, obs, actions)
+        grad = jt(adv.unsqueeze(0).expand_as(logp_old).contiguous())
+        fvp = make_fisher_vector_product(
+            self.policy, self.theta, obs, cfg.cg_damping, cfg.fisher_stride
+        )
+        with torch.no_grad():
+            logits_old = head_logits(self.policy, self.theta, obs)
+
+        def surrogate(theta: Tensor) -> float:
+            lr = log_ratios(self.policy, theta, obs, actions, logp_old).sum(0)
+            return float((lr.exp() * adv).mean())
+
+        def kl(theta: Tensor) -> float:
+            with torch.no_grad():
+                return float(mean_kl(self.policy, theta, obs, logits_old))
+
+        step = trpo_step(
+            self.theta,
+            grad,
+            fvp,
+            surrogate,
+            kl,
+            cfg.max_kl,
+            cfg.cg_iters,
+            cfg.cg_tol,
+            cfg.line_search_shrink,
+            cfg.line_search_backtracks,
+        )
+        self.stats["trpo/kl"] = step.kl
+        self.stats["trpo/improvement"] = step.improvement
+        self.stats["trpo/step_fraction"] = step.fraction
+        self.stats["cg/residual"] = step.cg_residual
+        self.theta = step.theta.clone()
+        set_flat_params(self.policy, self.theta)
+
+    def end_iteration(self) -> dict[str, float]:
+        """Close the iteration: return its metrics and reset the buffer."""
+        out = {"iteration": float(self.iteration), **self.stats.metrics}
+        self.iteration += 1
+        self.rollout = Rollout()
+        self._batch = {}
+        self.stats = IterationStats()
+        return out
+
+    # ------------------------------------------------------------------ persistence
+
+    def state_dict(self) -> dict:
+        return {
+            "iteration": self.iteration,
+            "policy": self.policy.state_dict(),
+            "critic": self.critic.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "act_gen": self.act_gen.get_state(),
+            "critic_gen": self.critic_gen.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.critic.load_state_dict(state["critic"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.act_gen.set_state(state["act_gen"])
+        self.critic_gen.set_state(state["critic_gen"])
+        self.iteration = int(state["iteration"])
+        self.theta = flat_params(self.policy)
+
+    def save_checkpoint(self, path: Path) -> None:
+        """Write the agent's state atomically (write to a temporary file, then rename)."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, path)
+
+
+@contextmanager
+def timed(agent: Agent, name: str) -> Iterator[None]:
+    """Add the wall time of the block to the agent's metric `name` (seconds)."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        m = agent.stats.metrics
+        m[name] = m.get(name, 0.0) + time.perf_counter() - start

@@ -1,0 +1,157 @@
+"""The whole run in one process: the reference the multi-process run is proven equal to.
+
+It drives the same `Agent` objects through the same steps as the agent processes do over the
+bus — same seeds, same schedule, same sample order — but hands data across in memory. Used by
+the equivalence tests, the demo's sanity check and fast experiments.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent_node.advantages import common_scale
+from agent_node.agent import Agent, timed
+from agent_node.learner import run_admm
+from env_server import BatchedEnv
+from matrpo.config import RunConfig
+from topology import build, incident_edges, schedule
+
+log = logging.getLogger("agent_node.inprocess")
+
+
+def make_agents(cfg: RunConfig, obs_dims: list[int]) -> list[Agent]:
+    """The learners of a run: N agents, or one centralized learner on all observations."""
+    n = cfg.agents
+    if cfg.mode == "centralized":
+        return [
+            Agent("centralized", 0, sum(obs_dims), n, cfg.seed, cfg.update, cfg.critic, cfg.network)
+        ]
+    return [
+        Agent(cfg.mode, q, obs_dims[q], n, cfg.seed, cfg.update, cfg.critic, cfg.network)
+        for q in range(n)
+    ]
+
+
+def scale_mode(cfg: RunConfig) -> str:
+    """How advantages are scaled: MATRPO agents as configured; each baseline learner by its own
+    std (the baselines have no team statistic to share)."""
+    return cfg.critic.adv_scale if cfg.mode == "matrpo" else "own"
+
+
+def advantage_scales(cfg: RunConfig, sums: list[float], n_samples: int) -> list[float]:
+    """One scale per agent from each agent's Σ(centred Â)² (DESIGN §1 step 2)."""
+    mode = scale_mode(cfg)
+    if mode == "none":
+        return [1.0] * len(sums)
+    if mode == "own" or len(sums) == 1:
+        return [common_scale(s, n_samples) for s in sums]
+    total = 0.0
+    for s in sums:  # the order of the masked ring sum: agent 0 first
+        total += s
+    return [common_scale(total, n_samples * len(sums))] * len(sums)
+
+
+def update_agents(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
+    """Advantages, critic fits and the policy update of every agent for one iteration."""
+    sums = [a.prepare() for a in agents]
+    for agent, scale in zip(agents, advantage_scales(cfg, sums, cfg.samples), strict=True):
+        agent.set_scale(scale)
+    for agent in agents:
+        with timed(agent, "time/critic_s"):
+            agent.fit_critic()
+    if cfg.mode != "matrpo":
+        for agent in agents:
+            with timed(agent, "time/update_s"):
+                agent.trpo_update()
+        return
+    graph = build(cfg.topology, cfg.agents, cfg.edges or None)
+    start = time.perf_counter()
+    learners = {a.q: a.learner(incident_edges(graph, a.q)) for a in agents}
+    rounds = schedule(graph, cfg.schedule, cfg.update.admm_activations, cfg.seed, iteration)
+    run_admm(learners, rounds)
+    elapsed = time.perf_counter() - start
+    for agent in agents:
+        agent.finish_admm(learners[agent.q])
+        agent.stats["time/update_s"] = elapsed / len(agents)
+
+
+@dataclass
+class IterationResult:
+    """What the env server would log for one iteration, plus each learner's metrics."""
+
+    iteration: int
+    team_return: float
+    agent_returns: list[float]
+    env_steps: int
+    wall_s: float
+    agent_metrics: list[dict[str, float]] = field(default_factory=list)
+
+
+def rollout(cfg: RunConfig, env: BatchedEnv, agents: list[Agent], iteration: int) -> np.ndarray:
+    """B episodes × T steps in lockstep; returns the (B, N) per-agent reward sums."""
+    obs = env.reset(seed=cfg.reset_seed(iteration))
+    totals = np.zeros((cfg.episodes, env.n_agents))
+    for _ in range(cfg.steps):
+        if cfg.mode == "centralized":
+            joint = agents[0].act(np.concatenate(obs, axis=1))
+        else:
+            joint = np.stack([a.act(obs[a.q])[:, 0] for a in agents], axis=1)
+        res = env.step(joint)
+        totals += res.rewards
+        if cfg.mode == "centralized":
+            agents[0].rollout.add(
+                np.concatenate(obs, axis=1),
+                joint,
+                res.rewards.sum(1).astype(np.float32),
+                res.terminated,
+                res.truncated,
+                np.concatenate(res.final_obs, axis=1),
+            )
+        else:
+            for a in agents:
+                a.rollout.add(
+                    obs[a.q],
+                    joint,
+                    res.rewards[:, a.q],
+                    res.terminated,
+                    res.truncated,
+                    res.final_obs[a.q],
+                )
+        obs = res.obs
+    return totals
+
+
+def train_inprocess(
+    cfg: RunConfig,
+    on_iteration: Callable[[IterationResult], None] | None = None,
+    agents: list[Agent] | None = None,
+) -> list[Agent]:
+    """Run `cfg.iterations` policy iterations in this process; returns the trained learners."""
+    env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs())
+    agents = agents if agents is not None else make_agents(cfg, env.obs_dims)
+    start = time.perf_counter()
+    first = agents[0].iteration
+    for k in range(first, cfg.iterations):
+        t0 = time.perf_counter()
+        totals = rollout(cfg, env, agents, k)
+        for a in agents:
+            a.stats["time/rollout_s"] = time.perf_counter() - t0
+        update_agents(cfg, agents, k)
+        result = IterationResult(
+            k,
+            float(totals.sum(1).mean()),
+            totals.mean(0).tolist(),
+            cfg.samples * (k + 1),
+            time.perf_counter() - start,
+            [a.end_iteration() for a in agents],
+        )
+        log.info("iteration %d team_return %.3f", k, result.team_return)
+        if on_iteration is not None:
+            on_iteration(result)
+    env.close()
+    return agents

@@ -1,0 +1,365 @@
+"""The agent process: one learner as its own OS process, talking over the bus.
+
+`python -m agent_node.process --id Q --config RUN/config.json --run-dir RUN --connect ENDPOINT`
+(console script `matrpo-agent`). Agent q subscribes only to its own observation key, its
+links' keys, the scale ring and control errors; it publishes only its action, its link
+messages (signed log-ratios r) and masked scale sums. The centralized baseline learner runs the
+same loop with role 'centralized' (`agent_node.central`): it reads every observation key and
+answers for every agent.
+
+The protocol is docs/protocol.md. The computation is `agent_node.agent.Agent`'s, called in
+exactly the order of `agent_node.inprocess`, so both give the same parameters.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import secrets
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from agent_node.advantages import common_scale
+from agent_node.agent import Agent, timed
+from agent_node.inprocess import make_agents, scale_mode
+from bus import (
+    ActionMsg,
+    Bus,
+    CtlMsg,
+    DropCounter,
+    LinkMsg,
+    ObsMsg,
+    ScaleMsg,
+    action_key,
+    alive_key,
+    ctl_key,
+    link_key,
+    obs_key,
+    scale_key,
+    scale_total_key,
+)
+from bus.schemas import Message
+from env_server import BatchedEnv
+from matrpo.config import RunConfig
+from topology import activations_of, build, incident_edges, other_end, schedule
+
+POLL_S = 0.05
+"""how often a waiting loop checks for peer failures between messages."""
+
+
+class PeerFailure(RuntimeError):
+    """A peer died, reported an error, or stayed silent past its timeout."""
+
+
+class AgentProcess:
+    """The bus loop around one `Agent` (or the centralized learner)."""
+
+    def __init__(self, cfg: RunConfig, run_dir: Path, bus: Bus, agent_id: int, role: str):
+        self.cfg, self.run_dir, self.bus, self.role = cfg, run_dir, bus, role
+        self.q = agent_id
+        self.name = "central" if role == "centralized" else f"agent_{agent_id}"
+        self.log = logging.getLogger(f"agent_node.{self.name}")
+        self.drops = DropCounter(self.name)
+        self.out_dir = run_dir / self.name
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.graph = build(cfg.topology, cfg.agents, cfg.edges or None)
+        self.failure: str | None = None
+        self._failure_lock = threading.Lock()
+        self.agent: Agent | None = None
+        # which agents' observations this process reads and whose actions it sends
+        self.views = list(range(cfg.agents)) if role == "centralized" else [agent_id]
+
+    # ------------------------------------------------------------------ failures
+
+    def fail(self, reason: str) -> None:
+        with self._failure_lock:
+            if self.failure is None:
+                self.failure = reason
+
+    def check(self) -> None:
+        if self.failure is not None:
+            raise PeerFailure(self.failure)
+        got = self.bus.recv(self._ctl_error, timeout=0)
+        if got is not None:
+            msg = self.drops.decode(got[1], CtlMsg, key=got[0])
+            if msg is not None and msg.op == "error":
+                raise PeerFailure(f"{msg.source or 'a peer'} failed: {msg.body.get('reason')}")
+
+    def wait(
+        self, key: str, expect: type[Message], timeout: float, what: str, **validate: Any
+    ) -> Any:
+        """The next valid message on subscription `key`; malformed ones are counted drops."""
+        deadline = time.monotonic() + timeout
+        while True:
+            self.check()
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise PeerFailure(f"{self.name}: no {what} within {timeout:.0f} s")
+            got = self.bus.recv(key, timeout=min(POLL_S, left))
+            if got is None:
+                continue
+            msg = self.drops.decode(got[1], expect, key=got[0], **validate)
+            if msg is not None:
+                return msg
+
+    # ------------------------------------------------------------------ setup
+
+    def setup(self) -> None:
+        cfg, bus, run = self.cfg, self.bus, self.cfg.run_id
+        self._ctl_error = ctl_key(run, "error")
+        bus.subscribe(self._ctl_error)
+        for v in self.views:
+            bus.subscribe(obs_key(run, v))
+        peers = [alive_key(run, "env", 0)]
+        if self.role == "matrpo":
+            for e in incident_edges(self.graph, self.q):
+                other = other_end(e, self.q)
+                bus.subscribe(link_key(run, e[0], e[1], other))
+                peers.append(alive_key(run, "agent", other))
+            if cfg.critic.adv_scale == "pooled" and cfg.agents > 1:
+                bus.subscribe(scale_key(run, (self.q - 1) % cfg.agents))
+                if self.q != 0:
+                    bus.subscribe(scale_total_key(run))
+        for key in peers:
+            bus.watch_tokens(key, self._on_token, history=False)
+        role_key = "central" if self.role == "centralized" else "agent"
+        bus.declare_token(alive_key(run, role_key, self.q))
+        if not bus.wait_for_tokens(peers, cfg.start_timeout_s):
+            raise PeerFailure(f"{self.name}: peers did not come up within {cfg.start_timeout_s} s")
+        self.log.info("%s ready; peers %s", self.name, peers)
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        if not alive:
+            self.fail(
+                f"{self.name}: peer {key.rsplit('/', 2)[-2]}/{key.rsplit('/', 1)[-1]} "
+                "lost its liveliness token"
+            )
+
+    # ------------------------------------------------------------------ iteration
+
+    def rollout(self, k: int) -> None:
+        cfg, run, agent = self.cfg, self.cfg.run_id, self.agent
+        b = cfg.episodes
+        previous: list[np.ndarray] | None = None
+        for t in range(cfg.steps + 1):
+            msgs = [
+                self.wait(
+                    obs_key(run, v),
+                    ObsMsg,
+                    cfg.step_timeout_s,
+                    f"observation {k}/{t}",
+                    match={"iteration": k, "step": t},
+                    shape={"obs": (b, None), "last_action": (b, cfg.agents)},
+                )
+                for v in self.views
+            ]
+            if previous is not None:
+                self._record(previous, msgs)
+            if t == cfg.steps:
+                return
+            obs = [m.obs for m in msgs]
+            seen = np.concatenate(obs, axis=1) if self.role == "centralized" else obs[0]
+            actions = agent.act(seen)
+            for col, v in enumerate(self.views):
+                self.bus.put(action_key(run, v), ActionMsg(k, t, v, actions[:, col]).encode())
+            previous = obs
+
+    def _record(self, previous: list[np.ndarray], msgs: list[ObsMsg]) -> None:
+        m0 = msgs[0]
+        if self.role == "centralized":
+            self.agent.rollout.add(
+                np.concatenate(previous, axis=1),
+                m0.last_action,
+                np.sum([m.reward for m in msgs], axis=0, dtype=np.float32),
+                m0.terminated,
+                m0.truncated,
+                np.concatenate([m.final_obs for m in msgs], axis=1),
+            )
+        else:
+            self.agent.rollout.add(
+                previous[0], m0.last_action, m0.reward, m0.terminated, m0.truncated, m0.final_obs
+            )
+
+    def scale(self, k: int, sum_squares: float) -> float:
+        """The advantage scale; for 'pooled', a masked sum around the ring of agent ids."""
+        cfg, run, n = self.cfg, self.cfg.run_id, self.cfg.agents
+        mode = scale_mode(cfg)
+        if mode == "none":
+            return 1.0
+        if mode == "own" or n == 1:
+            return common_scale(sum_squares, cfg.samples)
+        left = scale_key(run, (self.q - 1) % n)
+        wait = cfg.link_timeout_s
+        if self.q == 0:
+            mask = (secrets.randbits(52) / 2**52 + 0.5) * 1e3 * (sum_squares + 1.0)
+            self.bus.put(scale_key(run, 0), ScaleMsg(k, 0, mask + sum_squares, 0).encode())
+            back = self.wait(
+                left,
+                ScaleMsg,
+                wait,
+                "masked scale sum",
+                match={"iteration": k, "hop": n - 1},
+                senders={n - 1},
+            )
+            total = back.value - mask
+            self.bus.put(scale_total_key(run), ScaleMsg(k, 0, total, n).encode())
+        else:
+            got = self.wait(
+                left,
+                ScaleMsg,
+                wait,
+                "masked scale sum",
+                match={"iteration": k, "hop": self.q - 1},
+                senders={self.q - 1},
+            )
+            self.bus.put(
+                scale_key(run, self.q),
+                ScaleMsg(k, self.q, got.value + sum_squares, self.q).encode(),
+            )
+            total = self.wait(
+                scale_total_key(run),
+                ScaleMsg,
+                wait,
+                "scale total",
+                match={"iteration": k, "hop": n},
+                senders={0},
+            ).value
+        return common_scale(max(total, 0.0), n * cfg.samples)
+
+    def admm(self, k: int) -> None:
+        cfg, run, agent = self.cfg, self.cfg.run_id, self.agent
+        learner = agent.learner(incident_edges(self.graph, self.q))
+        rounds = schedule(self.graph, cfg.schedule, cfg.update.admm_activations, cfg.seed, k)
+        shape = (cfg.agents, cfg.samples)
+        for a, edge in activations_of(rounds, self.q):
+            with timed(agent, "time/admm_compute_s"):
+                r = learner.activate(edge)
+            self.bus.put(
+                link_key(run, edge[0], edge[1], self.q),
+                LinkMsg(k, a, self.q, edge, r.numpy()).encode(),
+            )
+            other = other_end(edge, self.q)
+            with timed(agent, "time/admm_wait_s"):
+                msg = self.wait(
+                    link_key(run, edge[0], edge[1], other),
+                    LinkMsg,
+                    cfg.link_timeout_s,
+                    f"link {edge} activation {a}",
+                    match={"iteration": k, "activation": a, "edge": edge},
+                    senders={other},
+                    shape={"r": shape},
+                )
+            with timed(agent, "time/admm_compute_s"):
+                learner.complete(edge, torch.from_numpy(msg.r))
+        agent.finish_admm(learner)
+
+    def iteration(self, k: int) -> dict[str, float]:
+        agent = self.agent
+        with timed(agent, "time/rollout_s"):
+            self.rollout(k)
+        t0 = time.perf_counter()
+        sum_squares = agent.prepare()
+        agent.set_scale(self.scale(k, sum_squares))
+        with timed(agent, "time/critic_s"):
+            agent.fit_critic()
+        if self.role == "matrpo":
+            self.admm(k)
+        else:
+            agent.trpo_update()
+        agent.stats["time/update_s"] = time.perf_counter() - t0
+        metrics = agent.end_iteration()
+        metrics["drops"] = float(self.drops.total)
+        return metrics
+
+    def run(self, agent: Agent) -> None:
+        self.agent = agent
+        self.setup()
+        metrics_path = self.out_dir / "metrics.jsonl"
+        with metrics_path.open("a") as out:
+            for k in range(agent.iteration, self.cfg.iterations):
+                metrics = self.iteration(k)
+                out.write(json.dumps(metrics) + "\n")
+                out.flush()
+                agent.save_checkpoint(self.out_dir / "checkpoint.pt")
+                self.log.info("iteration %d done: kl %.5f", k, metrics.get("trpo/kl", 0.0))
+
+    def report_error(self, reason: str) -> None:
+        try:
+            self.bus.put(
+                ctl_key(self.cfg.run_id, "error"), CtlMsg.error(reason, source=self.name).encode()
+            )
+        except Exception:  # the bus may already be gone; the exit code still tells
+            self.log.debug("could not publish the error", exc_info=True)
+
+
+def parse_args(argv: list[str] | None, with_id: bool) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    if with_id:
+        p.add_argument("--id", type=int, required=True, help="agent id q (0-based)")
+    p.add_argument("--config", type=Path, required=True, help="the run's config.json")
+    p.add_argument("--run-dir", type=Path, required=True, help="the run directory")
+    p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    p.add_argument("--resume", action="store_true", help="continue from the saved checkpoint")
+    return p.parse_args(argv)
+
+
+def serve(argv: list[str] | None, role: str | None) -> int:
+    """Entry point shared by the agent process and the centralized learner."""
+    args = parse_args(argv, with_id=role is None)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    cfg = RunConfig.load(args.config)
+    role = role or cfg.mode
+    agent_id = 0 if role == "centralized" else args.id
+    if role != "centralized" and not 0 <= agent_id < cfg.agents:
+        logging.getLogger("agent_node").error("--id %d outside 0..%d", agent_id, cfg.agents - 1)
+        return 2
+    torch.set_num_threads(cfg.torch_threads)
+    # SIGTERM must unwind through the finally clauses so the zenoh session is closed
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+
+    obs_dims = BatchedEnv(
+        cfg.task, 1, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs()
+    ).obs_dims
+    agents = make_agents(cfg, obs_dims)
+    agent = agents[0] if role == "centralized" else agents[agent_id]
+    name = "central" if role == "centralized" else f"agent_{agent_id}"
+    log = logging.getLogger(f"agent_node.{name}")
+    log.info("resolved config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
+    checkpoint = args.run_dir / name / "checkpoint.pt"
+    if args.resume and checkpoint.exists():
+        agent.load_state_dict(torch.load(checkpoint, weights_only=False))
+        log.info("resumed from %s at iteration %d", checkpoint, agent.iteration)
+    bus = Bus.client(args.connect, name=name).open(retry_s=cfg.start_timeout_s)
+    with bus:
+        proc = AgentProcess(cfg, args.run_dir, bus, agent_id, role)
+        try:
+            proc.run(agent)
+        except PeerFailure as err:
+            log.error("%s", err)
+            proc.report_error(str(err))
+            return 3
+        except Exception as err:
+            log.exception("%s failed", name)
+            proc.report_error(f"{type(err).__name__}: {err}")
+            return 1
+    log.info("%s finished %d iterations", name, cfg.iterations)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return serve(argv, role=None)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
