@@ -208,7 +208,7 @@ class Agent:
                 self.optimizer.zero_grad()
                 loss.backward()
                 self.optimizer.step()
-                total += float(loss) * idx.numel()
+                total += loss.item() * idx.numel()
             mean_loss = total / n
         self.stats["critic/loss"] = mean_loss
         return mean_loss

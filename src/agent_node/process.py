@@ -71,22 +71,17 @@ class AgentProcess:
         self.out_dir = run_dir / self.name
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.graph = build(cfg.topology, cfg.agents, cfg.edges or None)
-        self.failure: str | None = None
-        self._failure_lock = threading.Lock()
+        self.lost: set[str] = set()
+        """peers ("agent/1", "env/0") whose liveliness token disappeared."""
+        self._lost_lock = threading.Lock()
         self.agent: Agent | None = None
         # which agents' observations this process reads and whose actions it sends
         self.views = list(range(cfg.agents)) if role == "centralized" else [agent_id]
 
     # ------------------------------------------------------------------ failures
 
-    def fail(self, reason: str) -> None:
-        with self._failure_lock:
-            if self.failure is None:
-                self.failure = reason
-
     def check(self) -> None:
-        if self.failure is not None:
-            raise PeerFailure(self.failure)
+        """Raise if a peer reported a fatal error on ctl/error."""
         got = self.bus.recv(self._ctl_error, timeout=0)
         if got is not None:
             msg = self.drops.decode(got[1], CtlMsg, key=got[0])
@@ -125,9 +120,13 @@ class AgentProcess:
                 bus.subscribe(link_key(run, e[0], e[1], other))
                 peers.append(alive_key(run, "agent", other))
             if cfg.critic.adv_scale == "pooled" and cfg.agents > 1:
-                bus.subscribe(scale_key(run, (self.q - 1) % cfg.agents))
+                left = (self.q - 1) % cfg.agents
+                bus.subscribe(scale_key(run, left))
+                peers.append(alive_key(run, "agent", left))
                 if self.q != 0:
                     bus.subscribe(scale_total_key(run))
+                    peers.append(alive_key(run, "agent", 0))
+        peers = sorted(set(peers))
         for key in peers:
             bus.watch_tokens(key, self._on_token, history=False)
         role_key = "central" if self.role == "centralized" else "agent"
@@ -138,10 +137,8 @@ class AgentProcess:
 
     def _on_token(self, key: str, alive: bool) -> None:
         if not alive:
-            self.fail(
-                f"{self.name}: peer {key.rsplit('/', 2)[-2]}/{key.rsplit('/', 1)[-1]} "
-                "lost its liveliness token"
-            )
+            with self._lost_lock:
+                self.lost.add("/".join(key.rsplit("/", 2)[-2:]))
 
     # ------------------------------------------------------------------ iteration
 
