@@ -1,0 +1,487 @@
+"""``matrpo-run``: start one run as separate OS processes on this machine and wait for it.
+
+The launcher resolves the run configuration (``--config`` file, then flags) and writes it to
+``<run-dir>/config.json``; starts the embedded Zenoh router (``python -m bus.router``) unless
+``--connect`` names an external one; then the env server (``python -m env_server.server``) and
+N agents (``python -m agent_node.process --id q``) or, in centralized mode, one learner
+(``python -m agent_node.central``). Every process logs to ``<run-dir>/logs/<name>.log``.
+It shows a progress bar over iterations (from ``<run-dir>/env_server/returns.jsonl``), stops
+everything on Ctrl-C, on a failed process or after ``--timeout-s``, and on success writes
+``<run-dir>/learning_curve.png``. All keys of the run live under ``matrpo/<run_id>/``.
+
+Exit codes: 0 success; 1 a process failed, the router did not come up, or the timeout passed;
+2 bad arguments; 130 Ctrl-C (SIGINT); 143 SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import atexit
+import contextlib
+import dataclasses
+import json
+import logging
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from tqdm import tqdm
+
+from matrpo.config import MODES, TASKS, RunConfig
+from matrpo.plots import plot_learning_curve, read_returns
+
+log = logging.getLogger("matrpo.launcher")
+
+AGENT_MODULE_ENV = "MATRPO_AGENT_MODULE"
+"""Tests only: run this module (or ``.py`` file) instead of ``agent_node.process``."""
+CENTRAL_MODULE_ENV = "MATRPO_CENTRAL_MODULE"
+"""Tests only: run this module (or ``.py`` file) instead of ``agent_node.central``."""
+AGENT_MODULE = "agent_node.process"
+CENTRAL_MODULE = "agent_node.central"
+ENV_MODULE = "env_server.server"
+ROUTER_MODULE = "bus.router"
+POLL_S = 0.1
+ROUTER_READY_S = 15.0
+
+TOPOLOGIES = ("ring", "line", "star", "complete")
+SCHEDULES = ("cyclic", "random", "matching")
+BACKENDS = ("vector", "mpe2")
+
+
+class LaunchError(RuntimeError):
+    """The run failed; the message names the failed process and its log."""
+
+
+class Interrupted(Exception):
+    """SIGINT / SIGTERM reached the launcher."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+# ---------------------------------------------------------------------- arguments
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``matrpo-run`` argument parser (every flag documented in --help)."""
+    p = argparse.ArgumentParser(
+        prog="matrpo-run",
+        description="Run MATRPO (or a baseline) as separate processes over Zenoh: an embedded "
+        "router, the env server and one process per agent. Keys live under matrpo/<run_id>/.",
+        epilog="Flags left out keep the value of --config (or the RunConfig default). Outputs: "
+        "<run-dir>/config.json, env_server/returns.jsonl, agent_<q>/..., logs/<process>.log, "
+        "learning_curve.png.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    g = p.add_argument_group("task")
+    g.add_argument("--task", choices=TASKS, default=None, help="which task (default navigation)")
+    g.add_argument("--agents", type=int, default=None, help="navigation: number of agents N")
+    g.add_argument("--hunters", type=int, default=None, help="treasure: number of hunters")
+    g.add_argument("--banks", type=int, default=None, help="treasure: number of banks")
+    g.add_argument(
+        "--env-backend", choices=BACKENDS, default=None, help="env stepper: vector or mpe2"
+    )
+    g = p.add_argument_group("training")
+    g.add_argument("--iterations", type=int, default=None, help="policy iterations K")
+    g.add_argument("--episodes", type=int, default=None, help="B episodes in lockstep per iter")
+    g.add_argument("--steps", type=int, default=None, help="T steps per episode per iteration")
+    g.add_argument("--seed", type=int, default=None, help="run seed (envs, nets, schedules)")
+    g.add_argument("--mode", choices=MODES, default=None, help="matrpo, independent TRPO, or "
+                   "centralized TRPO (one learner process)")  # fmt: skip
+    g.add_argument("--schedule", choices=SCHEDULES, default=None, help="ADMM link schedule")
+    g.add_argument("--topology", choices=TOPOLOGIES, default=None, help="communication graph")
+    g.add_argument("--admm-activations", type=int, default=None, help="ADMM rounds per iteration")
+    g.add_argument("--beta", type=float, default=None, help="ADMM penalty beta")
+    g.add_argument("--max-kl", type=float, default=None, help="per-agent KL bound delta/N")
+    g = p.add_argument_group("run")
+    g.add_argument("--run-dir", type=Path, required=True, help="directory for every output")
+    g.add_argument("--run-id", default=None, help="names the key space matrpo/<run_id>/ "
+                   "(default: the run dir's name, sanitised)")  # fmt: skip
+    g.add_argument("--config", type=Path, default=None, help="a RunConfig JSON to start from")
+    g.add_argument("--listen", default=None, help="endpoint of the embedded router, e.g. "
+                   "tcp/127.0.0.1:7447 (default: a free port on 127.0.0.1)")  # fmt: skip
+    g.add_argument("--connect", default=None, help="use the external Zenoh router at this "
+                   "endpoint instead of starting one")  # fmt: skip
+    g.add_argument("--timeout-s", type=float, default=24 * 3600.0,
+                   help="stop everything and fail after this many seconds")  # fmt: skip
+    g.add_argument("--grace-s", type=float, default=10.0,
+                   help="on stop, wait this long after SIGTERM before SIGKILL")  # fmt: skip
+    g.add_argument("--log-level", default="INFO", help="python log level of every process")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def sanitise_run_id(name: str) -> str:
+    """A valid run id from any directory name (runs of other characters become '-')."""
+    text = re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-.")
+    return text or "run"
+
+
+TOP_FLAGS = {
+    "task": "task",
+    "agents": "n_agents",
+    "hunters": "hunters",
+    "banks": "banks",
+    "env_backend": "env_backend",
+    "iterations": "iterations",
+    "episodes": "episodes",
+    "steps": "steps",
+    "seed": "seed",
+    "mode": "mode",
+    "schedule": "schedule",
+    "topology": "topology",
+}
+UPDATE_FLAGS = {"admm_activations": "admm_activations", "beta": "beta", "max_kl": "max_kl"}
+
+
+def build_config(args: argparse.Namespace) -> RunConfig:
+    """The RunConfig of ``--config`` (or defaults) with every given flag applied."""
+    base = RunConfig.load(args.config) if args.config else RunConfig()
+    top: dict[str, Any] = {
+        f: getattr(args, a) for a, f in TOP_FLAGS.items() if getattr(args, a) is not None
+    }
+    upd = {f: getattr(args, a) for a, f in UPDATE_FLAGS.items() if getattr(args, a) is not None}
+    top["run_id"] = args.run_id or sanitise_run_id(Path(args.run_dir).resolve().name)
+    return dataclasses.replace(base, **top, update=dataclasses.replace(base.update, **upd))
+
+
+# ---------------------------------------------------------------------- endpoints
+
+
+def free_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/<host>:<port>`` on a port that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+def tcp_address(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a ``tcp/HOST:PORT`` endpoint, None for other protocols."""
+    proto, _, rest = endpoint.partition("/")
+    if proto != "tcp" or ":" not in rest:
+        return None
+    host, _, port = rest.rpartition(":")
+    try:
+        return host.strip("[]"), int(port.split("#")[0])
+    except ValueError:
+        return None
+
+
+def accepts(address: tuple[str, int]) -> bool:
+    """True if something accepts TCP connections at ``address`` now."""
+    try:
+        socket.create_connection(address, timeout=0.2).close()
+        return True
+    except OSError:
+        return False
+
+
+# ---------------------------------------------------------------------- children
+
+
+@dataclass(eq=False)
+class Child:
+    """One OS process of the run (its own session / process group)."""
+
+    name: str
+    cmd: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    exited_at: float | None = None
+    _log: IO[bytes] | None = field(default=None, repr=False)
+
+    def start(self) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed in close_log()
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            self.cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=env,
+        )
+        _LIVE.add(self)
+        threading.Thread(target=self._watch, name=f"wait-{self.name}", daemon=True).start()
+        log.info("started %s (pid %d): %s", self.name, self.proc.pid, " ".join(self.cmd))
+
+    def _watch(self) -> None:
+        assert self.proc is not None
+        self.proc.wait()
+        self.exited_at = time.monotonic()
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.proc is None or self.exited_at is None else self.proc.returncode
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def signal_group(self, sig: int) -> None:
+        """Send ``sig`` to the child's whole process group (it leads its own session)."""
+        if self.proc is None:
+            return
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, sig)
+
+    def close_log(self) -> None:
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def describe_exit(self) -> str:
+        code = self.proc.returncode if self.proc is not None else None
+        if code is not None and code < 0:
+            return f"killed by {signal.Signals(-code).name}"
+        return f"exit code {code}"
+
+
+_LIVE: set[Child] = set()
+
+
+def _atexit_guard() -> None:
+    """Last resort: SIGKILL every child group still alive when the interpreter exits."""
+    for child in list(_LIVE):
+        if child.running():
+            child.signal_group(signal.SIGKILL)
+        child.signal_group(signal.SIGKILL)  # stragglers in the group of an exited leader
+
+
+atexit.register(_atexit_guard)
+
+
+def stop_children(children: Sequence[Child], grace_s: float) -> None:
+    """SIGTERM each child's group, SIGKILL after ``grace_s``; reap, close logs."""
+    for child in children:
+        if child.running():
+            child.signal_group(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for child in children:
+        if child.proc is None:
+            continue
+        try:
+            child.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop within %.0f s: SIGKILL", child.name, grace_s)
+            child.signal_group(signal.SIGKILL)
+            child.proc.wait(timeout=10)
+        child.signal_group(signal.SIGKILL)  # anything the child left in its group
+        child.close_log()
+        _LIVE.discard(child)
+
+
+def module_cmd(target: str) -> list[str]:
+    """``python -m target`` or, for a path ending in ``.py``, ``python target``."""
+    if target.endswith(".py"):
+        return [sys.executable, target]
+    return [sys.executable, "-m", target]
+
+
+def plan_children(cfg: RunConfig, run_dir: Path, endpoint: str, level: str) -> list[Child]:
+    """The env server and the agents (or the central learner), not started."""
+    logs = run_dir / "logs"
+    common = ["--config", str(run_dir / "config.json"), "--run-dir", str(run_dir)]
+    common += ["--connect", endpoint]
+    env_cmd = [*module_cmd(ENV_MODULE), *common, "--log-level", level]
+    children = [Child("env_server", env_cmd, logs / "env_server.log")]
+    if cfg.mode == "centralized":
+        central = module_cmd(os.environ.get(CENTRAL_MODULE_ENV) or CENTRAL_MODULE)
+        children.append(Child("central", [*central, *common], logs / "central.log"))
+        return children
+    agent = module_cmd(os.environ.get(AGENT_MODULE_ENV) or AGENT_MODULE)
+    for q in range(cfg.agents):
+        cmd = [*agent, *common, "--id", str(q)]
+        children.append(Child(f"agent_{q}", cmd, logs / f"agent_{q}.log"))
+    return children
+
+
+# ---------------------------------------------------------------------- the run
+
+
+class Progress:
+    """A tqdm bar over iterations, fed by tailing returns.jsonl."""
+
+    def __init__(self, path: Path, total: int, disable: bool) -> None:
+        self.path = path
+        self.offset = 0
+        self.done = 0
+        self.bar = tqdm(total=total, desc="iterations", unit="it", disable=disable)
+
+    def update(self) -> None:
+        """Consume the complete lines appended since the last call."""
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                chunk = f.read()
+        except FileNotFoundError:
+            return
+        end = chunk.rfind(b"\n")
+        if end < 0:
+            return
+        self.offset += end + 1
+        for raw in chunk[: end + 1].splitlines():
+            try:
+                row = json.loads(raw)
+            except ValueError:
+                continue
+            self.done += 1
+            self.bar.update(1)
+            self.bar.set_postfix(team_return=f"{row.get('team_return', float('nan')):.3f}")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def plan_router(listen: str, run_dir: Path, level: str) -> Child:
+    """The embedded router process, not started."""
+    cmd = [*module_cmd(ROUTER_MODULE), "--listen", listen, "--log-level", level]
+    return Child("router", cmd, run_dir / "logs" / "router.log")
+
+
+def start_router(router: Child, listen: str) -> None:
+    """Start the embedded router and wait (bounded) until it accepts connections."""
+    address = tcp_address(listen)
+    if address is None:
+        raise LaunchError(f"--listen must be tcp/HOST:PORT, got {listen!r}")
+    router.start()
+    deadline = time.monotonic() + ROUTER_READY_S
+    while not accepts(address):
+        if not router.running():
+            raise LaunchError(
+                f"router failed ({router.describe_exit()}) on {listen}; see {router.log_path}"
+            )
+        if time.monotonic() >= deadline:
+            raise LaunchError(f"router not accepting on {listen} after {ROUTER_READY_S:.0f} s; "
+                              f"see {router.log_path}")  # fmt: skip
+        time.sleep(0.05)
+
+
+def first_failure(children: Sequence[Child]) -> Child | None:
+    """The child that exited non-zero first (by exit time), or None."""
+    failed = [c for c in children if c.returncode not in (None, 0)]
+    return min(failed, key=lambda c: c.exited_at or 0.0) if failed else None
+
+
+def supervise(children: Sequence[Child], progress: Progress, timeout_s: float) -> None:
+    """Wait until every child exits 0; raise LaunchError on a failure or the timeout."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        progress.update()
+        failed = first_failure(children)
+        if failed is not None:
+            others = [c for c in children if c is not failed and c.returncode not in (None, 0)]
+            also = "".join(f"; then {c.name} ({c.describe_exit()})" for c in others)
+            raise LaunchError(
+                f"{failed.name} failed ({failed.describe_exit()}); see {failed.log_path}{also}"
+            )
+        if all(c.returncode == 0 for c in children):
+            progress.update()
+            return
+        if time.monotonic() >= deadline:
+            running = ", ".join(c.name for c in children if c.returncode is None)
+            raise LaunchError(f"timeout after {timeout_s:g} s; still running: {running}")
+        time.sleep(POLL_S)
+
+
+_STOPPING = threading.Event()
+
+
+def _raise_interrupted(signum: int, _frame: object) -> None:
+    """Signal handler: interrupt the run, but never the clean-up that follows."""
+    if _STOPPING.is_set():
+        log.warning("%s while stopping: still stopping", signal.Signals(signum).name)
+        return
+    raise Interrupted(signum)
+
+
+def _setup_logging(level: str, run_dir: Path) -> None:
+    logging.basicConfig(
+        level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(run_dir / "logs" / "launcher.log")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    logging.getLogger("matrpo").addHandler(handler)
+
+
+def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
+    """Start and supervise every process of the run; the exit code."""
+    run_dir: Path = args.run_dir.resolve()
+    cfg.save(run_dir / "config.json")
+    returns = run_dir / "env_server" / "returns.jsonl"
+    returns.unlink(missing_ok=True)
+    listen = args.listen or free_endpoint()
+    endpoint = args.connect or listen
+    level = args.log_level.upper()
+    key_prefix = f"matrpo/{cfg.run_id}/"
+    where = f"external router {endpoint}" if args.connect else f"embedded router on {listen}"
+    tqdm.write(f"matrpo-run: key prefix {key_prefix} | {where} | {cfg.agents} agents, "
+               f"mode {cfg.mode} | run dir {run_dir}", file=sys.stdout)  # fmt: skip
+    log.info("key prefix %s, %s, config %s", key_prefix, where, run_dir / "config.json")
+    children: list[Child] = []
+    router: Child | None = None
+    progress = Progress(returns, cfg.iterations, disable=args.no_progress)
+    try:
+        if not args.connect:
+            router = plan_router(listen, run_dir, level)
+            start_router(router, listen)
+        children = plan_children(cfg, run_dir, endpoint, level)
+        for child in children:
+            child.start()
+        supervise(children, progress, args.timeout_s)
+    except LaunchError as exc:
+        log.error("run failed: %s", exc)
+        return 1
+    except OSError as exc:  # e.g. a log file or the interpreter could not be opened
+        log.error("run failed: %s", exc)
+        return 1
+    except (Interrupted, KeyboardInterrupt) as exc:
+        signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
+        log.error("interrupted (%s): stopping every process", signal.Signals(signum).name)
+        return 128 + signum
+    finally:
+        _STOPPING.set()
+        progress.close()
+        stop_children(children, args.grace_s)
+        if router is not None:
+            stop_children([router], args.grace_s)
+    out = plot_learning_curve(returns, run_dir / "learning_curve.png", title=cfg.run_id)
+    rows = read_returns(returns)
+    last = rows[-1]["team_return"] if rows else float("nan")
+    log.info("run complete: %d iterations, last team return %.4f, %s", len(rows), last, out)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The ``matrpo-run`` console entry point."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg = build_config(args)
+    except (OSError, ValueError, TypeError) as exc:
+        parser.error(str(exc))
+    if args.connect and args.listen:
+        parser.error("give --listen (embedded router) or --connect (external), not both")
+    args.run_dir.mkdir(parents=True, exist_ok=True)
+    _setup_logging(args.log_level, args.run_dir)
+    previous = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        return launch(cfg, args)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
