@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bus import ActionMsg, Bus, DropCounter, ObsMsg, action_key, alive_key, obs_key
+from bus import ActionMsg, Bus, CtlMsg, DropCounter, ObsMsg, action_key, alive_key, ctl_key, obs_key
 from env_server import BatchedEnv
 from matrpo.config import RunConfig
 
@@ -45,6 +45,23 @@ def fake_actions(seed: int, q: int, k: int, t: int, b: int, n_actions: int) -> n
 
 class ProtocolViolation(RuntimeError):
     pass
+
+
+class RunStopped(RuntimeError):
+    """Another process published ``ctl/error``."""
+
+
+def _recv_obs(bus: Bus, key: str, error_key: str, timeout: float) -> tuple[str, bytes] | None:
+    """The next observation, polling ``ctl/error`` every 0.1 s (bounded by ``timeout``)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        item = bus.recv(key, timeout=0.1)
+        if item is not None:
+            return item
+        err = bus.recv(error_key, timeout=0)
+        if err is not None:
+            raise RunStopped(str(CtlMsg.decode(err[1]).body))
+    return None
 
 
 def _die_at() -> tuple[int, int, int] | None:
@@ -69,14 +86,16 @@ def run(cfg: RunConfig, run_dir: Path, bus: Bus, q: int) -> None:
     die = _die_at()
     drops = DropCounter(f"fake_agent_{q}")
     key = obs_key(cfg.run_id, q)
+    error_key = ctl_key(cfg.run_id, "error")
     bus.subscribe(key)
+    bus.subscribe(error_key)
     bus.declare_token(alive_key(cfg.run_id, "agent", q))
     returns = []
     for k in range(cfg.iterations):
         total = np.zeros(b)
         sent = None
         for t in range(cfg.steps + 1):
-            item = bus.recv(key, timeout=cfg.step_timeout_s + 30)
+            item = _recv_obs(bus, key, error_key, cfg.step_timeout_s + 30)
             _check(item is not None, f"no observation for iteration {k} step {t}")
             msg = drops.decode(item[1], ObsMsg, item[0], shape={"obs": (b, obs_dim)})
             _check(msg is not None, f"malformed observation at iteration {k} step {t}")
@@ -119,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
         except ProtocolViolation as exc:
             log.error("agent %d: protocol violation: %s", args.id, exc)
             return 2
+        except RunStopped as exc:
+            log.error("agent %d: run stopped: %s", args.id, exc)
+            return 3
     log.info("agent %d: done", args.id)
     return 0
 
