@@ -373,8 +373,11 @@ def first_failure(children: Sequence[Child]) -> Child | None:
     return min(failed, key=lambda c: c.exited_at or 0.0) if failed else None
 
 
-def supervise(children: Sequence[Child], progress: Progress, timeout_s: float) -> None:
-    """Wait until every child exits 0; raise LaunchError on a failure or the timeout."""
+def supervise(
+    children: Sequence[Child], progress: Progress, timeout_s: float, router: Child | None = None
+) -> None:
+    """Wait until every child exits 0; raise LaunchError on a failure, on the embedded router
+    exiting (with any code) before them, or after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     while True:
         progress.update()
@@ -388,6 +391,10 @@ def supervise(children: Sequence[Child], progress: Progress, timeout_s: float) -
         if all(c.returncode == 0 for c in children):
             progress.update()
             return
+        if router is not None and router.returncode is not None:
+            raise LaunchError(
+                f"router failed ({router.describe_exit()}) during the run; see {router.log_path}"
+            )
         if time.monotonic() >= deadline:
             running = ", ".join(c.name for c in children if c.returncode is None)
             raise LaunchError(f"timeout after {timeout_s:g} s; still running: {running}")
@@ -439,7 +446,7 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
         children = plan_children(cfg, run_dir, endpoint, level)
         for child in children:
             child.start()
-        supervise(children, progress, args.timeout_s)
+        supervise(children, progress, args.timeout_s, router)
     except LaunchError as exc:
         log.error("run failed: %s", exc)
         return 1

@@ -1,0 +1,189 @@
+"""The matrpo-run launcher with real processes on 127.0.0.1 (fake agents via MATRPO_AGENT_MODULE).
+
+Every run is bounded (launcher --timeout-s and subprocess timeouts); after each one no process
+whose command line mentions the run directory may be alive and the router port must be closed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from launcher_procs import (
+    FAKE_AGENT,
+    free_port,
+    leftovers,
+    port_open,
+    session_members,
+    wait_until,
+)
+
+from matrpo import launcher
+from matrpo.config import RunConfig
+
+FLAGS = [
+    "--task", "--agents", "--hunters", "--banks", "--iterations", "--episodes", "--steps",
+    "--seed", "--run-dir", "--mode", "--schedule", "--topology", "--admm-activations", "--beta",
+    "--max-kl", "--env-backend", "--listen", "--connect", "--run-id", "--config", "--log-level",
+    "--no-progress", "--timeout-s", "--grace-s",
+]  # fmt: skip
+SMALL = ["--iterations", "2", "--episodes", "3", "--steps", "8", "--seed", "3"]
+
+
+def _launch(run_dir: Path, *extra: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "matrpo.launcher", "--run-dir", str(run_dir), *SMALL]
+    cmd += ["--timeout-s", "60", "--grace-s", "5", *extra]
+    full_env = {**os.environ, launcher.AGENT_MODULE_ENV: str(FAKE_AGENT)}
+    full_env.update(env or {})
+    return subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=full_env
+    )
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 60) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10)
+    return proc.returncode, out, err
+
+
+def _child_pids(run_dir: Path) -> set[int]:
+    """Pids of the processes the launcher started (each leads its own session)."""
+    text = (run_dir / "logs" / "launcher.log").read_text()
+    return {int(m) for m in re.findall(r"started \S+ \(pid (\d+)\)", text)}
+
+
+def _assert_nothing_left(run_dir: Path, port: int | None = None) -> None:
+    assert wait_until(lambda: leftovers(str(run_dir)) == [], 5), leftovers(str(run_dir))
+    sids = _child_pids(run_dir)
+    assert sids, "the launcher logged no child"
+    assert session_members(sids) == [], "a process of a child's session is still alive"
+    if port is not None:
+        assert wait_until(lambda: not port_open(port), 5), f"port {port} still listening"
+
+
+# ---------------------------------------------------------------------- in-process
+
+
+def test_help_documents_every_flag(capsys):
+    with pytest.raises(SystemExit) as exc:
+        launcher.main(["--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    for flag in FLAGS:
+        assert flag in text, flag
+    actions = launcher.build_parser()._actions
+    assert all(a.help for a in actions), [a.dest for a in actions if not a.help]
+
+
+def test_config_file_then_flags(tmp_path):
+    base = RunConfig(iterations=5, episodes=9, seed=4, mode="independent")
+    base.save(tmp_path / "base.json")
+    args = launcher.build_parser().parse_args(
+        ["--run-dir", str(tmp_path / "my run:#1"), "--config", str(tmp_path / "base.json"),
+         "--iterations", "2", "--beta", "5", "--max-kl", "0.001", "--admm-activations", "7",
+         "--task", "treasure", "--hunters", "2", "--banks", "1"]
+    )  # fmt: skip
+    cfg = launcher.build_config(args)
+    assert (cfg.iterations, cfg.episodes, cfg.seed, cfg.mode) == (2, 9, 4, "independent")
+    assert (cfg.update.beta, cfg.update.max_kl, cfg.update.admm_activations) == (5.0, 0.001, 7)
+    assert (cfg.task, cfg.agents) == ("treasure", 3)
+    assert cfg.run_id == "my-run-1"
+    args = launcher.build_parser().parse_args(["--run-dir", str(tmp_path), "--run-id", "x.y"])
+    assert launcher.build_config(args).run_id == "x.y"
+
+
+def test_bad_flags_exit_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        launcher.main(["--run-dir", str(tmp_path), "--iterations", "0"])
+    assert exc.value.code == 2
+    assert "iterations" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------- processes
+
+
+def test_run_completes_and_leaves_the_run_directory(tmp_path):
+    run_dir = tmp_path / "demo run"
+    port = free_port()
+    code, out, err = _finish(_launch(run_dir, "--listen", f"tcp/127.0.0.1:{port}"))
+    assert code == 0, err
+    assert "matrpo/demo-run/" in out
+    assert f"tcp/127.0.0.1:{port}" in out
+    cfg = RunConfig.load(run_dir / "config.json")
+    assert (cfg.run_id, cfg.iterations, cfg.episodes, cfg.steps) == ("demo-run", 2, 3, 8)
+    rows = [
+        json.loads(x) for x in (run_dir / "env_server" / "returns.jsonl").read_text().splitlines()
+    ]
+    assert [r["env_steps"] for r in rows] == [24, 48]
+    assert (run_dir / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for name in ("router", "env_server", "agent_0", "agent_1", "agent_2"):
+        assert (run_dir / "logs" / f"{name}.log").exists(), name
+    assert "iterations" in err  # the progress bar
+    _assert_nothing_left(run_dir, port)
+
+
+def test_killed_agent_fails_the_run_naming_it(tmp_path):
+    run_dir = tmp_path / "run"
+    port = free_port()
+    proc = _launch(
+        run_dir, "--listen", f"tcp/127.0.0.1:{port}", "--no-progress",
+        env={"FAKE_AGENT_DIE": "2:0:4"},
+    )  # fmt: skip
+    code, out, err = _finish(proc)
+    assert code == 1, err
+    assert "agent_2 failed (killed by SIGKILL)" in err
+    assert str(run_dir / "logs" / "agent_2.log") in err
+    assert not (run_dir / "learning_curve.png").exists()
+    _assert_nothing_left(run_dir, port)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_stops_every_process(tmp_path, sig):
+    run_dir = tmp_path / "run"
+    port = free_port()
+    proc = _launch(
+        run_dir, "--listen", f"tcp/127.0.0.1:{port}", "--no-progress",
+        env={"FAKE_AGENT_DELAY_S": "0.5"},  # slow enough to be mid-run
+    )  # fmt: skip
+    try:
+        agent_log = run_dir / "logs" / "agent_0.log"
+        assert wait_until(lambda: agent_log.exists() and len(leftovers(str(run_dir))) >= 5, 20)
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        proc.send_signal(sig)
+        code, out, err = _finish(proc, timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 128 + sig, err
+    assert time.monotonic() - t0 < 10
+    assert "interrupted" in err
+    assert not (run_dir / "learning_curve.png").exists()  # it was stopped mid-run
+    _assert_nothing_left(run_dir, port)
+
+
+def test_busy_router_port_fails_naming_the_router(tmp_path):
+    run_dir = tmp_path / "run"
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        code, out, err = _finish(
+            _launch(run_dir, "--listen", f"tcp/127.0.0.1:{port}", "--no-progress"), timeout=30
+        )
+    assert code == 1, err
+    assert "router failed" in err
+    assert str(run_dir / "logs" / "router.log") in err
+    _assert_nothing_left(run_dir)
