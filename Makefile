@@ -17,14 +17,21 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -e '.[dev]'
 	touch $(STAMP)
 
+# A short MATRPO training of Cooperative Navigation (N = 3) over Zenoh with an embedded router:
+# separate processes for the router, the env server and each agent; leaves runs/demo/.
+DEMO_ARGS ?= --task navigation --agents 3 --iterations 10 --episodes 20 --steps 100 \
+	--admm-activations 30 --seed 0 --run-dir runs/demo
 demo: $(STAMP)
-	$(VENV)/bin/matrpo-demo
+	$(VENV)/bin/matrpo-run $(DEMO_ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest
 
 test-all: $(STAMP)
 	$(PY) -m pytest -m ''
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_env.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .

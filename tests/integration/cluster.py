@@ -1,0 +1,119 @@
+"""Real multi-process runs for the integration tests: a test-owned router, the launcher, and a
+listener session on the run's whole key space. Every wait is bounded; every process is killed
+in `finally`."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+PY = sys.executable
+RUN_TIMEOUT_S = 240.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """SIGTERM the process group, then SIGKILL after `grace_s`."""
+    if proc.poll() is not None:
+        return
+    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+@contextmanager
+def router(port: int):
+    """A standalone Python Zenoh router on 127.0.0.1:port for the duration of the block."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = subprocess.Popen(
+        [PY, "-m", "bus.router", "--listen", endpoint],
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        else:
+            raise RuntimeError("router did not start")
+        yield endpoint
+    finally:
+        stop(proc)
+
+
+def launch(run_dir: Path, *args: str, connect: str | None = None) -> subprocess.Popen:
+    cmd = [PY, "-m", "matrpo.launcher", "--run-dir", str(run_dir), "--no-progress", *args]
+    if connect:
+        cmd += ["--connect", connect]
+    return subprocess.Popen(
+        cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+
+
+def run_to_end(proc: subprocess.Popen, timeout: float = RUN_TIMEOUT_S) -> tuple[int, str]:
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        stop(proc)
+        out, _ = proc.communicate()
+        raise AssertionError(f"run did not finish within {timeout} s:\n{out}") from None
+    finally:
+        stop(proc)
+    return proc.returncode, out
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """PIDs of live processes whose command line contains `text` (e.g. a run directory)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            state = (entry / "stat").read_text().split()[2]
+        except OSError:
+            continue
+        if text in cmd and state != "Z":
+            pids.append(int(entry.name))
+    return pids
+
+
+SMALL = [
+    "--task",
+    "navigation",
+    "--agents",
+    "3",
+    "--iterations",
+    "2",
+    "--episodes",
+    "4",
+    "--steps",
+    "20",
+    "--admm-activations",
+    "6",
+    "--seed",
+    "3",
+]

@@ -1,0 +1,255 @@
+"""End to end over Zenoh with real processes on 127.0.0.1: equivalence with the in-process
+run, privacy of what agents publish, robustness to malformed messages, clean shutdown."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from agent_node.inprocess import train_inprocess
+from bus import ActionMsg, Bus, LinkMsg, ObsMsg, ScaleMsg, all_keys, decode
+from matrpo.config import RunConfig
+
+from .cluster import SMALL, free_port, launch, processes_mentioning, router, run_to_end
+
+N = 3
+
+
+def checkpoint_params(run_dir, q):
+    state = torch.load(run_dir / f"agent_{q}" / "checkpoint.pt", weights_only=False)
+    return torch.cat([t.reshape(-1) for t in state["policy"].values()]), state
+
+
+def inprocess_params(run_dir):
+    torch.set_num_threads(1)
+    agents = train_inprocess(RunConfig.load(run_dir / "config.json"))
+    return [a.theta for a in agents]
+
+
+@pytest.mark.parametrize("kind", ["cyclic", "matching"])
+def test_multiprocess_run_equals_inprocess_run(tmp_path, kind):
+    run_dir = tmp_path / kind
+    code, out = run_to_end(launch(run_dir, *SMALL, "--schedule", kind))
+    assert code == 0, out
+    reference = inprocess_params(run_dir)
+    for q in range(N):
+        theta, state = checkpoint_params(run_dir, q)
+        assert state["iteration"] == 2
+        assert torch.allclose(theta, reference[q], atol=1e-5, rtol=0), (q, kind)
+        assert not torch.equal(theta, torch.zeros_like(theta))
+    lines = (run_dir / "env_server" / "returns.jsonl").read_text().splitlines()
+    assert [json.loads(x)["iteration"] for x in lines] == [0, 1]
+    for q in range(N):
+        metrics = [json.loads(x) for x in (run_dir / f"agent_{q}" / "metrics.jsonl").open()]
+        assert len(metrics) == 2
+        for key in (
+            "trpo/kl",
+            "admm/activations",
+            "admm/residual_first",
+            "admm/residual_last",
+            "cg/residual",
+            "critic/loss",
+            "time/rollout_s",
+            "time/update_s",
+        ):
+            assert key in metrics[-1], key
+        assert metrics[-1]["trpo/kl"] > 0 and metrics[-1]["admm/activations"] > 0
+    assert (run_dir / "learning_curve.png").stat().st_size > 0
+    assert processes_mentioning(str(run_dir)) == []
+
+
+class Recorder:
+    """A listener on the run's whole key space that also injects malformed messages."""
+
+    def __init__(self, endpoint: str, run_id: str) -> None:
+        self.bus = Bus.client(endpoint, name="listener").open(retry_s=10)
+        self.key_expr = all_keys(run_id)
+        self.bus.subscribe(self.key_expr)
+        self.samples: list[tuple[str, bytes]] = []
+
+    def drain(self) -> None:
+        while (got := self.bus.recv(self.key_expr, timeout=0)) is not None:
+            self.samples.append(got)
+
+
+def test_agents_publish_only_actions_link_ratios_and_masked_sums(tmp_path):
+    run_dir, port = tmp_path / "privacy", free_port()
+    with router(port) as endpoint:
+        rec = Recorder(endpoint, "privacy")
+        try:
+            proc = launch(run_dir, *SMALL, "--run-id", "privacy", connect=endpoint)
+            code, out = run_to_end(proc)
+            time.sleep(0.5)
+            rec.drain()
+        finally:
+            rec.bus.close()
+    assert code == 0, out
+    cfg = RunConfig.load(run_dir / "config.json")
+    by_kind: dict[str, list] = {}
+    secrets: list[bytes] = []
+    agent_payloads: list[bytes] = []
+    for key, payload in rec.samples:
+        rel = key.split("/", 2)[2]
+        if rel.startswith("env/obs/"):
+            msg = decode(payload, ObsMsg)
+            secrets += [msg.obs.tobytes(), msg.reward.tobytes()]
+        elif rel.startswith("agent/"):
+            assert rel.endswith("/action"), rel
+            msg = decode(payload, ActionMsg)
+            assert msg.action.shape == (cfg.episodes,)
+            by_kind.setdefault("action", []).append(msg)
+            agent_payloads.append(payload)
+        elif rel.startswith("link/"):
+            msg = decode(payload, LinkMsg)
+            assert msg.r.shape == (N, cfg.samples) and msg.r.dtype == np.float32
+            by_kind.setdefault("link", []).append(msg)
+            agent_payloads.append(payload)
+        elif rel.startswith("scale/"):
+            by_kind.setdefault("scale", []).append(decode(payload, ScaleMsg))
+            agent_payloads.append(payload)
+        else:
+            assert rel.startswith(("ctl/", "alive/")), rel
+    assert len(by_kind["action"]) == 2 * cfg.steps * N
+    assert len(by_kind["link"]) == 2 * 2 * cfg.update.admm_activations
+    assert len(by_kind["scale"]) == 2 * (N + 1)
+    # no agent payload carries private bytes: observations, rewards, parameters, critic values
+    for q in range(N):
+        _, state = checkpoint_params(run_dir, q)
+        for tensors in (state["policy"], state["critic"]):
+            for t in tensors.values():
+                secrets.append(t.numpy().astype(np.float32).tobytes())
+    windows = {
+        s[i : i + 16]
+        for s in secrets
+        for i in range(0, max(len(s) - 16, 1), 64)
+        if len(s) >= 16 and any(s[i : i + 16])
+    }
+    blob = b"\0".join(agent_payloads)
+    leaked = [w for w in windows if w in blob]
+    assert len(windows) > 100 and leaked == []
+
+
+def forged_messages(cfg: RunConfig) -> dict[str, list[bytes]]:
+    """Malformed and out-of-place payloads per key pattern."""
+    b, m = cfg.episodes, cfg.samples
+    good_obs = ObsMsg(
+        0,
+        0,
+        np.zeros((b, 14), np.float32),
+        np.zeros(b, np.float32),
+        np.zeros(b, bool),
+        np.zeros(b, bool),
+        np.zeros((b, 14), np.float32),
+        np.full((b, N), -1),
+    )
+    bad_version = good_obs.to_dict() | {"v": 999}
+    import msgpack  # only to forge a wrong-version message; production code never does
+
+    base = [b"\x00garbage\xff", msgpack.packb(bad_version)]
+    obs_stale = ObsMsg(
+        99,
+        0,
+        *[
+            getattr(good_obs, f)
+            for f in ("obs", "reward", "terminated", "truncated", "final_obs", "last_action")
+        ],
+    ).encode()
+    obs_shape = ObsMsg(
+        0,
+        0,
+        np.zeros((b + 1, 14), np.float32),
+        np.zeros(b + 1, np.float32),
+        np.zeros(b + 1, bool),
+        np.zeros(b + 1, bool),
+        np.zeros((b + 1, 14), np.float32),
+        np.full((b + 1, N), -1),
+    ).encode()
+    link_raw = LinkMsg(0, 0, 0, (0, 1), np.zeros((N, m), np.float32)).to_dict()
+    nan_raw = link_raw | {"r": link_raw["r"] | {"data": np.full((N, m), np.nan, "<f4").tobytes()}}
+    return {
+        "obs": [*base, obs_stale, obs_shape],
+        "action": [
+            *base,
+            ActionMsg(0, 0, 7, np.zeros(b, np.int64)).encode(),
+            ActionMsg(99, 0, 0, np.zeros(b, np.int64)).encode(),
+            ActionMsg(0, 0, 0, np.zeros(b + 2, np.int64)).encode(),
+        ],
+        "link": [
+            *base,
+            msgpack.packb(nan_raw),
+            LinkMsg(0, 999, 0, (0, 1), np.zeros((N, m), np.float32)).encode(),
+            LinkMsg(0, 0, 0, (0, 1), np.zeros((N, m + 1), np.float32)).encode(),
+        ],
+        "dtype": [msgpack.packb(link_raw | {"r": link_raw["r"] | {"dtype": "<f8"}})],
+        "scale": [*base, ScaleMsg(99, 0, 1.0, 0).encode()],
+    }
+
+
+def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
+    clean_dir = tmp_path / "clean"
+    code, out = run_to_end(launch(clean_dir, *SMALL, "--run-id", "clean"))
+    assert code == 0, out
+    run_dir, port = tmp_path / "forged", free_port()
+    with router(port) as endpoint:
+        bus = Bus.client(endpoint, name="forger").open(retry_s=10)
+        stop_flag = threading.Event()
+        try:
+            proc = launch(run_dir, *SMALL, "--run-id", "forged", connect=endpoint)
+            while not (run_dir / "config.json").exists() and proc.poll() is None:
+                time.sleep(0.05)
+            forged = forged_messages(RunConfig.load(run_dir / "config.json"))
+            from bus import action_key, alive_key, link_key, obs_key, scale_key
+
+            keys = {
+                "obs": [obs_key("forged", q) for q in range(N)],
+                "action": [action_key("forged", q) for q in range(N)],
+                "link": [
+                    link_key("forged", 0, 1, 0),
+                    link_key("forged", 0, 1, 1),
+                    link_key("forged", 1, 2, 2),
+                    link_key("forged", 0, 2, 0),
+                ],
+                "dtype": [link_key("forged", 0, 1, 0)],
+                "scale": [scale_key("forged", q) for q in range(N)],
+            }
+
+            agents_up = [alive_key("forged", "agent", q) for q in range(N)]
+            assert bus.wait_for_tokens(agents_up, timeout=120)
+
+            def inject():
+                for _ in range(600):  # bounded: at most 600 rounds, about 2 minutes
+                    if stop_flag.is_set() or proc.poll() is not None:
+                        return
+                    for kind, payloads in forged.items():
+                        for key in keys[kind]:
+                            for p in payloads:
+                                bus.put(key, p)
+                    time.sleep(0.2)
+
+            injector = threading.Thread(target=inject, daemon=True)
+            injector.start()
+            code, out = run_to_end(proc)
+            stop_flag.set()
+            injector.join(timeout=10)
+        finally:
+            bus.close()
+    assert code == 0, out
+    for q in range(N):
+        forged_theta, _ = checkpoint_params(run_dir, q)
+        clean_theta, _ = checkpoint_params(clean_dir, q)
+        assert torch.allclose(forged_theta, clean_theta, atol=1e-5, rtol=0), q
+    drops = [
+        json.loads(line)["drops"]
+        for q in range(N)
+        for line in (run_dir / f"agent_{q}" / "metrics.jsonl").open()
+    ]
+    assert sum(drops) > 0
+    env_drops = json.loads((run_dir / "env_server" / "returns.jsonl").read_text().splitlines()[-1])[
+        "drops"
+    ]
+    assert sum(env_drops.values()) > 0
