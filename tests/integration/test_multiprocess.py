@@ -63,6 +63,25 @@ def test_multiprocess_run_equals_inprocess_run(tmp_path, kind):
     assert processes_mentioning(str(run_dir)) == []
 
 
+@pytest.mark.parametrize("mode", ["independent", "centralized"])
+def test_baseline_modes_over_processes_equal_inprocess(tmp_path, mode):
+    run_dir = tmp_path / mode
+    code, out = run_to_end(launch(run_dir, *SMALL, "--mode", mode))
+    assert code == 0, out
+    torch.set_num_threads(1)
+    agents = train_inprocess(RunConfig.load(run_dir / "config.json"))
+    names = ["central"] if mode == "centralized" else [f"agent_{q}" for q in range(N)]
+    assert len(agents) == len(names)
+    for name, agent in zip(names, agents, strict=True):
+        state = torch.load(run_dir / name / "checkpoint.pt", weights_only=False)
+        theta = torch.cat([t.reshape(-1) for t in state["policy"].values()])
+        assert torch.allclose(theta, agent.theta, atol=1e-5, rtol=0), name
+        metrics = [json.loads(x) for x in (run_dir / name / "metrics.jsonl").open()]
+        assert len(metrics) == 2 and metrics[-1]["trpo/kl"] > 0
+        assert "admm/activations" not in metrics[-1]
+    assert processes_mentioning(str(run_dir)) == []
+
+
 class Recorder:
     """A listener on the run's whole key space that also injects malformed messages."""
 
