@@ -206,6 +206,7 @@ def forged_messages(cfg: RunConfig) -> dict[str, list[bytes]]:
         ],
         "dtype": [msgpack.packb(link_raw | {"r": link_raw["r"] | {"dtype": "<f8"}})],
         "scale": [*base, ScaleMsg(99, 0, 1.0, 0).encode()],
+        "ctl": base,
     }
 
 
@@ -222,7 +223,7 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
             while not (run_dir / "config.json").exists() and proc.poll() is None:
                 time.sleep(0.05)
             forged = forged_messages(RunConfig.load(run_dir / "config.json"))
-            from bus import action_key, alive_key, link_key, obs_key, scale_key
+            from bus import action_key, alive_key, ctl_key, link_key, obs_key, scale_key
 
             keys = {
                 "obs": [obs_key("forged", q) for q in range(N)],
@@ -235,6 +236,7 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
                 ],
                 "dtype": [link_key("forged", 0, 1, 0)],
                 "scale": [scale_key("forged", q) for q in range(N)],
+                "ctl": [ctl_key("forged", "error"), ctl_key("forged", "done")],
             }
 
             agents_up = [alive_key("forged", "agent", q) for q in range(N)]
