@@ -49,8 +49,6 @@ SOURCE = "env"
 """``source`` of the control messages this process publishes."""
 POLL_S = 0.1
 """Longest uninterrupted wait: every blocking wait is sliced so signals act promptly."""
-SEED_STRIDE = 1_000_003
-"""Iteration k resets the copies with seed ``seed * SEED_STRIDE + k``."""
 LINGER_S = 2.0
 """After the last iteration, wait at most this long for the agents to leave (lets the last
 messages drain before the session closes)."""
@@ -81,11 +79,6 @@ class Stopped(RuntimeError):
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
         self.signum = signum
-
-
-def iteration_seed(seed: int, iteration: int) -> int:
-    """The reset seed of iteration ``iteration`` of a run with seed ``seed``."""
-    return seed * SEED_STRIDE + iteration
 
 
 def agent_name(q: int) -> str:
@@ -285,7 +278,7 @@ class EnvServer:
             self.bus.put(obs_key(self.run, q), msg.encode())
 
     def _reset(self, k: int) -> StepResult:
-        obs = self.env.reset(seed=iteration_seed(self.cfg.seed, k))
+        obs = self.env.reset(seed=self.cfg.reset_seed(k))
         zeros = np.zeros((self.b, self.n), dtype=np.float32)
         false = np.zeros(self.b, dtype=bool)
         return StepResult(obs, zeros, false, false, obs)

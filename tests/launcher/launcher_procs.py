@@ -21,7 +21,6 @@ import numpy as np
 from fake_agent import fake_actions
 
 from env_server import BatchedEnv
-from env_server.server import iteration_seed
 from matrpo.config import RunConfig
 
 HERE = Path(__file__).resolve().parent
@@ -130,7 +129,7 @@ def recompute(cfg: RunConfig) -> list[dict]:
     out = []
     for k in range(cfg.iterations):
         env = BatchedEnv(cfg.task, cfg.episodes, 0, backend=cfg.env_backend, **cfg.env_kwargs())
-        env.reset(seed=iteration_seed(cfg.seed, k))
+        env.reset(seed=cfg.reset_seed(k))
         totals = np.zeros((cfg.episodes, cfg.agents))
         for t in range(cfg.steps):
             joint = np.stack(
