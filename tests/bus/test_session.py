@@ -11,16 +11,8 @@ import numpy as np
 import pytest
 import zenoh
 from bus_factories import all_samples, make_link
-from bus_procs import (
-    HERE,
-    free_port,
-    kill,
-    port_open,
-    router_process,
-    spawn,
-    start_router,
-    wait_until,
-)
+from bus_procs import HERE, kill, router_process, spawn, start_router
+from tests.procs import free_port, port_open, wait_until
 
 from bus import (
     ActionMsg,

@@ -22,16 +22,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "launcher"))
 from fake_agent import fake_actions  # noqa: E402
 from launcher_procs import (  # noqa: E402
     kill,
-    leftovers,
-    port_open,
     read_returns,
     recompute,
     small_config,
     start_agent,
     start_router,
     start_server,
-    wait_until,
 )
+from tests.procs import free_port, leftovers, port_open, wait_until  # noqa: E402
 
 from bus import ActionMsg, Bus, CtlMsg, ObsMsg, action_key, ctl_key, obs_key  # noqa: E402
 
@@ -40,8 +38,6 @@ FIELDS = {"iteration", "team_return", "agent_returns", "env_steps", "wall_s", "d
 
 @pytest.fixture
 def router(tmp_path):
-    from launcher_procs import free_port
-
     port = free_port()
     proc = start_router(port, tmp_path / "router.log")
     try:

@@ -6,21 +6,15 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from tests.procs import leftovers, port_open, wait_until
+
 PY = sys.executable
 RUN_TIMEOUT_S = 240.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
@@ -50,14 +44,7 @@ def router(port: int):
         stderr=subprocess.DEVNULL,
     )
     try:
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-                break
-            except OSError:
-                time.sleep(0.1)
-        else:
+        if not wait_until(lambda: port_open(port), 20):
             raise RuntimeError("router did not start")
         yield endpoint
     finally:
@@ -87,18 +74,7 @@ def run_to_end(proc: subprocess.Popen, timeout: float = RUN_TIMEOUT_S) -> tuple[
 
 def processes_mentioning(text: str) -> list[int]:
     """PIDs of live processes whose command line contains `text` (e.g. a run directory)."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            state = (entry / "stat").read_text().split()[2]
-        except OSError:
-            continue
-        if text in cmd and state != "Z":
-            pids.append(int(entry.name))
-    return pids
+    return [pid for pid, _ in leftovers(text)]
 
 
 SMALL = [

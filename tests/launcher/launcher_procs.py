@@ -1,6 +1,6 @@
 """Helpers for the process tests of the env server and the launcher (127.0.0.1, free ports).
 
-Everything is bounded in time; :func:`leftovers` finds processes left behind without psutil by
+Everything is bounded in time; `tests.procs.leftovers` finds processes left behind without psutil by
 scanning /proc for command lines that mention the test's run directory.
 """
 
@@ -10,47 +10,19 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 from fake_agent import fake_actions
+from tests.procs import port_open, wait_until
 
 from env_server import BatchedEnv
 from matrpo.config import RunConfig
 
 HERE = Path(__file__).resolve().parent
 FAKE_AGENT = HERE / "fake_agent.py"
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def port_open(port: int) -> bool:
-    """True if something accepts TCP connections on 127.0.0.1:port."""
-    try:
-        socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-        return True
-    except OSError:
-        return False
-
-
-def wait_until(pred: Callable[[], bool], timeout: float, poll: float = 0.02) -> bool:
-    """Poll ``pred`` until it is true or ``timeout`` seconds pass (bounded)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(poll)
-    return bool(pred())
 
 
 def small_config(run_dir: Path, **overrides: object) -> tuple[RunConfig, Path]:
@@ -142,24 +114,6 @@ def recompute(cfg: RunConfig) -> list[dict]:
             totals += env.step(joint).rewards
         out.append({"team_return": totals.sum(axis=1).mean(), "agent_returns": totals.mean(axis=0)})
     return out
-
-
-def leftovers(marker: str) -> list[tuple[int, str]]:
-    """(pid, cmdline) of live processes whose command line mentions ``marker``."""
-    found = []
-    me = os.getpid()
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == me:
-            continue
-        try:
-            raw = (entry / "cmdline").read_bytes()
-            state = (entry / "stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        cmd = raw.replace(b"\0", b" ").decode(errors="replace")
-        if marker in cmd and state != "Z":
-            found.append((int(entry.name), cmd))
-    return found
 
 
 def session_members(sids: set[int]) -> list[int]:

@@ -17,14 +17,8 @@ import time
 from pathlib import Path
 
 import pytest
-from launcher_procs import (
-    FAKE_AGENT,
-    free_port,
-    leftovers,
-    port_open,
-    session_members,
-    wait_until,
-)
+from launcher_procs import FAKE_AGENT, session_members
+from tests.procs import free_port, leftovers, port_open, wait_until
 
 from matrpo import launcher
 from matrpo.config import RunConfig
