@@ -26,8 +26,13 @@ def mean_kl(policy: FactoredPolicy, theta: Tensor, obs: Tensor, logits_old: Tens
     Returns:
         scalar tensor, differentiable in θ.
     """
+    return kl_of_logits(logits_old, head_logits(policy, theta, obs))
+
+
+def kl_of_logits(logits_old: Tensor, logits: Tensor) -> Tensor:
+    """Mean over samples of Σₙ KL(softmax(logits_old)ⁿ ‖ softmax(logits)ⁿ); both (M, N, A)."""
     logp_old = torch.log_softmax(logits_old.detach(), dim=-1)
-    logp = torch.log_softmax(head_logits(policy, theta, obs), dim=-1)
+    logp = torch.log_softmax(logits, dim=-1)
     return (logp_old.exp() * (logp_old - logp)).sum(dim=(-1, -2)).mean()
 
 

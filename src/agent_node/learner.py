@@ -27,13 +27,9 @@ from agent_node.admm import (
 )
 from agent_node.cg import conjugate_gradient
 from agent_node.config import UpdateConfig
-from agent_node.fisher import make_fisher_vector_product, mean_kl
-from agent_node.log_ratio import (
-    linearised_log_ratios,
-    log_ratios,
-    make_weighted_jacobian_transpose,
-)
-from agent_node.policy import FactoredPolicy, head_logits
+from agent_node.fisher import kl_of_logits, make_fisher_vector_product
+from agent_node.log_ratio import linearised_log_ratios, make_weighted_jacobian_transpose
+from agent_node.policy import FactoredPolicy, head_logits, log_probs_of_actions
 from topology import Edge, incidence_sign
 
 log = logging.getLogger("agent_node.learner")
@@ -107,15 +103,32 @@ class MatrpoLearner:
         self.y = torch.zeros(shape, dtype=adv.dtype)
         self.solution = warm_start.clone() if warm_start is not None else None
         self._pending: dict[Edge, tuple[Tensor, ActivationStats]] = {}
+        self._evaluated: list[tuple[Tensor, Tensor, float]] = []
         self.history: list[ActivationStats] = []
+
+    def _evaluate(self, theta: Tensor) -> tuple[Tensor, float]:
+        """Exact log-ratios (N, M) and mean KL at θ from one forward pass.
+
+        The guard asks for the KL and the merit of the same candidate, and the previous θ's
+        merit, then the accepted θ's log-ratios are sent: the last two θ are remembered
+        (by identity) so each costs one forward pass.
+        """
+        for seen, lr, kl in self._evaluated:
+            if seen is theta:
+                return lr, kl
+        with torch.no_grad():
+            logits = head_logits(self.policy, theta, self.obs)
+            lr = log_probs_of_actions(logits, self.actions) - self.logp_old
+            kl = float(kl_of_logits(self._logits_old, logits))
+        self._evaluated = [*self._evaluated[-1:], (theta, lr, kl)]
+        return lr, kl
 
     def kl(self, theta: Tensor) -> float:
         """Exact mean KL of the factored policy at θ from θ_old."""
-        with torch.no_grad():
-            return float(mean_kl(self.policy, theta, self.obs, self._logits_old))
+        return self._evaluate(theta)[1]
 
     def _merit(self, theta: Tensor) -> float:
-        lr = log_ratios(self.policy, theta, self.obs, self.actions, self.logp_old)
+        lr = self._evaluate(theta)[0]
         return local_lagrangian(self.adv, lr, self.y, self.z, self.signs, self.cfg.beta)
 
     def activate(self, edge: Edge) -> Tensor:
@@ -148,7 +161,7 @@ class MatrpoLearner:
             self.theta, fraction = self.theta_old + step.x, 1.0
             kl = self.kl(self.theta)
         if cfg.link_values == "exact":
-            lr = log_ratios(self.policy, self.theta, self.obs, self.actions, self.logp_old)
+            lr = self._evaluate(self.theta)[0]
         else:
             x = self.theta - self.theta_old
             with torch.no_grad():

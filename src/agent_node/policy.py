@@ -106,7 +106,12 @@ def head_log_probs(policy: FactoredPolicy, theta: Tensor, obs: Tensor, actions: 
     Returns:
         (N, M) log-probabilities.
     """
-    logp = torch.log_softmax(head_logits(policy, theta, obs), dim=-1)
+    return log_probs_of_actions(head_logits(policy, theta, obs), actions)
+
+
+def log_probs_of_actions(logits: Tensor, actions: Tensor) -> Tensor:
+    """logits (M, N, A), actions (M, N) int64 → (N, M) log π(aⁿ_m | o_m)."""
+    logp = torch.log_softmax(logits, dim=-1)
     return logp.gather(-1, actions.unsqueeze(-1)).squeeze(-1).T
 
 
