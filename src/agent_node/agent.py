@@ -35,6 +35,7 @@ from agent_node.policy import (
     FactoredPolicy,
     flat_params,
     head_logits,
+    sample_actions,
     set_flat_params,
 )
 from agent_node.trpo import trpo_step
@@ -147,11 +148,8 @@ class Agent:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Sample actions for B parallel episodes: obs (B, obs_dim) → (B, len(act_heads))."""
-        with torch.no_grad():
-            logits = head_logits(self.policy, self.theta, torch.from_numpy(obs))
-            probs = torch.softmax(logits[:, self.act_heads, :], dim=-1)
-            flat = probs.reshape(-1, N_ACTIONS)
-            acts = torch.multinomial(flat, 1, generator=self.act_gen).view(obs.shape[0], -1)
+        obs_t = torch.from_numpy(obs)
+        acts = sample_actions(self.policy, self.theta, obs_t, self.act_heads, self.act_gen)
         return acts.numpy().astype(np.int64)
 
     # ------------------------------------------------------------------ advantages

@@ -115,10 +115,18 @@ def log_probs_of_actions(logits: Tensor, actions: Tensor) -> Tensor:
     return logp.gather(-1, actions.unsqueeze(-1)).squeeze(-1).T
 
 
-def sample_own_actions(
-    policy: FactoredPolicy, theta: Tensor, obs: Tensor, head: int, generator: torch.Generator
+def sample_actions(
+    policy: FactoredPolicy,
+    theta: Tensor,
+    obs: Tensor,
+    heads: Sequence[int],
+    generator: torch.Generator,
 ) -> Tensor:
-    """Act with the agent's own head: obs (B, obs_dim) → actions (B,) int64 drawn from head q."""
+    """Act with some heads (an agent with its own head q; the centralized learner with all).
+
+    obs (B, obs_dim) → actions (B, len(heads)) int64, column k drawn from head heads[k].
+    """
     with torch.no_grad():
-        probs = torch.softmax(head_logits(policy, theta, obs)[:, head, :], dim=-1)
-    return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+        probs = torch.softmax(head_logits(policy, theta, obs)[:, list(heads), :], dim=-1)
+        flat = probs.reshape(-1, policy.n_actions)
+        return torch.multinomial(flat, 1, generator=generator).view(obs.shape[0], -1)

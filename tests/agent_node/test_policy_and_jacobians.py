@@ -14,7 +14,7 @@ from agent_node.policy import (
     Critic,
     flat_params,
     head_log_probs,
-    sample_own_actions,
+    sample_actions,
     set_flat_params,
 )
 
@@ -52,7 +52,7 @@ def test_acting_uses_own_head_distribution():
     obs = torch.randn(1, 4).repeat(20000, 1)
     gen = torch.Generator().manual_seed(3)
     for head in range(N_HEADS):
-        acts = sample_own_actions(policy, theta, obs, head, gen)
+        acts = sample_actions(policy, theta, obs, [head], gen)[:, 0]
         freq = torch.bincount(acts, minlength=5).double() / acts.numel()
         probs = torch.softmax(policy(obs[:1])[0, head], -1).detach()
         assert torch.allclose(freq, probs, atol=0.015), (head, freq, probs)
