@@ -18,7 +18,6 @@ import os
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -87,16 +86,6 @@ class Rollout:
         return len(self.obs)
 
 
-@dataclass
-class IterationStats:
-    """What one agent logs for one iteration (metric names of the README)."""
-
-    metrics: dict[str, float] = field(default_factory=dict)
-
-    def __setitem__(self, key: str, value: float) -> None:
-        self.metrics[key] = float(value)
-
-
 class Agent:
     """One learner's private state and its per-iteration steps.
 
@@ -142,7 +131,8 @@ class Agent:
         self.iteration = 0
         self.rollout = Rollout()
         self._batch: dict[str, Tensor] = {}
-        self.stats = IterationStats()
+        self.stats: dict[str, float] = {}
+        """this iteration's metrics (names as in the README)."""
 
     # ------------------------------------------------------------------ acting
 
@@ -208,7 +198,7 @@ class Agent:
                 self.optimizer.step()
                 total += loss.item() * idx.numel()
             mean_loss = total / n
-        self.stats["critic/loss"] = mean_loss
+        self.stats["critic/loss"] = float(mean_loss)
         return mean_loss
 
     # ------------------------------------------------------------------ policy update
@@ -231,7 +221,7 @@ class Agent:
         """Adopt the learner's final θ and record the iteration's ADMM metrics."""
         hist = learner.history
         self.stats["trpo/kl"] = learner.kl(learner.theta)
-        self.stats["admm/activations"] = len(hist)
+        self.stats["admm/activations"] = float(len(hist))
         if hist:
             self.stats["admm/residual_first"] = hist[0].residual
             self.stats["admm/residual_last"] = hist[-1].residual
@@ -283,11 +273,11 @@ class Agent:
 
     def end_iteration(self) -> dict[str, float]:
         """Close the iteration: return its metrics and reset the buffer."""
-        out = {"iteration": float(self.iteration), **self.stats.metrics}
+        out = {"iteration": float(self.iteration), **self.stats}
         self.iteration += 1
         self.rollout = Rollout()
         self._batch = {}
-        self.stats = IterationStats()
+        self.stats = {}
         return out
 
     # ------------------------------------------------------------------ persistence
@@ -326,5 +316,4 @@ def timed(agent: Agent, name: str) -> Iterator[None]:
     try:
         yield
     finally:
-        m = agent.stats.metrics
-        m[name] = m.get(name, 0.0) + time.perf_counter() - start
+        agent.stats[name] = agent.stats.get(name, 0.0) + time.perf_counter() - start
