@@ -50,9 +50,7 @@ def advantage_scales(cfg: RunConfig, sums: list[float], n_samples: int) -> list[
         return [1.0] * len(sums)
     if mode == "own" or len(sums) == 1:
         return [common_scale(s, n_samples) for s in sums]
-    total = 0.0
-    for s in sums:  # the order of the masked ring sum: agent 0 first
-        total += s
+    total = sum(sums)  # left to right: the order of the masked ring sum, agent 0 first
     return [common_scale(total, n_samples * len(sums))] * len(sums)
 
 
