@@ -129,7 +129,7 @@ class GuardResult:
     theta: Tensor
     """(D,) the accepted parameters (the previous ones when nothing was accepted)."""
     fraction: float
-    """the fraction of the proposed step taken (0 when the previous θ was kept)."""
+    """the fraction of the move from θ_prev to the proposal taken (0: θ_prev was kept)."""
     kl: float
     """mean KL of the accepted θ from θ_old."""
 
@@ -138,7 +138,7 @@ def backtracking_guard(
     theta_old: Tensor,
     x: Tensor,
     theta_prev: Tensor,
-    merit: Callable[[Tensor], float],
+    merit: Callable[[Tensor], float] | None,
     kl: Callable[[Tensor], float],
     max_kl: float,
     kl_factor: float,
@@ -147,21 +147,27 @@ def backtracking_guard(
 ) -> GuardResult:
     """Shrink the ADMM step until the exact KL and merit are acceptable (DESIGN §1 step 4).
 
-    Tries θ = θ_old + shrink^k · x for k = 0..max_backtracks−1 and accepts the first with
-    kl(θ) ≤ kl_factor·max_kl and merit(θ) ≤ merit(theta_prev); if none passes, keeps theta_prev.
+    The proposal is θ* = θ_old + x. Tries θ = θ_prev + shrink^k · (θ* − θ_prev) for
+    k = 0..max_backtracks−1 and accepts the first with kl(θ) ≤ kl_factor·max_kl and
+    merit(θ) ≤ merit(theta_prev); if none passes, keeps theta_prev. Backtracking runs from the
+    agent's current θ, not from θ_old: the merit is compared with θ_prev's, and shrinking
+    towards θ_old moves away from it once the duals have built up (measured: halving towards
+    θ_old made the merit worse, not better, in most late activations).
 
     Args:
         theta_old: (D,) the trust region's centre; x: (D,) proposed step;
         theta_prev: (D,) the agent's parameters before this activation.
-        merit: θ → local augmented Lagrangian with exact log-ratios.
+        merit: θ → local augmented Lagrangian with exact log-ratios; None checks the KL only.
         kl: θ → mean KL from θ_old.
     """
-    reference = merit(theta_prev)
+    reference = merit(theta_prev) if merit is not None else 0.0
+    move = theta_old + x - theta_prev
     fraction = 1.0
     for _ in range(max_backtracks):
-        candidate = theta_old + fraction * x
+        candidate = theta_prev + fraction * move
         candidate_kl = kl(candidate)
-        if candidate_kl <= kl_factor * max_kl and merit(candidate) <= reference:
+        improves = merit is None or merit(candidate) <= reference
+        if candidate_kl <= kl_factor * max_kl and improves:
             return GuardResult(candidate, fraction, candidate_kl)
         fraction *= shrink
     return GuardResult(theta_prev, 0.0, kl(theta_prev))

@@ -21,10 +21,14 @@ class UpdateConfig:
     """K: ADMM rounds per policy iteration (the paper's 'ADMM iter.')."""
     cg_iters: int = 10
     """conjugate-gradient iterations per solve (an upper bound)."""
-    cg_tol: float = 1e-10
-    """stop CG once the relative residual is below this."""
-    cg_damping: float = 1e-2
-    """multiple of the identity added to the Fisher matrix."""
+    cg_tol: float = 0.02
+    """stop CG once the relative residual is below this (warm-started solves often need 2–4
+    iterations; measured: 0.02 instead of 1e-10 left the end-of-ADMM residual and KL unchanged
+    within noise, nav N=3, M=10k)."""
+    cg_damping: float = 0.1
+    """multiple of the identity added to the Fisher matrix. The authors' 1e-2 with a stride-5
+    Fisher let the exact KL of the step overshoot δ/N by 1.5–4× (measured, nav N=3, M=10k);
+    0.1 keeps it within the guard's bound."""
     fisher_stride: int = 5
     """use every k-th sample in Fisher-vector products."""
     warm_start: bool = True
@@ -33,12 +37,19 @@ class UpdateConfig:
     """'exact': r is the exact log-ratio at the new θ; 'linear': Jx as in eq. 17/19."""
     guard: bool = True
     """backtrack the ADMM step when its exact KL or merit is worse (DESIGN §1 step 4)."""
+    guard_merit: bool = True
+    """the guard also requires the exact local augmented Lagrangian not to get worse. Costs a
+    forward pass per try; measured on nav N=3 (M=10k) it rejected about half of the
+    high-advantage agent's steps without changing the end-of-ADMM residual, but on the tiny
+    consensus test ADMM does not converge without it."""
     guard_kl_factor: float = 1.5
     """the guard accepts KL ≤ guard_kl_factor·δ/N."""
+    guard_backtracks: int = 3
+    """maximum backtracks of the ADMM guard before it keeps the previous θ."""
     line_search_shrink: float = 0.5
     """step fraction multiplier per backtrack (ADMM guard and TRPO line search)."""
     line_search_backtracks: int = 10
-    """maximum backtracks (ADMM guard and TRPO line search)."""
+    """maximum backtracks of the TRPO line search (baselines)."""
 
     def __post_init__(self) -> None:
         checks = {
@@ -52,6 +63,7 @@ class UpdateConfig:
             "guard_kl_factor": self.guard_kl_factor >= 1,
             "line_search_shrink": 0 < self.line_search_shrink < 1,
             "line_search_backtracks": self.line_search_backtracks >= 1,
+            "guard_backtracks": self.guard_backtracks >= 1,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:

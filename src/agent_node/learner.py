@@ -149,12 +149,12 @@ class MatrpoLearner:
                 self.theta_old,
                 step.x,
                 self.theta,
-                self._merit,
+                self._merit if cfg.guard_merit else None,
                 self.kl,
                 cfg.max_kl,
                 cfg.guard_kl_factor,
                 cfg.line_search_shrink,
-                cfg.line_search_backtracks,
+                cfg.guard_backtracks,
             )
             self.theta, fraction, kl = guarded.theta, guarded.fraction, guarded.kl
         else:

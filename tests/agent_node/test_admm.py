@@ -162,3 +162,16 @@ def test_backtracking_guard_shrinks_then_keeps_previous():
     assert out.fraction == 0.25 and torch.equal(out.theta, torch.tensor([1.0, 0.0]))
     worse = backtracking_guard(theta_old, x, prev, lambda t: float(t[0]), kl, 1.0, 1.5, 0.5, 5)
     assert worse.fraction == 0.0 and torch.equal(worse.theta, prev)
+
+
+def test_backtracking_guard_backtracks_from_the_current_iterate():
+    """Shrinking runs from θ_prev towards the proposal θ_old + x, not towards θ_old."""
+    theta_old, prev, x = torch.zeros(2), torch.tensor([1.0, 0.0]), torch.tensor([4.0, 0.0])
+
+    def merit(t):
+        return float((t[0] - 1.5) ** 2)
+
+    out = backtracking_guard(theta_old, x, prev, merit, lambda t: 0.0, 1.0, 1.5, 0.5, 10)
+    # proposal (4, 0) and (2.5, 0) are worse than θ_prev's 0.25; (1.75, 0) is better
+    assert out.fraction == 0.25
+    assert torch.allclose(out.theta, torch.tensor([1.75, 0.0]))
