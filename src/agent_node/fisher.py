@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 from torch.func import jvp, vjp
 
+from agent_node.linearised import LinearisedMLP, fisher_cotangent
 from agent_node.policy import FactoredPolicy, head_logits
 
 
@@ -42,6 +43,7 @@ def make_fisher_vector_product(
     obs: Tensor,
     damping: float,
     stride: int = 1,
+    closed_form: bool = True,
 ) -> Callable[[Tensor], Tensor]:
     """Build v ↦ (∇²_θ mean_kl at θ_old + damping·I) v, the curvature of the trust region.
 
@@ -50,6 +52,7 @@ def make_fisher_vector_product(
         obs: (M, obs_dim) samples; only every `stride`-th one is used (Fisher sub-sampling).
         damping: added multiple of the identity (keeps CG well posed).
         stride: sample stride ≥ 1.
+        closed_form: use `LinearisedMLP` (True) or torch.func jvp/vjp (False); equal results.
     Returns:
         fvp: v (D,) → (D,).
     """
@@ -59,6 +62,14 @@ def make_fisher_vector_product(
         raise ValueError(f"damping must be >= 0, got {damping}")
     obs_s = obs[::stride]
     n_used = obs_s.shape[0]
+    if closed_form:
+        lin = LinearisedMLP(policy, theta_old, obs_s)
+        lin_probs = torch.softmax(lin.logits, dim=-1)
+
+        def fvp_closed(v: Tensor) -> Tensor:
+            return lin.vjp(fisher_cotangent(lin_probs, lin.jvp(v))) / n_used + damping * v
+
+        return fvp_closed
 
     def logits_of(th: Tensor) -> Tensor:
         return head_logits(policy, th, obs_s)
@@ -68,7 +79,7 @@ def make_fisher_vector_product(
 
     def fvp(v: Tensor) -> Tensor:
         _, u = jvp(logits_of, (theta_old,), (v,))
-        g = probs * (u - (probs * u).sum(dim=-1, keepdim=True))
+        g = fisher_cotangent(probs, u)
         (fv,) = vjp_fn(g / n_used)
         return fv + damping * v
 
@@ -82,6 +93,7 @@ def fisher_vector_product(
     v: Tensor,
     damping: float = 0.0,
     stride: int = 1,
+    closed_form: bool = True,
 ) -> Tensor:
     """(H̄ + damping·I) v for the mean-KL Hessian H̄ at θ_old. v: (D,) → (D,)."""
-    return make_fisher_vector_product(policy, theta_old, obs, damping, stride)(v)
+    return make_fisher_vector_product(policy, theta_old, obs, damping, stride, closed_form)(v)

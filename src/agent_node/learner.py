@@ -27,9 +27,10 @@ from agent_node.admm import (
 )
 from agent_node.cg import conjugate_gradient
 from agent_node.config import UpdateConfig
-from agent_node.fisher import kl_of_logits, make_fisher_vector_product
-from agent_node.log_ratio import linearised_log_ratios, make_weighted_jacobian_transpose
-from agent_node.policy import FactoredPolicy, head_logits, log_probs_of_actions
+from agent_node.fisher import make_fisher_vector_product
+from agent_node.linearised import LinearisedMLP
+from agent_node.log_ratio import log_ratio_jvp, make_weighted_jacobian_transpose
+from agent_node.policy import FactoredPolicy, head_logits
 from topology import Edge, incidence_sign
 
 log = logging.getLogger("agent_node.learner")
@@ -45,6 +46,7 @@ class ActivationStats:
     on_boundary: bool
     guard_fraction: float
     kl: float
+    """exact mean KL of the accepted θ (NaN when the guard is off: not computed)."""
     residual: float = float("nan")
     """‖r_own + r_other‖/‖r_own‖ after the exchange."""
 
@@ -97,13 +99,16 @@ class MatrpoLearner:
             policy, self.theta_old, obs, cfg.cg_damping, cfg.fisher_stride
         )
         with torch.no_grad():
-            self._logits_old = head_logits(policy, self.theta_old, obs)
+            self._logp_old_all = torch.log_softmax(head_logits(policy, self.theta_old, obs), -1)
+            self._probs_old = self._logp_old_all.exp()
+        self._action_index = actions.unsqueeze(-1)
         shape = (len(self.links), n_heads, n_samples)
         self.z = torch.zeros(shape, dtype=adv.dtype)
         self.y = torch.zeros(shape, dtype=adv.dtype)
         self.solution = warm_start.clone() if warm_start is not None else None
         self._pending: dict[Edge, tuple[Tensor, ActivationStats]] = {}
         self._evaluated: list[tuple[Tensor, Tensor, float]] = []
+        self._lin: LinearisedMLP | None = None
         self.history: list[ActivationStats] = []
 
     def _evaluate(self, theta: Tensor) -> tuple[Tensor, float]:
@@ -117,9 +122,9 @@ class MatrpoLearner:
             if seen is theta:
                 return lr, kl
         with torch.no_grad():
-            logits = head_logits(self.policy, theta, self.obs)
-            lr = log_probs_of_actions(logits, self.actions) - self.logp_old
-            kl = float(kl_of_logits(self._logits_old, logits))
+            logp = torch.log_softmax(head_logits(self.policy, theta, self.obs), dim=-1)
+            lr = logp.gather(-1, self._action_index).squeeze(-1).T - self.logp_old
+            kl = float((self._probs_old * (self._logp_old_all - logp)).sum((-1, -2)).mean())
         self._evaluated = [*self._evaluated[-1:], (theta, lr, kl)]
         return lr, kl
 
@@ -158,14 +163,16 @@ class MatrpoLearner:
             )
             self.theta, fraction, kl = guarded.theta, guarded.fraction, guarded.kl
         else:
-            self.theta, fraction = self.theta_old + step.x, 1.0
-            kl = self.kl(self.theta)
+            # the KL is only logged: with the guard off it is not worth a forward pass here
+            self.theta, fraction, kl = self.theta_old + step.x, 1.0, float("nan")
         if cfg.link_values == "exact":
             lr = self._evaluate(self.theta)[0]
         else:
             x = self.theta - self.theta_old
             with torch.no_grad():
-                lr = linearised_log_ratios(self.policy, self.theta_old, self.obs, self.actions, x)
+                if self._lin is None:  # built once: the linearisation point is fixed
+                    self._lin = LinearisedMLP(self.policy, self.theta_old, self.obs)
+                lr = log_ratio_jvp(self._lin, self.actions, x)
         r = incidence_sign(edge, self.agent) * lr
         stats = ActivationStats(
             edge, solve.residual, solve.iterations, step.on_boundary, fraction, kl

@@ -13,7 +13,8 @@ import torch
 from torch import Tensor
 from torch.func import jvp, vjp
 
-from agent_node.policy import FactoredPolicy, head_log_probs
+from agent_node.linearised import LinearisedMLP, score_weights
+from agent_node.policy import FactoredPolicy, head_log_probs, log_probs_of_actions
 
 
 def log_ratios(
@@ -32,30 +33,61 @@ def log_ratios(
 
 
 def linearised_log_ratios(
-    policy: FactoredPolicy, theta_old: Tensor, obs: Tensor, actions: Tensor, x: Tensor
+    policy: FactoredPolicy,
+    theta_old: Tensor,
+    obs: Tensor,
+    actions: Tensor,
+    x: Tensor,
+    closed_form: bool = True,
 ) -> Tensor:
     """Jⁿx for every head by one Jacobian-vector product (eq. 17).
 
     Args:
         theta_old: (D,) linearisation point; x: (D,) step θ − θ_old.
+        closed_form: use `LinearisedMLP` (True) or torch.func.jvp (False); equal results.
     Returns:
         (N, M): row n is Jⁿx.
     """
+    if closed_form:
+        return log_ratio_jvp(LinearisedMLP(policy, theta_old, obs), actions, x)
     _, jx = jvp(lambda th: head_log_probs(policy, th, obs, actions), (theta_old,), (x,))
     return jx
 
 
+def log_ratio_jvp(lin: LinearisedMLP, actions: Tensor, x: Tensor) -> Tensor:
+    """Jⁿx from a network linearised at θ_old: x (D,) → (N, M), d log π(aⁿ|o) = du_a − p·du."""
+    u = lin.jvp(x)
+    probs = torch.softmax(lin.logits, dim=-1)
+    return (u.gather(-1, actions.unsqueeze(-1)).squeeze(-1) - (probs * u).sum(-1)).T
+
+
 def make_weighted_jacobian_transpose(
-    policy: FactoredPolicy, theta_old: Tensor, obs: Tensor, actions: Tensor
+    policy: FactoredPolicy,
+    theta_old: Tensor,
+    obs: Tensor,
+    actions: Tensor,
+    closed_form: bool = True,
 ) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
     """Build w ↦ V = (1/M) Σₙ Jⁿᵀwⁿ at θ_old, reusable across ADMM activations (eq. 19's V).
 
+    Args:
+        closed_form: use `LinearisedMLP` (True) or torch.func.vjp (False); equal results.
     Returns:
         logp_old: (N, M) log π(aⁿ|o;θ_old), the forward pass the operator was built on.
         apply: w (N, M) → V (D,), one backward pass per call.
     """
-    logp_old, vjp_fn = vjp(lambda th: head_log_probs(policy, th, obs, actions), theta_old)
     n_samples = obs.shape[0]
+    if closed_form:
+        lin = LinearisedMLP(policy, theta_old, obs)
+        logp_old = log_probs_of_actions(lin.logits, actions)
+
+        def apply_closed(w: Tensor) -> Tensor:
+            if w.shape != logp_old.shape:
+                raise ValueError(f"weights must be {tuple(logp_old.shape)}, got {tuple(w.shape)}")
+            return lin.vjp(score_weights(lin.logits, actions, w)) / n_samples
+
+        return logp_old, apply_closed
+    logp_old, vjp_fn = vjp(lambda th: head_log_probs(policy, th, obs, actions), theta_old)
 
     def apply(w: Tensor) -> Tensor:
         if w.shape != logp_old.shape:
@@ -67,8 +99,13 @@ def make_weighted_jacobian_transpose(
 
 
 def weighted_jacobian_transpose(
-    policy: FactoredPolicy, theta_old: Tensor, obs: Tensor, actions: Tensor, w: Tensor
+    policy: FactoredPolicy,
+    theta_old: Tensor,
+    obs: Tensor,
+    actions: Tensor,
+    w: Tensor,
+    closed_form: bool = True,
 ) -> Tensor:
     """V = (1/M) Σₙ Jⁿᵀwⁿ by one vector-Jacobian product. w: (N, M) → (D,)."""
-    _, apply = make_weighted_jacobian_transpose(policy, theta_old, obs, actions)
+    _, apply = make_weighted_jacobian_transpose(policy, theta_old, obs, actions, closed_form)
     return apply(w)

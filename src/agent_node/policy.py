@@ -92,8 +92,22 @@ def unflatten(module: nn.Module, theta: Tensor) -> dict[str, Tensor]:
 
 
 def head_logits(policy: FactoredPolicy, theta: Tensor, obs: Tensor) -> Tensor:
-    """Logits of every head at parameters θ: θ (D,), obs (M, obs_dim) → (M, N, A)."""
-    return functional_call(policy, unflatten(policy, theta), (obs,))
+    """Logits of every head at parameters θ: θ (D,), obs (M, obs_dim) → (M, N, A).
+
+    Differentiable in θ. The Linear/SELU stack is evaluated directly on views of θ (cheaper
+    than `functional_call` on this hot path); other bodies go through `functional_call`.
+    """
+    params = unflatten(policy, theta)
+    layers = policy.body
+    if not all(isinstance(m, nn.Linear | nn.SELU) for m in layers):
+        return functional_call(policy, params, (obs,))
+    h = obs
+    for k, layer in enumerate(layers):
+        if isinstance(layer, nn.Linear):
+            h = torch.addmm(params[f"body.{k}.bias"], h, params[f"body.{k}.weight"].T)
+        else:
+            h = torch.selu(h)
+    return h.view(*obs.shape[:-1], policy.n_heads, policy.n_actions)
 
 
 def head_log_probs(policy: FactoredPolicy, theta: Tensor, obs: Tensor, actions: Tensor) -> Tensor:

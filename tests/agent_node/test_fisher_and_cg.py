@@ -31,14 +31,15 @@ def test_mean_kl_is_zero_at_old_and_positive_elsewhere():
     assert kl > 0
 
 
+@pytest.mark.parametrize("closed_form", [True, False])
 @pytest.mark.parametrize("stride", [1, 3])
-def test_fvp_equals_explicit_kl_hessian_times_v(stride):
-    policy, theta, obs, _ = tiny_problem(4)
+def test_fvp_equals_explicit_kl_hessian_times_v(stride, closed_form):
+    policy, theta, obs, _ = tiny_problem(4, hidden=(5, 4))
     damping = 0.1
     h = explicit_kl_hessian(policy, theta, obs[::stride])
     for seed in range(3):
         v = torch.randn(theta.shape, generator=torch.Generator().manual_seed(seed))
-        fv = fisher_vector_product(policy, theta, obs, v, damping=damping, stride=stride)
+        fv = fisher_vector_product(policy, theta, obs, v, damping, stride, closed_form)
         assert torch.allclose(fv, h @ v + damping * v, atol=1e-10, rtol=1e-8)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch.autograd.functional import jacobian
 
@@ -63,20 +64,22 @@ def test_critic_shape():
     assert critic(torch.randn(7, 4)).shape == (7,)
 
 
-def test_vjp_equals_explicit_sum_of_jacobian_transposes():
-    policy, theta, obs, actions = tiny_problem(1)
+@pytest.mark.parametrize("closed_form", [True, False])
+def test_vjp_equals_explicit_sum_of_jacobian_transposes(closed_form):
+    policy, theta, obs, actions = tiny_problem(1, hidden=(6, 5))  # two hidden layers
     w = torch.randn(N_HEADS, obs.shape[0])
     jac = explicit_jacobian(policy, theta, obs, actions)
     reference = torch.einsum("nmd,nm->d", jac, w) / obs.shape[0]
-    v = weighted_jacobian_transpose(policy, theta, obs, actions, w)
+    v = weighted_jacobian_transpose(policy, theta, obs, actions, w, closed_form)
     assert torch.allclose(v, reference, atol=1e-12, rtol=1e-10)
 
 
-def test_jvp_equals_explicit_jacobian_times_x():
-    policy, theta, obs, actions = tiny_problem(2)
+@pytest.mark.parametrize("closed_form", [True, False])
+def test_jvp_equals_explicit_jacobian_times_x(closed_form):
+    policy, theta, obs, actions = tiny_problem(2, hidden=(6, 5))
     x = torch.randn_like(theta)
     jac = explicit_jacobian(policy, theta, obs, actions)
-    jx = linearised_log_ratios(policy, theta, obs, actions, x)
+    jx = linearised_log_ratios(policy, theta, obs, actions, x, closed_form)
     assert torch.allclose(jx, jac @ x, atol=1e-12, rtol=1e-10)
 
 
@@ -95,3 +98,16 @@ def test_exact_log_ratio_and_linearisation_agree_to_second_order():
     for big, small in zip(errors, errors[1:], strict=False):
         assert 3.5 < big / small < 4.5, errors
     assert log_ratios(policy, theta, obs, actions, logp_old).abs().max() == 0
+
+
+def test_linearised_mlp_logits_and_layer_check():
+    from agent_node.linearised import LinearisedMLP
+    from agent_node.policy import FactoredPolicy
+
+    policy, theta, obs, _ = tiny_problem(4, hidden=(6, 5))
+    lin = LinearisedMLP(policy, theta, obs)
+    assert torch.allclose(lin.logits, policy(obs), atol=1e-12)
+    policy.body[1] = torch.nn.ReLU()
+    with pytest.raises(TypeError, match="SELU"):
+        LinearisedMLP(policy, theta, obs)
+    assert isinstance(FactoredPolicy(2, 1, 2, ()).body[0], torch.nn.Linear)
