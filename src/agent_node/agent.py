@@ -236,10 +236,17 @@ class Agent:
         """Plain TRPO on this learner's own heads (independent and centralized roles)."""
         cfg, b = self.update_cfg, self._batch
         obs, actions, adv = b["obs"], b["actions"], b["adv"]
-        logp_old, jt = make_weighted_jacobian_transpose(self.policy, self.theta, obs, actions)
+        logp_old, jt = make_weighted_jacobian_transpose(
+            self.policy, self.theta, obs, actions, cfg.closed_form_jacobians
+        )
         grad = jt(adv.unsqueeze(0).expand_as(logp_old).contiguous())
         fvp = make_fisher_vector_product(
-            self.policy, self.theta, obs, cfg.cg_damping, cfg.fisher_stride
+            self.policy,
+            self.theta,
+            obs,
+            cfg.cg_damping,
+            cfg.fisher_stride,
+            cfg.closed_form_jacobians,
         )
         with torch.no_grad():
             logits_old = head_logits(self.policy, self.theta, obs)

@@ -31,6 +31,9 @@ class UpdateConfig:
     0.1 keeps it within the guard's bound."""
     fisher_stride: int = 5
     """use every k-th sample in Fisher-vector products."""
+    closed_form_jacobians: bool = True
+    """V, Jx and Fisher products by closed-form JVP/VJP of the MLP at θ_old (LinearisedMLP);
+    False uses torch.func through the module (same results, slower)."""
     warm_start: bool = True
     """start each CG solve from the agent's previous solution."""
     link_values: str = "exact"

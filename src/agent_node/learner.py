@@ -93,10 +93,15 @@ class MatrpoLearner:
         self._index = {e: k for k, e in enumerate(self.links)}
         self.signs = torch.tensor([incidence_sign(e, agent) for e in self.links], dtype=adv.dtype)
         self.logp_old, self._jt = make_weighted_jacobian_transpose(
-            policy, self.theta_old, obs, actions
+            policy, self.theta_old, obs, actions, cfg.closed_form_jacobians
         )
         self._fvp = make_fisher_vector_product(
-            policy, self.theta_old, obs, cfg.cg_damping, cfg.fisher_stride
+            policy,
+            self.theta_old,
+            obs,
+            cfg.cg_damping,
+            cfg.fisher_stride,
+            cfg.closed_form_jacobians,
         )
         with torch.no_grad():
             self._logp_old_all = torch.log_softmax(head_logits(policy, self.theta_old, obs), -1)
