@@ -1,0 +1,272 @@
+"""Method × task × seed experiments: team return per iteration to CSV, plotted with 95% bands.
+
+`matrpo-experiment --methods matrpo independent centralized --task navigation --agents 3
+--seeds 0 1 2 --iterations 100 --out results/nav3` trains every combination through the
+in-process path (which the equivalence tests prove identical to the multi-process run), a
+uniform-random policy as the reference line, and writes
+
+    <out>/returns.csv       method,task,n_agents,seed,iteration,env_steps,team_return,wall_s
+    <out>/commands.txt      the exact command line and the machine
+    <out>/learning_curves.png  mean and 95% confidence band per method (Student t over seeds)
+
+Hyperparameters default to the paper's Table I for the task and size (`paper_update`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import logging
+import os
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from matrpo.config import MODES, TASKS, RunConfig
+
+log = logging.getLogger("matrpo.experiments")
+
+FIELDS = ["method", "task", "n_agents", "seed", "iteration", "env_steps", "team_return", "wall_s"]
+PAPER_TABLE = {
+    # (task, N): (δ/N, ADMM iterations, β) — the paper's Table I
+    ("navigation", 3): (0.003, 100, 1.0),
+    ("navigation", 6): (0.003, 150, 1.0),
+    ("treasure", 8): (0.001, 200, 5.0),
+    ("treasure", 12): (0.001, 500, 5.0),
+}
+CONFIDENCE = 0.95
+
+
+def paper_update(cfg: RunConfig) -> RunConfig:
+    """`cfg` with δ/N, K and β from the paper's Table I where it lists the task and size."""
+    entry = PAPER_TABLE.get((cfg.task, cfg.agents))
+    if entry is None:
+        return cfg
+    max_kl, activations, beta = entry
+    update = dataclasses.replace(cfg.update, max_kl=max_kl, admm_activations=activations, beta=beta)
+    return dataclasses.replace(cfg, update=update)
+
+
+def run_one(cfg: RunConfig) -> list[dict]:
+    """Train one (method, seed) in this process; the rows of its learning curve."""
+    import torch
+
+    from agent_node.inprocess import train_inprocess
+
+    torch.set_num_threads(cfg.torch_threads)
+    rows: list[dict] = []
+    train_inprocess(
+        cfg,
+        lambda r: rows.append(
+            row(cfg, cfg.mode, r.iteration, r.env_steps, r.team_return, r.wall_s)
+        ),
+    )
+    return rows
+
+
+def run_random(cfg: RunConfig) -> list[dict]:
+    """The uniform-random joint policy's team return, one row per iteration's episodes."""
+    from env_server import BatchedEnv
+
+    env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs())
+    rng = np.random.default_rng(cfg.seed)
+    rows, start = [], time.perf_counter()
+    for k in range(cfg.iterations):
+        env.reset(seed=cfg.reset_seed(k))
+        totals = np.zeros(cfg.episodes)
+        for _ in range(cfg.steps):
+            actions = rng.integers(0, 5, size=(cfg.episodes, env.n_agents))
+            totals += env.step(actions).rewards.sum(1)
+        rows.append(
+            row(
+                cfg,
+                "random",
+                k,
+                cfg.samples * (k + 1),
+                float(totals.mean()),
+                time.perf_counter() - start,
+            )
+        )
+    env.close()
+    return rows
+
+
+def row(
+    cfg: RunConfig, method: str, iteration: int, env_steps: int, team_return: float, wall_s: float
+) -> dict:
+    return {
+        "method": method,
+        "task": cfg.task,
+        "n_agents": cfg.agents,
+        "seed": cfg.seed,
+        "iteration": iteration,
+        "env_steps": env_steps,
+        "team_return": team_return,
+        "wall_s": round(wall_s, 3),
+    }
+
+
+def student_t_quantile(p: float, dof: int) -> float:
+    """Two-sided Student t quantile (scipy), for confidence bands over few seeds."""
+    from scipy import stats
+
+    return float(stats.t.ppf(p, dof))
+
+
+def confidence_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and half-width of the 95% interval over axis 0 (seeds); zero width for one seed."""
+    mean = values.mean(0)
+    n = values.shape[0]
+    if n < 2:
+        return mean, np.zeros_like(mean)
+    sem = values.std(0, ddof=1) / np.sqrt(n)
+    return mean, student_t_quantile(0.5 + CONFIDENCE / 2, n - 1) * sem
+
+
+def read_rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def plot(rows: Sequence[dict], out_png: Path, title: str) -> None:
+    """Mean team return and 95% band per method against environment steps; random as a line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    methods = sorted({r["method"] for r in rows})
+    for method in methods:
+        mine = [r for r in rows if r["method"] == method]
+        seeds = sorted({int(r["seed"]) for r in mine})
+        length = min(sum(1 for r in mine if int(r["seed"]) == s) for s in seeds)
+        curves = np.array(
+            [[float(r["team_return"]) for r in mine if int(r["seed"]) == s][:length] for s in seeds]
+        )
+        steps = np.array([int(r["env_steps"]) for r in mine if int(r["seed"]) == seeds[0]][:length])
+        if method == "random":
+            ax.axhline(curves.mean(), color="grey", linestyle="--", label="random policy")
+            continue
+        mean, half = confidence_band(curves)
+        ax.plot(steps, mean, label=f"{method} ({len(seeds)} seeds)")
+        ax.fill_between(steps, mean - half, mean + half, alpha=0.25)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("team return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        choices=MODES,
+        default=list(MODES),
+        help="methods to train (default all three)",
+    )
+    p.add_argument("--task", choices=TASKS, default="navigation", help="which task")
+    p.add_argument("--agents", type=int, default=3, help="navigation: N")
+    p.add_argument("--hunters", type=int, default=6, help="treasure: hunters")
+    p.add_argument("--banks", type=int, default=2, help="treasure: banks")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="run seeds")
+    p.add_argument("--iterations", type=int, default=500, help="policy iterations per run")
+    p.add_argument("--episodes", type=int, default=100, help="B episodes per iteration")
+    p.add_argument("--steps", type=int, default=100, help="T steps per episode")
+    p.add_argument(
+        "--admm-activations",
+        type=int,
+        default=None,
+        help="ADMM rounds (default: the paper's Table I for the task and N)",
+    )
+    p.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden layer widths")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="runs trained at once (one process each)",
+    )
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--log-level", default="WARNING", help="python log level")
+    return p.parse_args(argv)
+
+
+def configs(args: argparse.Namespace) -> list[RunConfig]:
+    from agent_node.config import NetworkConfig
+
+    base = RunConfig(
+        task=args.task,
+        n_agents=args.agents,
+        hunters=args.hunters,
+        banks=args.banks,
+        iterations=args.iterations,
+        episodes=args.episodes,
+        steps=args.steps,
+    )
+    base = paper_update(base)
+    if args.admm_activations is not None:
+        base = dataclasses.replace(
+            base, update=dataclasses.replace(base.update, admm_activations=args.admm_activations)
+        )
+    if args.hidden:
+        base = dataclasses.replace(base, network=NetworkConfig(hidden=tuple(args.hidden)))
+    return [dataclasses.replace(base, mode=m, seed=s) for m in args.methods for s in args.seeds]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs = configs(args)
+    machine = (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}"
+    )
+    (args.out / "commands.txt").write_text(
+        "matrpo-experiment "
+        + shlex.join(sys.argv[1:] if argv is None else list(argv))
+        + f"\nmachine: {machine}\n"
+    )
+    start = time.perf_counter()
+    rows: list[dict] = []
+    for s in args.seeds:
+        rows += run_random(dataclasses.replace(runs[0], seed=s))
+    with ProcessPoolExecutor(
+        max_workers=max(1, args.jobs), mp_context=get_context("spawn")
+    ) as pool:
+        for cfg, result in zip(runs, pool.map(run_one, runs), strict=True):
+            rows += result
+            log.warning(
+                "done: %s seed %d, final team return %.2f",
+                cfg.mode,
+                cfg.seed,
+                result[-1]["team_return"],
+            )
+    with (args.out / "returns.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    title = f"{args.task} N={runs[0].agents}, {args.episodes}×{args.steps} steps per iteration"
+    plot(rows, args.out / "learning_curves.png", title)
+    with (args.out / "commands.txt").open("a") as f:
+        f.write(f"wall time: {time.perf_counter() - start:.0f} s\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""The experiment runner: CSV rows equal direct in-process runs; bands are Student t intervals."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+
+from agent_node.inprocess import train_inprocess
+from matrpo.config import RunConfig
+from matrpo.experiments import FIELDS, confidence_band, configs, main, paper_update, parse_args
+
+ARGS = [
+    "--methods",
+    "matrpo",
+    "independent",
+    "--seeds",
+    "0",
+    "1",
+    "--iterations",
+    "2",
+    "--episodes",
+    "2",
+    "--steps",
+    "10",
+    "--admm-activations",
+    "2",
+    "--hidden",
+    "8",
+    "--jobs",
+    "2",
+]
+
+
+def test_runner_writes_rows_equal_to_direct_runs_and_a_plot(tmp_path):
+    assert main([*ARGS, "--out", str(tmp_path)]) == 0
+    with (tmp_path / "returns.csv").open() as f:
+        reader = csv.DictReader(f)
+        assert reader.fieldnames == FIELDS
+        rows = list(reader)
+    assert len(rows) == 3 * 2 * 2  # (two methods + random) × two seeds × two iterations
+    for cfg in configs(parse_args([*ARGS, "--out", str(tmp_path)])):
+        direct = []
+        train_inprocess(cfg, lambda r, out=direct: out.append(r.team_return))
+        logged = [
+            float(r["team_return"])
+            for r in rows
+            if r["method"] == cfg.mode and int(r["seed"]) == cfg.seed
+        ]
+        assert logged == pytest.approx(direct, rel=1e-9), (cfg.mode, cfg.seed)
+    random_rows = [r for r in rows if r["method"] == "random"]
+    assert len(random_rows) == 4 and all(float(r["team_return"]) < 0 for r in random_rows)
+    assert (tmp_path / "learning_curves.png").stat().st_size > 10_000
+    assert "matrpo-experiment" in (tmp_path / "commands.txt").read_text()
+
+
+def test_confidence_band_is_the_student_t_interval():
+    values = np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 9.0]])
+    mean, half = confidence_band(values)
+    t_975_2dof = 4.302652729911275  # from tables
+    assert mean == pytest.approx([3.0, 5.0])
+    assert half == pytest.approx(t_975_2dof * values.std(0, ddof=1) / np.sqrt(3))
+    assert confidence_band(values[:1])[1] == pytest.approx([0.0, 0.0])
+
+
+def test_paper_defaults_follow_table_one():
+    nav3 = paper_update(RunConfig(task="navigation", n_agents=3))
+    assert (nav3.update.max_kl, nav3.update.admm_activations, nav3.update.beta) == (0.003, 100, 1)
+    tr = paper_update(RunConfig(task="treasure", hunters=6, banks=2))
+    assert (tr.update.max_kl, tr.update.admm_activations, tr.update.beta) == (0.001, 200, 5)
+    odd = RunConfig(task="navigation", n_agents=4)
+    assert paper_update(odd) == odd and dataclasses.is_dataclass(odd)
