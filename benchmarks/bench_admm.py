@@ -11,6 +11,7 @@ Prints:
 
     .venv/bin/python benchmarks/bench_admm.py            # everything (about 15 minutes)
     .venv/bin/python benchmarks/bench_admm.py --quick    # smaller sizes, parts 1-3 and 5
+    .venv/bin/python benchmarks/bench_admm.py --parts 2  # only the rollout ratio
 """
 
 from __future__ import annotations
@@ -282,6 +283,13 @@ def scaling(sizes_m: list[int], sizes_n: list[int], activations: int = 100) -> N
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="smaller sizes; skip part 4")
+    p.add_argument(
+        "--parts",
+        type=int,
+        nargs="+",
+        default=[1, 2, 3, 4, 5],
+        help="which parts to run (default all)",
+    )
     args = p.parse_args()
     torch.set_num_threads(1)
     print(
@@ -290,15 +298,20 @@ def main() -> None:
     )
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        activation_ratios(episodes=20 if args.quick else 100, rounds=12 if args.quick else 30)
-        rollout_ratio(episodes=20 if args.quick else 100, tmp=tmp)
-        wire_ratio()
-        if not args.quick:
+        parts = set(args.parts)
+        if 1 in parts:
+            activation_ratios(episodes=20 if args.quick else 100, rounds=12 if args.quick else 30)
+        if 2 in parts:
+            rollout_ratio(episodes=20 if args.quick else 100, tmp=tmp)
+        if 3 in parts:
+            wire_ratio()
+        if 4 in parts and not args.quick:
             iteration_breakdown(tmp)
-        scaling(
-            [2500, 10_000] if args.quick else [2500, 10_000, 40_000],
-            [3, 6] if args.quick else [3, 6, 12],
-        )
+        if 5 in parts:
+            scaling(
+                [2500, 10_000] if args.quick else [2500, 10_000, 40_000],
+                [3, 6] if args.quick else [3, 6, 12],
+            )
 
 
 if __name__ == "__main__":
