@@ -8,6 +8,7 @@ uniform-random policy as the reference line, and writes
     <out>/returns.csv       method,task,n_agents,seed,iteration,env_steps,team_return,wall_s
     <out>/commands.txt      the exact command line and the machine
     <out>/learning_curves.png  mean and 95% confidence band per method (Student t over seeds)
+    <out>/summary.txt       final returns per method and the gap MATRPO closes
 
 Hyperparameters default to the paper's Table I for the task and size (`paper_update`).
 """
@@ -129,6 +130,42 @@ def confidence_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return mean, np.zeros_like(mean)
     sem = values.std(0, ddof=1) / np.sqrt(n)
     return mean, student_t_quantile(0.5 + CONFIDENCE / 2, n - 1) * sem
+
+
+def final_returns(rows: Sequence[dict], fraction: float = 0.1) -> dict[str, tuple[float, float]]:
+    """Per method: mean team return over the last `fraction` of iterations, averaged per seed,
+    then its mean and 95% half-width across seeds."""
+    out = {}
+    for method in sorted({r["method"] for r in rows}):
+        mine = [r for r in rows if r["method"] == method]
+        n_iter = max(int(r["iteration"]) for r in mine) + 1
+        first = n_iter - max(1, round(n_iter * fraction))
+        per_seed = [
+            np.mean(
+                [
+                    float(r["team_return"])
+                    for r in mine
+                    if r["seed"] == seed and int(r["iteration"]) >= first
+                ]
+            )
+            for seed in sorted({r["seed"] for r in mine})
+        ]
+        mean, half = confidence_band(np.array(per_seed)[:, None])
+        out[method] = (float(mean[0]), float(half[0]))
+    return out
+
+
+def summary(rows: Sequence[dict]) -> str:
+    """The final returns table and the fraction of the random → centralized gap MATRPO closes."""
+    final = final_returns(rows)
+    lines = ["method        final team return (last 10% of iterations, mean ± 95% half-width)"]
+    lines += [f"{m:13s} {mean:9.2f} ± {half:.2f}" for m, (mean, half) in final.items()]
+    if {"random", "centralized", "matrpo"} <= set(final):
+        rnd, cen, mat = (final[m][0] for m in ("random", "centralized", "matrpo"))
+        lines.append(
+            f"MATRPO closes {(mat - rnd) / (cen - rnd):.1%} of the random → centralized gap"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def read_rows(path: Path) -> list[dict]:
@@ -263,6 +300,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         writer.writerows(rows)
     title = f"{args.task} N={runs[0].agents}, {args.episodes}×{args.steps} steps per iteration"
     plot(rows, args.out / "learning_curves.png", title)
+    text_rows = [{k: str(v) for k, v in r.items()} for r in rows]
+    (args.out / "summary.txt").write_text(summary(text_rows))
     with (args.out / "commands.txt").open("a") as f:
         f.write(f"wall time: {time.perf_counter() - start:.0f} s\n")
     return 0

@@ -10,7 +10,16 @@ import pytest
 
 from agent_node.inprocess import train_inprocess
 from matrpo.config import RunConfig
-from matrpo.experiments import FIELDS, confidence_band, configs, main, paper_update, parse_args
+from matrpo.experiments import (
+    FIELDS,
+    confidence_band,
+    configs,
+    final_returns,
+    main,
+    paper_update,
+    parse_args,
+    summary,
+)
 
 ARGS = [
     "--methods",
@@ -54,6 +63,22 @@ def test_runner_writes_rows_equal_to_direct_runs_and_a_plot(tmp_path):
     assert len(random_rows) == 4 and all(float(r["team_return"]) < 0 for r in random_rows)
     assert (tmp_path / "learning_curves.png").stat().st_size > 10_000
     assert "matrpo-experiment" in (tmp_path / "commands.txt").read_text()
+    assert "MATRPO closes" not in (tmp_path / "summary.txt").read_text()  # no centralized run
+
+
+def test_final_returns_and_gap():
+    rows = []
+    for method, level in (("random", -10.0), ("centralized", -2.0), ("matrpo", -4.0)):
+        for seed in ("0", "1"):
+            for k in range(20):
+                value = level + (float(seed) if k >= 18 else 100.0)  # only the last 10% count
+                rows.append(
+                    {"method": method, "seed": seed, "iteration": str(k), "team_return": str(value)}
+                )
+    final = final_returns(rows)
+    assert final["matrpo"][0] == pytest.approx(-3.5)
+    assert final["random"][0] == pytest.approx(-9.5)
+    assert "MATRPO closes 75.0% of the random → centralized gap" in summary(rows)
 
 
 def test_confidence_band_is_the_student_t_interval():
