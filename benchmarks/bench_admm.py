@@ -65,11 +65,7 @@ def prepared_agents(cfg: RunConfig) -> list:
     env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
     agents = inprocess.make_agents(cfg, env.obs_dims)
     inprocess.rollout(cfg, env, agents, 0)
-    sums = [a.prepare() for a in agents]
-    for agent, scale in zip(
-        agents, inprocess.advantage_scales(cfg, sums, cfg.samples), strict=True
-    ):
-        agent.set_scale(scale)
+    inprocess.scale_advantages(cfg, agents)
     return agents
 
 
@@ -92,19 +88,7 @@ def activation_ratios(episodes: int, rounds: int) -> None:
     )
     for name, change in FAST_PATHS.items():
         upd = dataclasses.replace(base.update, **change)
-        learners = {
-            a.q: MatrpoLearner(
-                a.q,
-                a.policy,
-                a.theta,
-                a._batch["obs"],
-                a._batch["actions"],
-                a._batch["adv"],
-                incident_edges(graph, a.q),
-                upd,
-            )
-            for a in agents
-        }
+        learners = {a.q: a.learner(incident_edges(graph, a.q), upd) for a in agents}
         start = time.perf_counter()
         stats = inprocess.run_admm(learners, [(e,) for e in graph.edges] * (rounds // 3))
         per = (time.perf_counter() - start) / sum(len(s) for s in stats)

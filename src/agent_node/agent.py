@@ -203,8 +203,9 @@ class Agent:
 
     # ------------------------------------------------------------------ policy update
 
-    def learner(self, links: Sequence[Edge]) -> MatrpoLearner:
-        """The ADMM solver for this iteration (MATRPO role)."""
+    def learner(self, links: Sequence[Edge], update: UpdateConfig | None = None) -> MatrpoLearner:
+        """The ADMM solver for this iteration (MATRPO role); `update` overrides the agent's
+        update config (benchmarks and tests compare settings on the same samples)."""
         b = self._batch
         return MatrpoLearner(
             self.q,
@@ -214,7 +215,7 @@ class Agent:
             b["actions"],
             b["adv"],
             links,
-            self.update_cfg,
+            update or self.update_cfg,
         )
 
     def finish_admm(self, learner: MatrpoLearner) -> None:

@@ -54,11 +54,16 @@ def advantage_scales(cfg: RunConfig, sums: list[float], n_samples: int) -> list[
     return [common_scale(total, n_samples * len(sums))] * len(sums)
 
 
-def update_agents(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
-    """Advantages, critic fits and the policy update of every agent for one iteration."""
+def scale_advantages(cfg: RunConfig, agents: list[Agent]) -> None:
+    """GAE from each agent's rollout, centred and divided by the run's advantage scale."""
     sums = [a.prepare() for a in agents]
     for agent, scale in zip(agents, advantage_scales(cfg, sums, cfg.samples), strict=True):
         agent.set_scale(scale)
+
+
+def update_agents(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
+    """Advantages, critic fits and the policy update of every agent for one iteration."""
+    scale_advantages(cfg, agents)
     for agent in agents:
         with timed(agent, "time/critic_s"):
             agent.fit_critic()

@@ -11,7 +11,6 @@ import torch
 
 from agent_node import inprocess
 from agent_node.config import NetworkConfig, UpdateConfig
-from agent_node.learner import MatrpoLearner
 from env_server import BatchedEnv
 from matrpo.config import RunConfig
 from topology import build, incident_edges, schedule
@@ -32,29 +31,13 @@ def prepared(n_agents: int):
     env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
     agents = inprocess.make_agents(cfg, env.obs_dims)
     inprocess.rollout(cfg, env, agents, 0)
-    sums = [a.prepare() for a in agents]
-    for agent, scale in zip(
-        agents, inprocess.advantage_scales(cfg, sums, cfg.samples), strict=True
-    ):
-        agent.set_scale(scale)
+    inprocess.scale_advantages(cfg, agents)
     return cfg, agents
 
 
 def run(agents, upd: UpdateConfig, kind: str, rounds: int):
     graph = build("ring", len(agents))
-    learners = {
-        a.q: MatrpoLearner(
-            a.q,
-            a.policy,
-            a.theta,
-            a._batch["obs"],
-            a._batch["actions"],
-            a._batch["adv"],
-            incident_edges(graph, a.q),
-            upd,
-        )
-        for a in agents
-    }
+    learners = {a.q: a.learner(incident_edges(graph, a.q), upd) for a in agents}
     stats = inprocess.run_admm(learners, schedule(graph, kind, rounds))
     last = {}
     for round_stats in stats:
