@@ -9,6 +9,12 @@ uniform-random policy as the reference line, and writes
     <out>/commands.txt      the exact command line and the machine
     <out>/learning_curves.png  mean and 95% confidence band per method (Student t over seeds)
     <out>/summary.txt       final returns per method and the gap MATRPO closes
+    <out>/runs/<method>_seed<s>/  with --checkpoints: config.json and each learner's checkpoint,
+                            the layout of a `matrpo-run` directory (so `matrpo-render` plays it)
+
+The CSV also carries, per iteration and averaged over the learners, `admm_residual` (the
+consensus residual at each agent's last ADMM activation, MATRPO only) and `kl` (the exact KL of
+the update), the diagnostics that explain a gap between MATRPO and centralized TRPO.
 
 Hyperparameters default to the paper's Table I for the task and size (`paper_update`).
 """
@@ -28,14 +34,29 @@ from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from matrpo.config import MODES, TASKS, RunConfig
 
+if TYPE_CHECKING:
+    from agent_node.inprocess import IterationResult
+
 log = logging.getLogger("matrpo.experiments")
 
-FIELDS = ["method", "task", "n_agents", "seed", "iteration", "env_steps", "team_return", "wall_s"]
+FIELDS = [
+    "method",
+    "task",
+    "n_agents",
+    "seed",
+    "iteration",
+    "env_steps",
+    "team_return",
+    "wall_s",
+    "admm_residual",
+    "kl",
+]
 PAPER_TABLE = {
     # (task, N): (δ/N, ADMM iterations, β) — the paper's Table I
     ("navigation", 3): (0.003, 100, 1.0),
@@ -56,21 +77,49 @@ def paper_update(cfg: RunConfig) -> RunConfig:
     return dataclasses.replace(cfg, update=update)
 
 
-def run_one(cfg: RunConfig) -> list[dict]:
-    """Train one (method, seed) in this process; the rows of its learning curve."""
+def mean_metric(metrics: Sequence[dict[str, float]], name: str) -> float | str:
+    """The mean of metric `name` over the learners that logged it ('' when none did)."""
+    values = [m[name] for m in metrics if name in m]
+    return float(np.mean(values)) if values else ""
+
+
+def run_one(cfg: RunConfig, save_dir: Path | None = None) -> list[dict]:
+    """Train one (method, seed) in this process; the rows of its learning curve. With
+    `save_dir`, leave the run's config and every learner's checkpoint there."""
     import torch
 
     from agent_node.inprocess import train_inprocess
 
     torch.set_num_threads(cfg.torch_threads)
     rows: list[dict] = []
-    train_inprocess(
-        cfg,
-        lambda r: rows.append(
-            row(cfg, cfg.mode, r.iteration, r.env_steps, r.team_return, r.wall_s)
-        ),
-    )
+
+    def on_iteration(r: IterationResult) -> None:
+        rows.append(
+            row(
+                cfg,
+                cfg.mode,
+                r.iteration,
+                r.env_steps,
+                r.team_return,
+                r.wall_s,
+                mean_metric(r.agent_metrics, "admm/residual_last"),
+                mean_metric(r.agent_metrics, "trpo/kl"),
+            )
+        )
+
+    agents = train_inprocess(cfg, on_iteration)
+    if save_dir is not None:
+        save_dir.mkdir(parents=True, exist_ok=True)
+        cfg.save(save_dir / "config.json")
+        for agent in agents:
+            name = "central" if cfg.mode == "centralized" else f"agent_{agent.q}"
+            agent.save_checkpoint(save_dir / name / "checkpoint.pt")
     return rows
+
+
+def run_saved(job: tuple[RunConfig, Path | None]) -> list[dict]:
+    """`run_one` for a process pool (one picklable argument)."""
+    return run_one(*job)
 
 
 def run_random(cfg: RunConfig) -> list[dict]:
@@ -101,7 +150,14 @@ def run_random(cfg: RunConfig) -> list[dict]:
 
 
 def row(
-    cfg: RunConfig, method: str, iteration: int, env_steps: int, team_return: float, wall_s: float
+    cfg: RunConfig,
+    method: str,
+    iteration: int,
+    env_steps: int,
+    team_return: float,
+    wall_s: float,
+    admm_residual: float | str = "",
+    kl: float | str = "",
 ) -> dict:
     return {
         "method": method,
@@ -112,6 +168,8 @@ def row(
         "env_steps": env_steps,
         "team_return": team_return,
         "wall_s": round(wall_s, 3),
+        "admm_residual": admm_residual,
+        "kl": kl,
     }
 
 
@@ -229,7 +287,16 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         default=None,
         help="ADMM rounds (default: the paper's Table I for the task and N)",
     )
+    p.add_argument("--beta", type=float, default=None, help="ADMM penalty (default: Table I)")
+    p.add_argument(
+        "--max-kl", type=float, default=None, help="per-agent KL bound δ/N (default: Table I)"
+    )
     p.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden layer widths")
+    p.add_argument(
+        "--checkpoints",
+        action="store_true",
+        help="keep every run's config and final checkpoints in <out>/runs/ (for matrpo-render)",
+    )
     p.add_argument(
         "--jobs",
         type=int,
@@ -254,10 +321,14 @@ def configs(args: argparse.Namespace) -> list[RunConfig]:
         steps=args.steps,
     )
     base = paper_update(base)
-    if args.admm_activations is not None:
-        base = dataclasses.replace(
-            base, update=dataclasses.replace(base.update, admm_activations=args.admm_activations)
-        )
+    overrides = {
+        "admm_activations": args.admm_activations,
+        "beta": args.beta,
+        "max_kl": args.max_kl,
+    }
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    if overrides:
+        base = dataclasses.replace(base, update=dataclasses.replace(base.update, **overrides))
     if args.hidden:
         base = dataclasses.replace(base, network=NetworkConfig(hidden=tuple(args.hidden)))
     return [dataclasses.replace(base, mode=m, seed=s) for m in args.methods for s in args.seeds]
@@ -286,7 +357,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     with ProcessPoolExecutor(
         max_workers=max(1, args.jobs), mp_context=get_context("spawn")
     ) as pool:
-        for cfg, result in zip(runs, pool.map(run_one, runs), strict=True):
+        jobs = [
+            (cfg, args.out / "runs" / f"{cfg.mode}_seed{cfg.seed}" if args.checkpoints else None)
+            for cfg in runs
+        ]
+        for cfg, result in zip(runs, pool.map(run_saved, jobs), strict=True):
             rows += result
             log.warning(
                 "done: %s seed %d, final team return %.2f",

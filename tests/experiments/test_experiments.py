@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 
 from agent_node.inprocess import train_inprocess
 from matrpo.config import RunConfig
@@ -44,7 +45,7 @@ ARGS = [
 
 
 def test_runner_writes_rows_equal_to_direct_runs_and_a_plot(tmp_path):
-    assert main([*ARGS, "--out", str(tmp_path)]) == 0
+    assert main([*ARGS, "--checkpoints", "--out", str(tmp_path)]) == 0
     with (tmp_path / "returns.csv").open() as f:
         reader = csv.DictReader(f)
         assert reader.fieldnames == FIELDS
@@ -52,13 +53,27 @@ def test_runner_writes_rows_equal_to_direct_runs_and_a_plot(tmp_path):
     assert len(rows) == 3 * 2 * 2  # (two methods + random) × two seeds × two iterations
     for cfg in configs(parse_args([*ARGS, "--out", str(tmp_path)])):
         direct = []
-        train_inprocess(cfg, lambda r, out=direct: out.append(r.team_return))
-        logged = [
-            float(r["team_return"])
-            for r in rows
-            if r["method"] == cfg.mode and int(r["seed"]) == cfg.seed
-        ]
-        assert logged == pytest.approx(direct, rel=1e-9), (cfg.mode, cfg.seed)
+        agents = train_inprocess(cfg, lambda r, out=direct: out.append(r))
+        mine = [r for r in rows if r["method"] == cfg.mode and int(r["seed"]) == cfg.seed]
+        logged = [float(r["team_return"]) for r in mine]
+        assert logged == pytest.approx([r.team_return for r in direct], rel=1e-9)
+        # the diagnostics are the learners' own metrics, averaged over agents
+        for r, d in zip(mine, direct, strict=True):
+            kls = [m["trpo/kl"] for m in d.agent_metrics]
+            assert float(r["kl"]) == pytest.approx(np.mean(kls), rel=1e-6)
+            if cfg.mode == "matrpo":
+                res = [m["admm/residual_last"] for m in d.agent_metrics]
+                assert float(r["admm_residual"]) == pytest.approx(np.mean(res), rel=1e-6)
+            else:
+                assert r["admm_residual"] == ""
+        # --checkpoints leaves a run directory with the trained parameters
+        saved = tmp_path / "runs" / f"{cfg.mode}_seed{cfg.seed}"
+        assert RunConfig.load(saved / "config.json") == cfg
+        for agent in agents:
+            state = torch.load(saved / f"agent_{agent.q}" / "checkpoint.pt", weights_only=False)
+            assert state["iteration"] == cfg.iterations
+            for name, value in agent.policy.state_dict().items():
+                assert torch.equal(state["policy"][name], value), (cfg.mode, agent.q, name)
     random_rows = [r for r in rows if r["method"] == "random"]
     assert len(random_rows) == 4 and all(float(r["team_return"]) < 0 for r in random_rows)
     assert (tmp_path / "learning_curves.png").stat().st_size > 10_000
@@ -97,3 +112,13 @@ def test_paper_defaults_follow_table_one():
     assert (tr.update.max_kl, tr.update.admm_activations, tr.update.beta) == (0.001, 200, 5)
     odd = RunConfig(task="navigation", n_agents=4)
     assert paper_update(odd) == odd and dataclasses.is_dataclass(odd)
+
+
+def test_command_line_overrides_replace_table_one_values(tmp_path):
+    base = [*ARGS, "--out", str(tmp_path)]
+    (plain,) = {c.update for c in configs(parse_args(base))}
+    assert (plain.admm_activations, plain.beta, plain.max_kl) == (2, 1.0, 0.003)
+    over = configs(parse_args([*base, "--beta", "2.5", "--max-kl", "0.01"]))
+    assert {(c.update.admm_activations, c.update.beta, c.update.max_kl) for c in over} == {
+        (2, 2.5, 0.01)
+    }

@@ -1,0 +1,161 @@
+"""Render a trained team acting in its task to an animated GIF (`matrpo-render`).
+
+`matrpo-render runs/demo --out runs/demo/team.gif` loads `<run-dir>/config.json` and every
+learner's checkpoint (`agent_<q>/checkpoint.pt`, or `central/checkpoint.pt` for the centralized
+baseline), plays `--episodes` fresh episodes of the run's task with the trained policies, and
+writes the frames of each as one GIF. Every agent acts on its own observation only, exactly as
+in training; `--greedy` takes each head's most likely action instead of sampling.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agent_node.agent import Agent
+from agent_node.inprocess import make_agents
+from agent_node.policy import head_logits
+from env_server import BatchedEnv, save_gif
+from matrpo.config import RunConfig
+
+log = logging.getLogger("matrpo.render")
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """What to play and how to draw it."""
+
+    episodes: int = 1
+    """episodes to play, one after another, in one GIF."""
+    steps: int | None = None
+    """steps per episode (default: the task's episode length, `max_cycles`)."""
+    seed: int = 12345
+    """seed of the played episodes' resets and of action sampling (not a training seed)."""
+    greedy: bool = False
+    """take each head's most likely action instead of sampling from the policy."""
+    fps: float = 10.0
+    """frames per second of the GIF."""
+
+
+def checkpoint_path(run_dir: Path, cfg: RunConfig, q: int) -> Path:
+    """Where learner `q` of a run keeps its checkpoint (the agent processes' layout)."""
+    name = "central" if cfg.mode == "centralized" else f"agent_{q}"
+    return run_dir / name / "checkpoint.pt"
+
+
+def load_team(run_dir: Path) -> tuple[RunConfig, list[Agent]]:
+    """The run's config and its learners with their trained parameters loaded."""
+    config_file = run_dir / "config.json"
+    if not config_file.exists():
+        raise FileNotFoundError(f"{config_file} not found: is {run_dir} a run directory?")
+    cfg = RunConfig.load(config_file)
+    obs_dims = BatchedEnv(
+        cfg.task, 1, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs()
+    ).obs_dims
+    agents = make_agents(cfg, obs_dims)
+    for agent in agents:
+        path = checkpoint_path(run_dir, cfg, agent.q)
+        if not path.exists():
+            raise FileNotFoundError(f"checkpoint {path} not found")
+        agent.load_state_dict(torch.load(path, weights_only=False))
+        log.info("loaded %s (trained for %d iterations)", path, agent.iteration)
+    return cfg, agents
+
+
+def team_actions(
+    cfg: RunConfig, agents: Sequence[Agent], obs: list[np.ndarray], greedy: bool
+) -> np.ndarray:
+    """The joint action (B, N) of the team on per-agent observations, each agent on its own."""
+    if cfg.mode == "centralized":
+        joint_obs = np.concatenate(obs, axis=1)
+        if not greedy:
+            return agents[0].act(joint_obs)
+        with torch.no_grad():
+            logits = head_logits(agents[0].policy, agents[0].theta, torch.from_numpy(joint_obs))
+        return logits.argmax(-1).numpy().astype(np.int64)
+    if not greedy:
+        return np.stack([a.act(obs[a.q])[:, 0] for a in agents], axis=1)
+    columns = []
+    for a in agents:
+        with torch.no_grad():
+            logits = head_logits(a.policy, a.theta, torch.from_numpy(obs[a.q]))
+        columns.append(logits[:, a.q, :].argmax(-1).numpy())
+    return np.stack(columns, axis=1).astype(np.int64)
+
+
+def play(
+    cfg: RunConfig, agents: Sequence[Agent], render: RenderConfig
+) -> tuple[list[np.ndarray], list[float]]:
+    """Frames of `render.episodes` episodes and each episode's team return."""
+    steps = render.steps or cfg.max_cycles
+    env = BatchedEnv(cfg.task, 1, render.seed, backend=cfg.env_backend, **cfg.env_kwargs())
+    for agent in agents:
+        agent.act_gen.manual_seed(render.seed)
+    frames, returns = [], []
+    try:
+        for episode in range(render.episodes):
+            obs = env.reset(seed=render.seed + episode)
+            frames.append(env.render_rgb(0))
+            total = 0.0
+            for _ in range(steps):
+                res = env.step(team_actions(cfg, agents, obs, render.greedy))
+                total += float(res.rewards.sum())
+                obs = res.final_obs if (res.terminated[0] or res.truncated[0]) else res.obs
+                frames.append(env.render_rgb(0))
+                if res.terminated[0] or res.truncated[0]:
+                    break
+            returns.append(total)
+    finally:
+        env.close()
+    return frames, returns
+
+
+def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, RenderConfig]:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    d = RenderConfig()
+    p.add_argument("run_dir", type=Path, help="a run directory (config.json + checkpoints)")
+    p.add_argument("--out", type=Path, default=None, help="GIF path (default <run-dir>/team.gif)")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="episodes to play")
+    p.add_argument("--steps", type=int, default=None, help="steps per episode (task's length)")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the played episodes")
+    p.add_argument("--greedy", action="store_true", help="most likely action, not sampled")
+    p.add_argument("--fps", type=float, default=d.fps, help="GIF frames per second")
+    p.add_argument("--log-level", default="INFO", help="python log level")
+    args = p.parse_args(argv)
+    if args.episodes < 1 or (args.steps is not None and args.steps < 1) or args.fps <= 0:
+        p.error("--episodes and --steps must be >= 1 and --fps > 0")
+    return args, RenderConfig(args.episodes, args.steps, args.seed, args.greedy, args.fps)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args, render = parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(name)s %(levelname)s %(message)s")
+    try:
+        cfg, agents = load_team(args.run_dir)
+    except (FileNotFoundError, ValueError) as err:
+        log.error("%s", err)
+        return 2
+    log.info("render config: %s", render)
+    frames, returns = play(cfg, agents, render)
+    out = save_gif(frames, args.out or args.run_dir / "team.gif", fps=render.fps)
+    log.info(
+        "wrote %s: %d frames, team return per episode %s",
+        out,
+        len(frames),
+        ", ".join(f"{r:.1f}" for r in returns),
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
