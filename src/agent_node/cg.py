@@ -19,6 +19,8 @@ class CGResult:
     """matrix-vector products spent (excluding the warm start's residual)."""
     residual: float
     """‖b − Hx‖ / ‖b‖ at exit (0 when b = 0)."""
+    hx: Tensor
+    """(D,) H x as CG's recursion tracks it (b − r), so that x can be reused without a product."""
 
 
 def conjugate_gradient(
@@ -27,6 +29,8 @@ def conjugate_gradient(
     iters: int,
     tol: float = 1e-10,
     x0: Tensor | None = None,
+    hx0: Tensor | None = None,
+    record: Callable[[Tensor, Tensor], None] | None = None,
 ) -> CGResult:
     """Solve H x = b for symmetric positive-definite H.
 
@@ -36,24 +40,29 @@ def conjugate_gradient(
         iters: maximum number of iterations (products Hv).
         tol: stop when ‖r‖ ≤ tol·‖b‖.
         x0: optional warm start (D,), e.g. the previous solve's solution.
+        hx0: H x0 when already known (e.g. from `KrylovRecycler.initial_guess`); saves the
+            product that the warm start's residual would cost.
+        record: called with every search direction p and its product Hp (for recycling).
     Returns:
         CGResult with x, iterations and relative residual.
     """
     b_norm = torch.linalg.vector_norm(b).item()
     if b_norm == 0.0:
-        return CGResult(torch.zeros_like(b), 0, 0.0)
+        return CGResult(torch.zeros_like(b), 0, 0.0, torch.zeros_like(b))
     if x0 is None:
         x = torch.zeros_like(b)
         r = b.clone()
     else:
         x = x0.clone()
-        r = b - matvec(x)
+        r = b - (matvec(x) if hx0 is None else hx0)
     p = r.clone()
     rr = torch.dot(r, r)
     threshold = (tol * b_norm) ** 2
     done = 0
     while done < iters and rr.item() > threshold:
         hp = matvec(p)
+        if record is not None:
+            record(p, hp)
         alpha = rr / torch.dot(p, hp)
         x = x + alpha * p
         r = r - alpha * hp
@@ -61,4 +70,52 @@ def conjugate_gradient(
         p = r + (rr_new / rr) * p
         rr = rr_new
         done += 1
-    return CGResult(x, done, rr.sqrt().item() / b_norm)
+    return CGResult(x, done, rr.sqrt().item() / b_norm, b - r)
+
+
+class KrylovRecycler:
+    """Galerkin initial guesses for a sequence of solves H xₖ = bₖ with one fixed H.
+
+    Within one policy iteration every ADMM activation solves with the same H̄ (θ_old and the
+    samples are fixed) and a right-hand side V that changes a little per activation. The
+    recycler keeps the last `size` pairs (p, Hp) (CG's search directions and earlier solutions,
+    each normalised) and proposes x₀ = P c with (PᵀHP) c = Pᵀb: the H-norm-best point of their
+    span. It contains the previous solution, so x₀ is never worse (in the H-norm) than the
+    plain warm start, and H x₀ = (HP) c comes without a product.
+    """
+
+    def __init__(self, size: int, rcond: float = 1e-8) -> None:
+        if size < 1:
+            raise ValueError(f"recycler size must be >= 1, got {size}")
+        self.size, self.rcond = size, rcond
+        self._p: list[Tensor] = []
+        self._hp: list[Tensor] = []
+
+    def __len__(self) -> int:
+        return len(self._p)
+
+    def add(self, p: Tensor, hp: Tensor) -> None:
+        """Remember a direction p (D,) and its product Hp (D,); the oldest leaves when full."""
+        norm = torch.linalg.vector_norm(p)
+        if norm.item() == 0.0:
+            return
+        self._p.append(p / norm)
+        self._hp.append(hp / norm)
+        if len(self._p) > self.size:
+            del self._p[0], self._hp[0]
+
+    def initial_guess(self, b: Tensor) -> tuple[Tensor, Tensor] | None:
+        """(x₀, H x₀) for H x = b from the remembered span, or None when it is empty."""
+        if not self._p:
+            return None
+        p, hp = torch.stack(self._p), torch.stack(self._hp)  # (k, D)
+        gram = (p @ hp.T).double()
+        gram = 0.5 * (gram + gram.T)  # PᵀHP is symmetric; float32 products are not exactly
+        evals, evecs = torch.linalg.eigh(gram)
+        keep = evals > self.rcond * evals.max().clamp_min(0.0)
+        if not bool(keep.any()):
+            return None
+        evals, evecs = evals[keep], evecs[:, keep]
+        c = evecs @ ((evecs.T @ (p @ b).double()) / evals)
+        c = c.to(b.dtype)
+        return c @ p, c @ hp

@@ -36,6 +36,10 @@ class UpdateConfig:
     False uses torch.func through the module (same results, slower)."""
     warm_start: bool = True
     """start each CG solve from the agent's previous solution."""
+    cg_recycle: int = 0
+    """> 0: start each CG solve from the Galerkin projection onto the last `cg_recycle` CG
+    directions and solutions of this iteration (same H̄ for every activation; supersedes
+    `warm_start` once a first solve has run); 0 = off."""
     link_values: str = "exact"
     """'exact': r is the exact log-ratio at the new θ; 'linear': Jx as in eq. 17/19."""
     guard: bool = True
@@ -60,6 +64,7 @@ class UpdateConfig:
             "beta": self.beta > 0,
             "admm_activations": self.admm_activations >= 0,
             "cg_iters": self.cg_iters >= 1,
+            "cg_recycle": self.cg_recycle >= 0,
             "cg_damping": self.cg_damping >= 0,
             "fisher_stride": self.fisher_stride >= 1,
             "link_values": self.link_values in ("exact", "linear"),

@@ -25,7 +25,7 @@ from agent_node.admm import (
     link_update,
     local_lagrangian,
 )
-from agent_node.cg import conjugate_gradient
+from agent_node.cg import CGResult, KrylovRecycler, conjugate_gradient
 from agent_node.config import UpdateConfig
 from agent_node.fisher import make_fisher_vector_product
 from agent_node.linearised import LinearisedMLP
@@ -111,6 +111,7 @@ class MatrpoLearner:
         self.z = torch.zeros(shape, dtype=adv.dtype)
         self.y = torch.zeros(shape, dtype=adv.dtype)
         self.solution = warm_start.clone() if warm_start is not None else None
+        self._recycler = KrylovRecycler(cfg.cg_recycle) if cfg.cg_recycle > 0 else None
         self._pending: dict[Edge, tuple[Tensor, ActivationStats]] = {}
         self._evaluated: list[tuple[Tensor, Tensor, float]] = []
         self._lin: LinearisedMLP | None = None
@@ -141,6 +142,25 @@ class MatrpoLearner:
         lr = self._evaluate(theta)[0]
         return local_lagrangian(self.adv, lr, self.y, self.z, self.signs, self.cfg.beta)
 
+    def _solve(self, v: Tensor) -> CGResult:
+        """H̄⁻¹V by CG, started from the recycled span, the previous solution or zero."""
+        cfg, recycler = self.cfg, self._recycler
+        guess = recycler.initial_guess(v) if recycler is not None else None
+        if guess is None:
+            x0 = self.solution if cfg.warm_start else None
+            return self._cg(v, x0, None)
+        return self._cg(v, *guess)
+
+    def _cg(self, v: Tensor, x0: Tensor | None, hx0: Tensor | None) -> CGResult:
+        cfg, recycler = self.cfg, self._recycler
+        record = recycler.add if recycler is not None else None
+        solve = conjugate_gradient(
+            self._fvp, v, cfg.cg_iters, cfg.cg_tol, x0=x0, hx0=hx0, record=record
+        )
+        if recycler is not None:
+            recycler.add(solve.x, solve.hx)
+        return solve
+
     def activate(self, edge: Edge) -> Tensor:
         """Primal step for an activation of `edge`; returns r = C_e^q log Υ(θ^q), (N, M)."""
         if edge not in self._index:
@@ -150,8 +170,7 @@ class MatrpoLearner:
         cfg = self.cfg
         w = admm_weights(self.adv, self.y, self.z, self.signs, cfg.beta)
         v = self._jt(w)
-        x0 = self.solution if cfg.warm_start else None
-        solve = conjugate_gradient(self._fvp, v, cfg.cg_iters, cfg.cg_tol, x0=x0)
+        solve = self._solve(v)
         self.solution = solve.x
         step = admm_primal_step(v, solve.x, len(self.links), cfg.beta, cfg.max_kl)
         if cfg.guard:

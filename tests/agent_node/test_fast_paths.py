@@ -71,6 +71,32 @@ def test_fast_path_leaves_residual_and_kl_unchanged(slow):
         assert fast == pytest.approx(slow_k, rel=0.1), (fast_kl, slow_kl)
 
 
+def test_krylov_recycling_leaves_residual_and_kl_unchanged_with_fewer_fisher_products():
+    _, agents = prepared(3)
+    graph = build("ring", 3)
+    out = {}
+    for name, upd in {"warm": BASE, "recycled": dataclasses.replace(BASE, cg_recycle=20)}.items():
+        learners = {a.q: a.learner(incident_edges(graph, a.q), upd) for a in agents}
+        calls = [0]
+        for lr in learners.values():  # count every Fisher product, the warm starts' included
+
+            def counted(v, fvp=lr._fvp, calls=calls):
+                calls[0] += 1
+                return fvp(v)
+
+            lr._fvp = counted
+        stats = inprocess.run_admm(learners, schedule(graph, "cyclic", 30))
+        last = {s.edge: s.residual for r in stats for s in r}
+        kls = [lr.kl(lr.theta) for lr in learners.values()]
+        out[name] = (statistics.mean(last.values()), kls, calls[0])
+    (w_res, w_kl, w_calls), (r_res, r_kl, r_calls) = out["warm"], out["recycled"]
+    assert r_res == pytest.approx(w_res, abs=0.07), (r_res, w_res)
+    for r, w in zip(r_kl, w_kl, strict=True):
+        assert r <= BASE.guard_kl_factor * BASE.max_kl
+        assert r == pytest.approx(w, rel=0.1), (r_kl, w_kl)
+    assert r_calls < w_calls, (r_calls, w_calls)
+
+
 def test_closed_form_jacobians_give_the_same_parameters():
     _, agents = prepared(3)
     _, _, fast = run(agents, BASE, "cyclic", 9)

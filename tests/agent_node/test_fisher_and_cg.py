@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.autograd.functional import hessian
 
-from agent_node.cg import conjugate_gradient
+from agent_node.cg import KrylovRecycler, conjugate_gradient
 from agent_node.fisher import fisher_vector_product, make_fisher_vector_product, mean_kl
 from agent_node.policy import head_logits
 
@@ -90,3 +90,74 @@ def test_cg_warm_start_saves_iterations_and_reports_residual():
     true_res = float(torch.linalg.vector_norm(b - h @ few.x) / torch.linalg.vector_norm(b))
     assert few.iterations == 2 and few.residual == pytest.approx(true_res, rel=1e-6)
     assert few.residual > 1e-3
+
+
+def test_cg_with_known_product_of_the_warm_start_takes_the_same_path():
+    h = random_spd(40, 5)
+    b = torch.randn(40, generator=torch.Generator().manual_seed(6))
+    x0 = torch.randn(40, generator=torch.Generator().manual_seed(7))
+    products = []
+    plain = conjugate_gradient(lambda v: h @ v, b, iters=5, x0=x0)
+    known = conjugate_gradient(
+        lambda v: h @ v,
+        b,
+        iters=5,
+        x0=x0,
+        hx0=h @ x0,
+        record=lambda p, hp: products.append((p, hp)),
+    )
+    assert torch.allclose(plain.x, known.x, atol=1e-10) and known.iterations == 5
+    assert len(products) == 5 and all(torch.allclose(h @ p, hp) for p, hp in products)
+    assert torch.allclose(known.hx, h @ known.x, atol=1e-8)  # CG's tracked H x is H x
+
+
+def test_krylov_recycler_gives_the_dense_galerkin_solution_and_beats_the_warm_start():
+    d, k = 50, 8
+    h = random_spd(d, 8)
+    gen = torch.Generator().manual_seed(9)
+    recycler = KrylovRecycler(size=k)
+    assert recycler.initial_guess(torch.ones(d)) is None
+    basis = torch.randn(k + 3, d, generator=gen)
+    for p in basis:
+        recycler.add(3.0 * p, 3.0 * (h @ p))  # scaling must not matter
+    assert len(recycler) == k  # the oldest three left
+    b = torch.randn(d, generator=gen)
+    x0, hx0 = recycler.initial_guess(b)
+    # independent dense reference: minimise the H-norm error over span(last k directions)
+    p = basis[-k:].T  # (d, k)
+    ref = p @ torch.linalg.solve(p.T @ h @ p, p.T @ b)
+    assert torch.allclose(x0, ref, atol=1e-8) and torch.allclose(hx0, h @ ref, atol=1e-8)
+    exact = torch.linalg.solve(h, b)
+
+    def h_error(x):
+        e = x - exact
+        return float(e @ h @ e)
+
+    # the span holds any one remembered direction, so the projection is never worse than it
+    assert h_error(x0) <= min(h_error(c * basis[-1]) for c in (0.0, 0.5, 1.0, 2.0)) + 1e-12
+
+
+def test_recycled_solves_of_slowly_changing_systems_need_fewer_products():
+    d = 80
+    h = random_spd(d, 10)
+    gen = torch.Generator().manual_seed(11)
+    b = torch.randn(d, generator=gen)
+    recycler = KrylovRecycler(size=30)
+    warm_x = None
+    spent = {"warm": 0, "recycled": 0}
+    for _ in range(12):
+        b = b + 0.05 * torch.randn(d, generator=gen)
+        warm = conjugate_gradient(lambda v: h @ v, b, iters=100, tol=1e-3, x0=warm_x)
+        warm_x = warm.x
+        spent["warm"] += warm.iterations + 1  # + the warm start's residual product
+        guess = recycler.initial_guess(b)
+        x0, hx0 = guess if guess is not None else (None, None)
+        rec = conjugate_gradient(
+            lambda v: h @ v, b, iters=100, tol=1e-3, x0=x0, hx0=hx0, record=recycler.add
+        )
+        recycler.add(rec.x, rec.hx)
+        spent["recycled"] += rec.iterations
+        for out in (warm, rec):
+            true = torch.linalg.vector_norm(b - h @ out.x) / torch.linalg.vector_norm(b)
+            assert float(true) <= 1.01e-3
+    assert spent["recycled"] < spent["warm"], spent
