@@ -7,6 +7,7 @@ Both turn multicast scouting off: processes find each other only through explici
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import zenoh
 
@@ -41,20 +42,45 @@ def _auth(cfg: dict, user: str | None, password: str | None) -> None:
 
 
 def router_config(
-    listen: str = DEFAULT_ENDPOINT,
+    listen: str | None = DEFAULT_ENDPOINT,
     *,
     extra: dict | None = None,
+    file: str | Path | None = None,
 ) -> zenoh.Config:
     """A router-mode config listening on ``listen`` with multicast scouting off.
 
     ``extra`` is merged at the top level (e.g. ``access_control`` and ``transport`` sections for
-    user/password authentication, issue 7).
+    user/password authentication, issue 7). ``file`` starts from a zenohd configuration file
+    (JSON5, the one docker-compose mounts into ``zenohd``) instead of an empty config; as with
+    ``zenohd --config FILE --listen E``, ``listen`` then replaces the file's listen endpoints
+    (``None`` keeps them), and mode router and scouting off are enforced on top of the file.
     """
     cfg = _base("router")
-    cfg["listen"] = {"endpoints": [_check_endpoint(listen)]}
+    if listen is not None:
+        cfg["listen"] = {"endpoints": [_check_endpoint(listen)]}
     if extra:
         cfg.update(extra)
-    return zenoh.Config.from_json5(json.dumps(cfg))
+    if file is None:
+        if listen is None:
+            raise ValueError("a router needs a listen endpoint or a config file")
+        return zenoh.Config.from_json5(json.dumps(cfg))
+    conf = zenoh.Config.from_file(str(file))
+    # insert leaf by leaf so the file's other settings under the same sections survive
+    for key, value in _leaves(cfg):
+        conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
+def _leaves(tree: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """``("a/b/c", value)`` for every non-dict value of a nested dict (zenoh config paths)."""
+    out: list[tuple[str, object]] = []
+    for key, value in tree.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict) and value:
+            out += _leaves(value, path + "/")
+        else:
+            out.append((path, value))
+    return out
 
 
 def client_config(

@@ -2,6 +2,10 @@
 
 Run it as ``python -m bus.router --listen tcp/127.0.0.1:7447`` (console script entry point
 ``bus.router:main``). It serves until SIGTERM or SIGINT, then closes and exits 0.
+
+It accepts the subset of ``zenohd``'s flags that docker-compose.yml gives the ``zenohd``
+service (``-c/--config FILE``, ``-l/--listen ENDPOINT``, ``--no-multicast-scouting``), so the
+same command line and the same mounted JSON5 file run either router (tests/deploy).
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 
 import zenoh
 
@@ -21,18 +26,21 @@ log = logging.getLogger("bus.router")
 
 
 def run_router(
-    listen: str,
+    listen: str | None,
     stop_event: threading.Event,
     *,
     extra: dict | None = None,
     ready: threading.Event | None = None,
+    file: str | Path | None = None,
 ) -> None:
     """Serve a router session on ``listen`` until ``stop_event`` is set.
 
-    ``extra`` is merged into the router config (e.g. access control); ``ready`` is set once
+    ``extra`` is merged into the router config (e.g. access control); ``file`` is a zenohd
+    JSON5 config to start from (``listen`` None keeps its endpoints); ``ready`` is set once
     the router listens. Raises ``zenoh.ZError`` if the endpoint cannot be opened.
     """
-    session = zenoh.open(router_config(listen, extra=extra))
+    session = zenoh.open(router_config(listen, extra=extra, file=file))
+    listen = listen or f"the endpoints of {file}"
     try:
         log.info("zenoh router %s listening on %s", session.zid(), listen)
         if ready is not None:
@@ -46,9 +54,18 @@ def run_router(
 def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="bus.router", description=__doc__.splitlines()[0])
     p.add_argument(
+        "-l",
         "--listen",
-        default=DEFAULT_ENDPOINT,
-        help=f"zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})",
+        default=None,
+        help=f"zenoh endpoint to listen on (default: the --config file's, else {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "-c", "--config", type=Path, default=None, help="a zenohd JSON5 config file to start from"
+    )
+    p.add_argument(
+        "--no-multicast-scouting",
+        action="store_true",
+        help="accepted for zenohd compatibility; multicast scouting is always off here",
     )
     p.add_argument("--log-level", default="INFO", help="python log level (default INFO)")
     return p.parse_args(argv)
@@ -57,6 +74,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: run the router until SIGTERM/SIGINT; 0 on a clean stop."""
     args = _parse(argv)
+    if args.listen is None and args.config is None:
+        args.listen = DEFAULT_ENDPOINT
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
@@ -75,7 +94,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def serve() -> None:
         try:
-            run_router(args.listen, stop)
+            run_router(args.listen, stop, file=args.config)
         except BaseException as exc:  # reported below, the thread must not die silently
             errors.append(exc)
             stop.set()
@@ -86,10 +105,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         pass
     worker.join(timeout=10)
     if errors:
-        log.error("router on %s failed: %s", args.listen, errors[0])
+        log.error("router on %s failed: %s", args.listen or args.config, errors[0])
         return 1
     if worker.is_alive():
-        log.error("router on %s did not stop within 10 s", args.listen)
+        log.error("router on %s did not stop within 10 s", args.listen or args.config)
         return 1
     return 0
 

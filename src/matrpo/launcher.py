@@ -9,6 +9,10 @@ It shows a progress bar over iterations (from ``<run-dir>/env_server/returns.jso
 everything on Ctrl-C, on a failed process or after ``--timeout-s``, and on success writes
 ``<run-dir>/learning_curve.png``. All keys of the run live under ``matrpo/<run_id>/``.
 
+With ``--write-config`` it only resolves and writes ``<run-dir>/config.json`` and exits 0:
+the first step of a run whose processes are started one by one elsewhere (docker-compose.yml's
+``config`` service, or one process per host), each of them given ``--config`` that file.
+
 Exit codes: 0 success; 1 a process failed, the router did not come up, or the timeout passed;
 2 bad arguments; 130 Ctrl-C (SIGINT); 143 SIGTERM.
 """
@@ -117,6 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--grace-s", type=float, default=10.0,
                    help="on stop, wait this long after SIGTERM before SIGKILL")  # fmt: skip
     g.add_argument("--log-level", default="INFO", help="python log level of every process")
+    g.add_argument("--write-config", action="store_true", help="only write <run-dir>/config.json "
+                   "and exit (start the processes yourself, e.g. docker-compose)")  # fmt: skip
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -481,6 +487,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.connect and args.listen:
         parser.error("give --listen (embedded router) or --connect (external), not both")
     args.run_dir.mkdir(parents=True, exist_ok=True)
+    if args.write_config:
+        path = args.run_dir.resolve() / "config.json"
+        cfg.save(path)
+        tqdm.write(f"matrpo-run: wrote {path} (key prefix matrpo/{cfg.run_id}/, "
+                   f"{cfg.agents} agents, mode {cfg.mode})", file=sys.stdout)  # fmt: skip
+        return 0
     _setup_logging(args.log_level, args.run_dir)
     previous = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
     try:

@@ -1,0 +1,107 @@
+# A MATRPO run as containers: a zenohd router, a one-shot `config` step, the env server and
+# N = 3 agents (one image, built from ./Dockerfile). Every client reaches the router through its
+# explicit endpoint tcp/zenohd:7447; multicast scouting is off everywhere.
+#
+#   docker compose up --build --exit-code-from env_server     # train; stops when it is done
+#   docker compose down                                       # remove the containers
+#
+# Variables (shell or .env): MATRPO_ITERATIONS, MATRPO_EPISODES, MATRPO_STEPS,
+# MATRPO_ADMM_ACTIVATIONS, MATRPO_SEED, MATRPO_AGENTS (must equal the number of agent_<q>
+# services), MATRPO_TOPOLOGY, MATRPO_RUN_ID, MATRPO_RUN_VOLUME (a named volume, default `run`,
+# or a host directory), ZENOH_PUBLISH (host address:port the router is published on).
+# Adding an agent: see README, "docker-compose and many hosts".
+# tests/deploy/test_compose.py runs each service's command below as a local process.
+
+x-matrpo: &matrpo
+  image: matrpo-bus:local
+  build:
+    context: .
+    dockerfile: Dockerfile
+  volumes:
+    - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+  environment:
+    PYTHONUNBUFFERED: "1"
+    # one torch thread per process: N + 1 processes share the host's cores
+    OMP_NUM_THREADS: "1"
+
+# The services that join the run wait for the config step and for the router container;
+# their zenoh sessions retry the router for start_timeout_s (RunConfig) while it comes up.
+x-client: &client
+  <<: *matrpo
+  depends_on:
+    config:
+      condition: service_completed_successfully
+    zenohd:
+      condition: service_started
+
+services:
+  zenohd:
+    image: eclipse/zenoh:1.10.2 # the router, same release as the eclipse-zenoh Python package
+    init: true
+    command:
+      - --config
+      - /etc/zenoh/zenohd.json5
+      - --listen
+      - tcp/0.0.0.0:7447
+      - --no-multicast-scouting
+    volumes:
+      # TODO(issue 7, auth): the access-control config written by the policy generator
+      # replaces this file; it stays the router's only config file.
+      - ./deploy/zenohd.json5:/etc/zenoh/zenohd.json5:ro
+    environment:
+      RUST_LOG: ${RUST_LOG:-info}
+    ports:
+      # only for processes outside this compose project (other hosts, a monitor)
+      - ${ZENOH_PUBLISH:-127.0.0.1:7447}:7447
+
+  # Resolves the run configuration once and writes /matrpo/run/config.json for every process.
+  config:
+    <<: *matrpo
+    command:
+      - python
+      - -m
+      - matrpo.launcher
+      - --write-config
+      - --run-dir
+      - /matrpo/run
+      - --run-id
+      - ${MATRPO_RUN_ID:-compose}
+      - --task
+      - navigation
+      - --agents
+      - ${MATRPO_AGENTS:-3}
+      - --topology
+      - ${MATRPO_TOPOLOGY:-ring}
+      - --iterations
+      - ${MATRPO_ITERATIONS:-20}
+      - --episodes
+      - ${MATRPO_EPISODES:-20}
+      - --steps
+      - ${MATRPO_STEPS:-100}
+      - --admm-activations
+      - ${MATRPO_ADMM_ACTIVATIONS:-30}
+      - --seed
+      - ${MATRPO_SEED:-0}
+
+  env_server:
+    <<: *client
+    command: [python, -m, env_server.server, --config, /matrpo/run/config.json,
+              --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
+
+  agent_0:
+    <<: *client
+    command: [python, -m, agent_node.process, --id, "0", --config, /matrpo/run/config.json,
+              --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
+
+  agent_1:
+    <<: *client
+    command: [python, -m, agent_node.process, --id, "1", --config, /matrpo/run/config.json,
+              --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
+
+  agent_2:
+    <<: *client
+    command: [python, -m, agent_node.process, --id, "2", --config, /matrpo/run/config.json,
+              --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
+
+volumes:
+  run: {}

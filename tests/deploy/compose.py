@@ -1,0 +1,375 @@
+"""Run docker-compose.yml without Docker: each service's command as a local process.
+
+No Docker engine runs on these machines, so the deploy tests read the compose file the way
+Compose would (variable interpolation, YAML merge keys, ``depends_on``), then turn each
+service into one process:
+
+- the ``eclipse/zenoh`` router becomes the Python router ``python -m bus.router`` with the very
+  same arguments (it accepts zenohd's ``--config``, ``--listen`` and ``--no-multicast-scouting``);
+- a service built from ./Dockerfile runs its command with ``python`` = this interpreter;
+- ``tcp/<service>:<port>`` and ``tcp/0.0.0.0:<port>`` endpoints go to the address the test
+  runs that service at (127.0.0.1 or a network namespace's) and a port the test picks; a client
+  endpoint naming a service or a port nobody listens on is an error, as are published ports
+  that no listener has;
+- paths under a volume's mount point go to a host directory (a temporary directory for a
+  named volume, the repository file for a bind mount); any other absolute path is an error.
+
+Strict on purpose: a typo in the compose file (a flag, a port, a path, a variable) fails here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+COMPOSE_FILE = ROOT / "docker-compose.yml"
+ROUTER_IMAGE = "eclipse/zenoh"
+
+NAME = r"[A-Za-z_][A-Za-z0-9_]*"
+VARIABLE = re.compile(r"\$(?:\$|\{(?P<braced>[^}]*)\}|(?P<plain>" + NAME + "))")
+ENDPOINT = re.compile(r"tcp/(?P<host>\[[^\]]*\]|[^:/]+):(?P<port>\d+)")
+WILDCARD_HOSTS = ("0.0.0.0", "[::]")
+
+
+class ComposeError(ValueError):
+    """The compose file asks for something that could not work (or that we cannot mirror)."""
+
+
+# ---------------------------------------------------------------------- reading
+
+
+def interpolate(text: str, env: Mapping[str, str]) -> str:
+    """Compose's ``$VAR``, ``${VAR}``, ``${VAR:-default}``, ``${VAR-default}``, ``$$``.
+
+    Stricter than Compose: an unset variable without a default is an error, not "".
+    """
+
+    def one(m: re.Match) -> str:
+        if m.group(0) == "$$":
+            return "$"
+        expr = m.group("plain") or m.group("braced")
+        if re.fullmatch(NAME, expr):
+            if expr not in env:
+                raise ComposeError(f"variable {expr} is not set and has no default")
+            return env[expr]
+        for op in (":-", "-"):
+            name, sep, default = expr.partition(op)
+            if sep and re.fullmatch(NAME, name):
+                if op == ":-":
+                    return env.get(name) or default
+                return env.get(name, default)
+        raise ComposeError(f"unsupported interpolation ${{{expr}}}")
+
+    return VARIABLE.sub(one, text)
+
+
+def _substitute(node: Any, env: Mapping[str, str]) -> Any:
+    if isinstance(node, str):
+        return interpolate(node, env)
+    if isinstance(node, list):
+        return [_substitute(x, env) for x in node]
+    if isinstance(node, dict):
+        return {k: _substitute(v, env) for k, v in node.items()}
+    return node
+
+
+def load(path: Path = COMPOSE_FILE, variables: Mapping[str, str] | None = None) -> dict:
+    """The compose file with YAML anchors/merge keys resolved and variables substituted."""
+    data = yaml.safe_load(Path(path).read_text())
+    if not isinstance(data, dict) or not isinstance(data.get("services"), dict):
+        raise ComposeError(f"{path}: no services")
+    return _substitute(data, dict(variables or {}))
+
+
+def command_of(service: dict) -> list[str]:
+    cmd = service.get("command")
+    if isinstance(cmd, str):
+        raise ComposeError("give commands as lists (no shell word splitting to mirror)")
+    if not isinstance(cmd, list) or not cmd:
+        raise ComposeError(f"no command: {service}")
+    return [str(x) for x in cmd]
+
+
+def environment_of(service: dict) -> dict[str, str]:
+    env = service.get("environment") or {}
+    if isinstance(env, list):
+        env = dict(item.split("=", 1) for item in env)
+    return {str(k): str(v) for k, v in env.items()}
+
+
+def dependencies(service: dict) -> dict[str, str]:
+    """``depends_on`` as {service: condition} (the short list form means service_started)."""
+    deps = service.get("depends_on") or {}
+    if isinstance(deps, list):
+        return dict.fromkeys(deps, "service_started")
+    return {name: (spec or {}).get("condition", "service_started") for name, spec in deps.items()}
+
+
+def is_router(service: dict) -> bool:
+    return str(service.get("image", "")).split(":")[0] == ROUTER_IMAGE
+
+
+def container_ports(service: dict) -> list[int]:
+    """The container side of each ``ports`` entry ("[ip:]host:container[/tcp]")."""
+    out = []
+    for entry in service.get("ports") or []:
+        text = str(entry).split("/")[0]
+        out.append(int(text.rsplit(":", 1)[-1]))
+    return out
+
+
+def start_order(services: dict[str, dict]) -> list[str]:
+    """The services in an order that respects depends_on (a cycle or a missing one fails)."""
+    order: list[str] = []
+    visiting: set[str] = set()
+
+    def visit(name: str) -> None:
+        if name in order:
+            return
+        if name not in services:
+            raise ComposeError(f"depends_on names an unknown service {name!r}")
+        if name in visiting:
+            raise ComposeError(f"depends_on cycle through {name!r}")
+        visiting.add(name)
+        for dep in dependencies(services[name]):
+            visit(dep)
+        visiting.discard(name)
+        order.append(name)
+
+    for name in services:
+        visit(name)
+    return order
+
+
+# ---------------------------------------------------------------------- translating
+
+
+@dataclass
+class Process:
+    """One compose service as a local process."""
+
+    name: str
+    argv: list[str]
+    env: dict[str, str]
+    daemon: bool
+    """the router: serves until stopped; every other process must exit 0 by itself."""
+    one_shot: bool
+    """some service waits for it to complete successfully before starting."""
+    host: str
+    """the address it runs at (the service's hostname translated)."""
+    listens: list[int] = field(default_factory=list)
+    """container ports it listens on."""
+
+
+def _mounts(service: dict, volumes: dict, compose_dir: Path, volume_dirs: dict) -> dict[str, Path]:
+    out = {}
+    for entry in service.get("volumes") or []:
+        parts = str(entry).split(":")
+        if len(parts) not in (2, 3):
+            raise ComposeError(f"volume entry {entry!r}: expected source:target[:mode]")
+        source, target = parts[0], parts[1]
+        if source.startswith((".", "/", "~")):
+            host = (compose_dir / source).resolve()
+            if not host.exists():
+                raise ComposeError(f"bind mount source {source} does not exist")
+        elif source in volumes:
+            host = volume_dirs[source]
+        else:
+            raise ComposeError(f"volume {source!r} is not declared under top-level volumes")
+        out[target.rstrip("/")] = host
+    return out
+
+
+def _translate_path(arg: str, mounts: dict[str, Path], where: str) -> str:
+    for target in sorted(mounts, key=len, reverse=True):
+        if arg == target or arg.startswith(target + "/"):
+            return str(mounts[target]) + arg[len(target) :]
+    raise ComposeError(f"{where}: path {arg} is on no volume of the service")
+
+
+def plan(
+    compose: dict,
+    *,
+    host_of: Callable[[str], str],
+    port_of: Callable[[str, int], int],
+    volume_dirs: Mapping[str, Path],
+    compose_dir: Path = ROOT,
+    python: str = sys.executable,
+) -> list[Process]:
+    """Every service as a Process, in start order.
+
+    ``host_of(service)`` is the address the test runs the service at; ``port_of(service, p)``
+    the port that stands for container port ``p`` of that service.
+    """
+    services: dict[str, dict] = compose["services"]
+    volumes = compose.get("volumes") or {}
+    missing = [v for v in volumes if v not in volume_dirs]
+    if missing:
+        raise ComposeError(f"no host directory for volumes {missing}")
+    awaited = {
+        dep
+        for s in services.values()
+        for dep, cond in dependencies(s).items()
+        if cond == "service_completed_successfully"
+    }
+    # first pass: who listens on which container port (endpoints on a wildcard host)
+    listens: dict[str, list[int]] = {}
+    for name, svc in services.items():
+        for arg in command_of(svc):
+            m = ENDPOINT.fullmatch(arg)
+            if m and m["host"] in WILDCARD_HOSTS:
+                listens.setdefault(name, []).append(int(m["port"]))
+        for port in container_ports(svc):
+            if port not in listens.get(name, []):
+                raise ComposeError(f"{name} publishes container port {port}, nothing listens")
+
+    processes = []
+    for name in start_order(services):
+        svc = services[name]
+        mounts = _mounts(svc, volumes, compose_dir, dict(volume_dirs))
+        argv = []
+        for arg in command_of(svc):
+            m = ENDPOINT.fullmatch(arg)
+            if m:
+                host, port = m["host"], int(m["port"])
+                if host in WILDCARD_HOSTS:
+                    arg = f"tcp/{host_of(name)}:{port_of(name, port)}"
+                elif host in services:
+                    if port not in listens.get(host, []):
+                        raise ComposeError(
+                            f"{name} connects to {host}:{port}, but {host} listens on "
+                            f"{listens.get(host, [])}"
+                        )
+                    arg = f"tcp/{host_of(host)}:{port_of(host, port)}"
+                else:
+                    raise ComposeError(f"{name}: endpoint {arg} names no service")
+            elif arg.startswith("/"):
+                arg = _translate_path(arg, mounts, name)
+            argv.append(arg)
+        if is_router(svc):
+            argv = [python, "-m", "bus.router", *argv]
+        elif "build" in svc:
+            if argv[0] != "python":
+                raise ComposeError(f"{name}: the image's commands start with python, got {argv}")
+            argv = [python, *argv[1:]]
+        else:
+            raise ComposeError(f"{name}: neither the router image nor built from the Dockerfile")
+        processes.append(
+            Process(
+                name,
+                argv,
+                environment_of(svc),
+                daemon=is_router(svc),
+                one_shot=name in awaited,
+                host=host_of(name),
+                listens=listens.get(name, []),
+            )
+        )
+    return processes
+
+
+# ---------------------------------------------------------------------- running
+
+
+def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """SIGTERM the process group, SIGKILL after ``grace_s``; reap it."""
+    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
+        if proc.poll() is not None:
+            break
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(timeout=wait_s)
+        except subprocess.TimeoutExpired:
+            continue
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)  # anything the leader left behind in its group
+
+
+@dataclass
+class Outcome:
+    codes: dict[str, int | None]
+    logs: dict[str, Path]
+
+    def tail(self, name: str, lines: int = 30) -> str:
+        text = self.logs[name].read_text(errors="replace").splitlines()
+        return f"--- {name} (exit {self.codes.get(name)}) ---\n" + "\n".join(text[-lines:])
+
+    def report(self) -> str:
+        return "\n".join(self.tail(n) for n in self.logs)
+
+
+def run(
+    processes: list[Process],
+    log_dir: Path,
+    *,
+    timeout_s: float,
+    prefix: Callable[[Process], list[str]] = lambda p: [],
+    base_env: Mapping[str, str] | None = None,
+    stop_on_failure: bool = True,
+) -> Outcome:
+    """Start the processes in order (one-shot ones run to completion first) and wait, bounded
+    by ``timeout_s`` in total, until every non-daemon one exits; then stop the daemons.
+
+    Every process is stopped in ``finally``, whatever happens. A failed one-shot, a dead
+    daemon or (``stop_on_failure``) any process exiting non-zero ends the wait early.
+    """
+    log_dir.mkdir(parents=True, exist_ok=True)
+    env0 = dict(base_env if base_env is not None else os.environ)
+    started: dict[str, subprocess.Popen] = {}
+    logs: dict[str, Path] = {}
+    codes: dict[str, int | None] = {}
+    deadline = time.monotonic() + timeout_s
+    try:
+        for p in processes:
+            logs[p.name] = log_dir / f"{p.name}.log"
+            with open(logs[p.name], "wb") as out:
+                started[p.name] = subprocess.Popen(
+                    [*prefix(p), *p.argv],
+                    env={**env0, **p.env},
+                    stdin=subprocess.DEVNULL,
+                    stdout=out,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )
+            if p.one_shot:
+                try:
+                    codes[p.name] = started[p.name].wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    codes[p.name] = None
+                if codes[p.name] != 0:
+                    return Outcome(codes, logs)
+        jobs = [p.name for p in processes if not p.daemon and not p.one_shot]
+        while time.monotonic() < deadline:
+            for name in jobs:
+                codes[name] = started[name].poll()
+            if all(codes[n] is not None for n in jobs):
+                break
+            if stop_on_failure and any(codes[n] for n in jobs):
+                break
+            if any(started[p.name].poll() is not None for p in processes if p.daemon):
+                break  # the router died: nothing can finish
+            time.sleep(0.2)
+        for name in jobs:
+            codes[name] = started[name].poll()
+    finally:
+        for name in reversed(list(started)):
+            stop(started[name])
+        for p in processes:
+            if p.daemon and p.name in started:
+                codes[p.name] = started[p.name].returncode
+    return Outcome(codes, logs)

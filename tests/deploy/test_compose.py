@@ -1,0 +1,229 @@
+"""docker-compose.yml, exercised without Docker: each service's command (with its variables,
+endpoints, ports, volumes and environment) runs as a local process on 127.0.0.1, the zenohd
+router replaced by the Python router given the same arguments and the same mounted config
+file; a short training completes and leaves its outputs in the run-volume directory."""
+
+from __future__ import annotations
+
+import copy
+import json
+import re
+import subprocess
+import sys
+from importlib.metadata import version
+
+import pytest
+import torch
+
+from agent_node.inprocess import train_inprocess
+from matrpo.config import RunConfig
+from tests.procs import free_port, leftovers, port_open, wait_until
+
+from . import compose
+from .compose import ComposeError
+
+SHORT = {  # a short training: 2 tiny iterations
+    "MATRPO_ITERATIONS": "2",
+    "MATRPO_EPISODES": "4",
+    "MATRPO_STEPS": "20",
+    "MATRPO_ADMM_ACTIVATIONS": "6",
+    "MATRPO_SEED": "5",
+    "MATRPO_RUN_ID": "compose-test",
+}
+RUN_TIMEOUT_S = 180.0
+RUN_MOUNT = "/matrpo/run"
+
+
+def local_plan(data, tmp_path):
+    ports: dict[tuple[str, int], int] = {}
+
+    def port_of(service, port):
+        return ports.setdefault((service, port), free_port())
+
+    volume_dirs = {name: tmp_path / f"volume-{name}" for name in data.get("volumes") or {}}
+    for d in volume_dirs.values():
+        d.mkdir()
+    processes = compose.plan(
+        data, host_of=lambda _name: "127.0.0.1", port_of=port_of, volume_dirs=volume_dirs
+    )
+    return processes, volume_dirs
+
+
+def agent_services(data):
+    """{service: agent id} of the services that run agent_node.process."""
+    out = {}
+    for name, svc in data["services"].items():
+        cmd = compose.command_of(svc)
+        if "agent_node.process" in cmd:
+            out[name] = int(cmd[cmd.index("--id") + 1])
+    return out
+
+
+def test_compose_services_run_as_local_processes_and_train(tmp_path):
+    data = compose.load(variables=SHORT)
+    processes, volume_dirs = local_plan(data, tmp_path)
+    by_name = {p.name: p for p in processes}
+    assert set(by_name) == {"zenohd", "config", "env_server", "agent_0", "agent_1", "agent_2"}
+    # the router is the official image at the installed Python package's release
+    image = data["services"]["zenohd"]["image"]
+    assert image == f"eclipse/zenoh:{version('eclipse-zenoh')}", image
+    router = by_name["zenohd"]
+    assert router.daemon and by_name["config"].one_shot
+    assert str(compose.ROOT / "deploy" / "zenohd.json5") in router.argv
+
+    outcome = compose.run(processes, tmp_path / "logs", timeout_s=RUN_TIMEOUT_S)
+    try:
+        assert all(outcome.codes[p.name] == 0 for p in processes), outcome.report()
+        run_dir = volume_dirs["run"]
+        cfg = RunConfig.load(run_dir / "config.json")
+        # the compose variables reached the config step
+        assert (cfg.run_id, cfg.iterations, cfg.episodes, cfg.steps, cfg.seed) == (
+            "compose-test", 2, 4, 20, 5
+        )  # fmt: skip
+        assert cfg.update.admm_activations == 6
+        assert cfg.agents == len(agent_services(data)) == 3
+        rows = [json.loads(x) for x in (run_dir / "env_server" / "returns.jsonl").open()]
+        assert [r["iteration"] for r in rows] == [0, 1]
+        # the processes trained exactly the in-process reference run of that config
+        torch.set_num_threads(1)
+        reference = train_inprocess(cfg)
+        for q in range(cfg.agents):
+            metrics = (run_dir / f"agent_{q}" / "metrics.jsonl").read_text().splitlines()
+            assert len(metrics) == 2
+            state = torch.load(run_dir / f"agent_{q}" / "checkpoint.pt", weights_only=False)
+            assert state["iteration"] == 2
+            theta = torch.cat([t.reshape(-1) for t in state["policy"].values()])
+            assert torch.allclose(theta, reference[q].theta, atol=1e-5, rtol=0), q
+    finally:
+        assert leftovers(str(tmp_path)) == []
+
+
+def test_agent_services_match_the_number_of_agents():
+    data = compose.load(variables={})
+    ids = agent_services(data)
+    cmd = compose.command_of(data["services"]["config"])
+    assert sorted(ids.values()) == list(range(int(cmd[cmd.index("--agents") + 1])))
+    assert [f"agent_{q}" for q in sorted(ids.values())] == sorted(ids)
+
+
+def test_defaults_give_a_plan_without_variables(tmp_path):
+    """Every variable has a default: `docker compose up` works with none set."""
+    processes, _ = local_plan(compose.load(variables={}), tmp_path)
+    config = next(p for p in processes if p.name == "config")
+    assert config.argv[config.argv.index("--iterations") + 1] == "20"
+
+
+def test_unset_variable_without_default_is_an_error():
+    with pytest.raises(ComposeError, match="NOPE"):
+        compose.interpolate("a ${NOPE} b", {})
+    assert compose.interpolate("${A:-x}/${A-y}/$$/${B}", {"A": "", "B": "b"}) == "x//$/b"
+
+
+def _mutated(edit):
+    data = copy.deepcopy(compose.load(variables=SHORT))
+    edit(data["services"])
+    return data
+
+
+def _replace(cmd, old, new):
+    return [re.sub(old, new, x) for x in cmd]
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        # a client pointed at a port the router does not listen on
+        (
+            lambda s: s["agent_1"].update(
+                command=_replace(s["agent_1"]["command"], "7447", "7448")
+            ),
+            "agent_1 connects to zenohd:7448",
+        ),
+        # a wrong service name in an endpoint
+        (
+            lambda s: s["env_server"].update(
+                command=_replace(s["env_server"]["command"], "zenohd", "zenoh")
+            ),
+            "names no service",
+        ),
+        # the router published on a port it does not listen on
+        (lambda s: s["zenohd"].update(ports=["127.0.0.1:7447:7450"]), "publishes container port"),
+        # the run directory outside the volume
+        (
+            lambda s: s["agent_0"].update(
+                command=_replace(s["agent_0"]["command"], "^/matrpo/run$", "/matrpo/runs")
+            ),
+            "on no volume",
+        ),
+        # an undeclared volume
+        (lambda s: s["agent_2"].update(volumes=["other:/matrpo/run"]), "not declared"),
+    ],
+)
+def test_wrong_compose_wiring_is_refused(tmp_path, edit, match):
+    with pytest.raises(ComposeError, match=match):
+        local_plan(_mutated(edit), tmp_path)
+
+
+def test_wrong_flag_fails_its_process(tmp_path):
+    """A flag the program does not know makes that service exit non-zero (argparse: 2)."""
+
+    def edit(services):
+        cmd = services["env_server"]["command"]
+        services["env_server"]["command"] = _replace(cmd, "^--run-dir$", "--rundir")
+        services["zenohd"]["command"] = _replace(
+            services["zenohd"]["command"], "^--listen$", "--listn"
+        )
+
+    processes, _ = local_plan(_mutated(edit), tmp_path)
+    keep = [p for p in processes if p.name in ("zenohd", "env_server")]
+    for p in keep:
+        p.one_shot = False
+        p.daemon = False
+    outcome = compose.run(keep, tmp_path / "logs", timeout_s=60, stop_on_failure=False)
+    assert outcome.codes["env_server"] == 2, outcome.report()
+    assert outcome.codes["zenohd"] == 2, outcome.report()
+    assert "required: --run-dir" in outcome.logs["env_server"].read_text()
+    assert "unrecognized arguments: --listn" in outcome.logs["zenohd"].read_text()
+    assert leftovers(str(tmp_path)) == []
+
+
+def test_dockerfile_installs_cpu_torch_then_the_project():
+    text = (compose.ROOT / "Dockerfile").read_text()
+    steps = [line.split()[0] for line in text.splitlines() if line and line[0].isupper()]
+    assert steps[0] == "FROM" and "FROM python:3.11-slim" in text
+    torch_at = text.index("--index-url https://download.pytorch.org/whl/cpu")
+    assert torch_at < text.index("RUN pip install .")
+    for line in text.splitlines():
+        if line.startswith("COPY "):
+            for src in line.split()[1:-1]:
+                assert (compose.ROOT / src).exists(), src
+    data = compose.load(variables={})
+    for name, svc in data["services"].items():
+        if "build" in svc:
+            assert svc["build"]["dockerfile"] == "Dockerfile", name
+            assert any(v.endswith(":" + RUN_MOUNT) for v in svc["volumes"]), name
+
+
+def test_python_router_takes_its_endpoints_from_the_config_file(tmp_path):
+    """Like zenohd: without --listen the router listens where the --config file says; a file
+    zenoh cannot parse fails the router (exit 1)."""
+    port = free_port()
+    good = tmp_path / "router.json5"
+    good.write_text(f'{{ // comment\n  listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }},\n}}\n')
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ listen: { endpoints: [")
+    procs: dict[str, subprocess.Popen] = {}
+    try:
+        for name, path in (("good", good), ("bad", bad)):
+            procs[name] = subprocess.Popen(
+                [sys.executable, "-m", "bus.router", "-c", str(path)],
+                start_new_session=True,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        assert wait_until(lambda: port_open(port), 20)
+        assert procs["bad"].wait(timeout=20) == 1
+    finally:
+        for proc in procs.values():
+            compose.stop(proc)
+    assert procs["good"].returncode == 0  # a clean stop on SIGTERM
