@@ -20,6 +20,7 @@ Strict on purpose: a typo in the compose file (a flag, a port, a path, a variabl
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 import signal
@@ -31,7 +32,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 import yaml
+
+from agent_node.inprocess import train_inprocess
+from matrpo.config import RunConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE_FILE = ROOT / "docker-compose.yml"
@@ -373,3 +378,49 @@ def run(
             if p.daemon and p.name in started:
                 codes[p.name] = started[p.name].returncode
     return Outcome(codes, logs)
+
+
+# ---------------------------------------------------------------------- checking a run
+
+SHORT = {  # compose variables for a short training: 2 tiny iterations
+    "MATRPO_ITERATIONS": "2",
+    "MATRPO_EPISODES": "4",
+    "MATRPO_STEPS": "20",
+    "MATRPO_ADMM_ACTIVATIONS": "6",
+    "MATRPO_SEED": "5",
+    "MATRPO_RUN_ID": "compose-test",
+}
+
+
+def agent_services(compose_data: dict) -> dict[str, int]:
+    """{service: agent id} of the services that run agent_node.process."""
+    out = {}
+    for name, svc in compose_data["services"].items():
+        cmd = command_of(svc)
+        if "agent_node.process" in cmd:
+            out[name] = int(cmd[cmd.index("--id") + 1])
+    return out
+
+
+def check_short_training(run_dir: Path, compose_data: dict) -> None:
+    """The run directory holds the SHORT training of every agent service, and its agents'
+    parameters are those of the in-process reference run of the same config."""
+    cfg = RunConfig.load(run_dir / "config.json")
+    # the compose variables reached the config step
+    assert (cfg.run_id, cfg.iterations, cfg.episodes, cfg.steps, cfg.seed) == (
+        "compose-test", 2, 4, 20, 5
+    )  # fmt: skip
+    assert cfg.update.admm_activations == 6
+    assert cfg.agents == len(agent_services(compose_data))
+    rows = [json.loads(x) for x in (run_dir / "env_server" / "returns.jsonl").open()]
+    assert [r["iteration"] for r in rows] == [0, 1]
+    torch.set_num_threads(1)
+    reference = train_inprocess(cfg)
+    for q in range(cfg.agents):
+        metrics = (run_dir / f"agent_{q}" / "metrics.jsonl").read_text().splitlines()
+        assert len(metrics) == 2, q
+        state = torch.load(run_dir / f"agent_{q}" / "checkpoint.pt", weights_only=False)
+        assert state["iteration"] == 2
+        theta = torch.cat([t.reshape(-1) for t in state["policy"].values()])
+        assert torch.allclose(theta, reference[q].theta, atol=1e-5, rtol=0), q
+        assert not torch.equal(theta, torch.zeros_like(theta))

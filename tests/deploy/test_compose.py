@@ -6,30 +6,18 @@ file; a short training completes and leaves its outputs in the run-volume direct
 from __future__ import annotations
 
 import copy
-import json
 import re
 import subprocess
 import sys
 from importlib.metadata import version
 
 import pytest
-import torch
 
-from agent_node.inprocess import train_inprocess
-from matrpo.config import RunConfig
 from tests.procs import free_port, leftovers, port_open, wait_until
 
 from . import compose
-from .compose import ComposeError
+from .compose import SHORT, ComposeError, agent_services, check_short_training
 
-SHORT = {  # a short training: 2 tiny iterations
-    "MATRPO_ITERATIONS": "2",
-    "MATRPO_EPISODES": "4",
-    "MATRPO_STEPS": "20",
-    "MATRPO_ADMM_ACTIVATIONS": "6",
-    "MATRPO_SEED": "5",
-    "MATRPO_RUN_ID": "compose-test",
-}
 RUN_TIMEOUT_S = 180.0
 RUN_MOUNT = "/matrpo/run"
 
@@ -49,16 +37,6 @@ def local_plan(data, tmp_path):
     return processes, volume_dirs
 
 
-def agent_services(data):
-    """{service: agent id} of the services that run agent_node.process."""
-    out = {}
-    for name, svc in data["services"].items():
-        cmd = compose.command_of(svc)
-        if "agent_node.process" in cmd:
-            out[name] = int(cmd[cmd.index("--id") + 1])
-    return out
-
-
 def test_compose_services_run_as_local_processes_and_train(tmp_path):
     data = compose.load(variables=SHORT)
     processes, volume_dirs = local_plan(data, tmp_path)
@@ -74,26 +52,8 @@ def test_compose_services_run_as_local_processes_and_train(tmp_path):
     outcome = compose.run(processes, tmp_path / "logs", timeout_s=RUN_TIMEOUT_S)
     try:
         assert all(outcome.codes[p.name] == 0 for p in processes), outcome.report()
-        run_dir = volume_dirs["run"]
-        cfg = RunConfig.load(run_dir / "config.json")
-        # the compose variables reached the config step
-        assert (cfg.run_id, cfg.iterations, cfg.episodes, cfg.steps, cfg.seed) == (
-            "compose-test", 2, 4, 20, 5
-        )  # fmt: skip
-        assert cfg.update.admm_activations == 6
-        assert cfg.agents == len(agent_services(data)) == 3
-        rows = [json.loads(x) for x in (run_dir / "env_server" / "returns.jsonl").open()]
-        assert [r["iteration"] for r in rows] == [0, 1]
-        # the processes trained exactly the in-process reference run of that config
-        torch.set_num_threads(1)
-        reference = train_inprocess(cfg)
-        for q in range(cfg.agents):
-            metrics = (run_dir / f"agent_{q}" / "metrics.jsonl").read_text().splitlines()
-            assert len(metrics) == 2
-            state = torch.load(run_dir / f"agent_{q}" / "checkpoint.pt", weights_only=False)
-            assert state["iteration"] == 2
-            theta = torch.cat([t.reshape(-1) for t in state["policy"].values()])
-            assert torch.allclose(theta, reference[q].theta, atol=1e-5, rtol=0), q
+        assert len(agent_services(data)) == 3
+        check_short_training(volume_dirs["run"], data)
     finally:
         assert leftovers(str(tmp_path)) == []
 
@@ -111,6 +71,33 @@ def test_defaults_give_a_plan_without_variables(tmp_path):
     processes, _ = local_plan(compose.load(variables={}), tmp_path)
     config = next(p for p in processes if p.name == "config")
     assert config.argv[config.argv.index("--iterations") + 1] == "20"
+
+
+def test_run_volume_variable_binds_a_host_directory(tmp_path):
+    host_dir = tmp_path / "outputs"
+    host_dir.mkdir()
+    data = compose.load(variables={"MATRPO_RUN_VOLUME": str(host_dir)})
+    processes, _ = local_plan(data, tmp_path)
+    agent = next(p for p in processes if p.name == "agent_1")
+    assert agent.argv[agent.argv.index("--run-dir") + 1] == str(host_dir)
+
+
+@pytest.mark.slow
+def test_a_fourth_agent_as_the_readme_says(tmp_path):
+    """README: copy agent_2 to agent_3 with --id 3 and set MATRPO_AGENTS=4."""
+    data = compose.load(variables={**SHORT, "MATRPO_AGENTS": "4"})
+    agent_3 = copy.deepcopy(data["services"]["agent_2"])
+    cmd = agent_3["command"]
+    cmd[cmd.index("--id") + 1] = "3"
+    data["services"]["agent_3"] = agent_3
+    processes, volume_dirs = local_plan(data, tmp_path)
+    outcome = compose.run(processes, tmp_path / "logs", timeout_s=RUN_TIMEOUT_S)
+    try:
+        assert all(outcome.codes[p.name] == 0 for p in processes), outcome.report()
+        assert len(agent_services(data)) == 4
+        check_short_training(volume_dirs["run"], data)
+    finally:
+        assert leftovers(str(tmp_path)) == []
 
 
 def test_unset_variable_without_default_is_an_error():
