@@ -11,8 +11,9 @@ service into one process:
   runs that service at (127.0.0.1 or a network namespace's) and a port the test picks; a client
   endpoint naming a service or a port nobody listens on is an error, as are published ports
   that no listener has;
-- paths under a volume's mount point go to a host directory (a temporary directory for a
-  named volume, the repository file for a bind mount); any other absolute path is an error.
+- paths under a volume's mount point, in the command or the environment, go to a host
+  directory (a temporary directory for a named volume, the repository file for a bind
+  mount); any other absolute path is an error.
 
 Strict on purpose: a typo in the compose file (a flag, a port, a path, a variable) fails here.
 """
@@ -271,11 +272,16 @@ def plan(
             argv = [python, *argv[1:]]
         else:
             raise ComposeError(f"{name}: neither the router image nor built from the Dockerfile")
+        # container paths in the environment (e.g. a credentials file) move like arguments
+        env = {
+            k: _translate_path(v, mounts, f"{name} ${k}") if v.startswith("/") else v
+            for k, v in environment_of(svc).items()
+        }
         processes.append(
             Process(
                 name,
                 argv,
-                environment_of(svc),
+                env,
                 daemon=is_router(svc),
                 one_shot=name in awaited,
                 host=host_of(name),

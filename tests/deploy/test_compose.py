@@ -82,6 +82,15 @@ def test_run_volume_variable_binds_a_host_directory(tmp_path):
     assert agent.argv[agent.argv.index("--run-dir") + 1] == str(host_dir)
 
 
+def test_environment_paths_on_a_volume_are_translated(tmp_path):
+    def edit(services):
+        services["agent_0"]["environment"] = {"MATRPO_CREDENTIALS": "/matrpo/run/agent_0.json"}
+
+    processes, volume_dirs = local_plan(_mutated(edit), tmp_path)
+    agent = next(p for p in processes if p.name == "agent_0")
+    assert agent.env["MATRPO_CREDENTIALS"] == str(volume_dirs["run"] / "agent_0.json")
+
+
 @pytest.mark.slow
 def test_a_fourth_agent_as_the_readme_says(tmp_path):
     """README: copy agent_2 to agent_3 with --id 3 and set MATRPO_AGENTS=4."""
@@ -140,6 +149,11 @@ def _replace(cmd, old, new):
             lambda s: s["agent_0"].update(
                 command=_replace(s["agent_0"]["command"], "^/matrpo/run$", "/matrpo/runs")
             ),
+            "on no volume",
+        ),
+        # an environment path outside the volumes
+        (
+            lambda s: s["agent_0"]["environment"].update(MATRPO_CREDENTIALS="/secrets/a.json"),
             "on no volume",
         ),
         # an undeclared volume
