@@ -46,6 +46,7 @@ from bus import (
     scale_key,
     scale_total_key,
 )
+from bus.access import credentials_from_env
 from bus.schemas import Message
 from env_server import BatchedEnv
 from matrpo.config import RunConfig
@@ -337,7 +338,9 @@ def serve(argv: list[str] | None, role: str | None) -> int:
     if args.resume and checkpoint.exists():
         agent.load_state_dict(torch.load(checkpoint, weights_only=False))
         log.info("resumed from %s at iteration %d", checkpoint, agent.iteration)
-    bus = Bus.client(args.connect, name=name).open(retry_s=cfg.start_timeout_s)
+    # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
+    auth = credentials_from_env()
+    bus = Bus.client(args.connect, name=name, **auth).open(retry_s=cfg.start_timeout_s)
     with bus:
         proc = AgentProcess(cfg, args.run_dir, bus, agent_id, role)
         try:

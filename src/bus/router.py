@@ -2,11 +2,15 @@
 
 Run it as ``python -m bus.router --listen tcp/127.0.0.1:7447`` (console script entry point
 ``bus.router:main``). It serves until SIGTERM or SIGINT, then closes and exits 0.
+``--access FILE`` takes the ``transport/auth/usrpwd`` and ``access_control`` sections of a
+zenoh JSON5 config (e.g. the launcher's ``router_access.json5`` or a ``zenohd.json5`` written
+by ``matrpo-access``): clients must then authenticate and only reach the keys granted to them.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import sys
@@ -50,8 +54,27 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         default=DEFAULT_ENDPOINT,
         help=f"zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})",
     )
+    p.add_argument(
+        "--access",
+        default=None,
+        help="zenoh JSON5 config whose transport/auth/usrpwd and access_control sections "
+        "this router enforces (default: none, open router)",
+    )
     p.add_argument("--log-level", default="INFO", help="python log level (default INFO)")
     return p.parse_args(argv)
+
+
+def access_extra(path: str) -> dict:
+    """The ``transport/auth/usrpwd`` and ``access_control`` sections of the config at ``path``
+    (parsed and validated by zenoh itself, so JSON5 with comments works)."""
+    cfg = zenoh.Config.from_file(path)
+    usrpwd = {
+        k: v for k, v in json.loads(cfg.get_json("transport/auth/usrpwd")).items() if v is not None
+    }
+    extra: dict = {"access_control": json.loads(cfg.get_json("access_control"))}
+    if usrpwd:
+        extra["transport"] = {"auth": {"usrpwd": usrpwd}}
+    return extra
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -61,6 +84,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
     zenoh.try_init_log_from_env()
+    try:
+        extra = access_extra(args.access) if args.access else None
+    except (zenoh.ZError, OSError, ValueError) as exc:
+        log.error("cannot load access config %s: %s", args.access, exc)
+        return 1
+    if extra:
+        acl = extra["access_control"]
+        log.info("access control %s (default %s, %d rules); authentication %s",
+                 "on" if acl.get("enabled") else "off", acl.get("default_permission"),
+                 len(acl.get("rules") or []), "on" if "transport" in extra else "off")  # fmt: skip
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -75,7 +108,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def serve() -> None:
         try:
-            run_router(args.listen, stop)
+            run_router(args.listen, stop, extra=extra)
         except BaseException as exc:  # reported below, the thread must not die silently
             errors.append(exc)
             stop.set()

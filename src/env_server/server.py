@@ -39,6 +39,7 @@ from bus import (
     ctl_key,
     obs_key,
 )
+from bus.access import credentials_from_env
 from bus.schemas import SENDER, STALE, VALUE
 from env_server.batched import BatchedEnv, StepResult
 from matrpo.config import RunConfig
@@ -407,7 +408,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("cannot load config %s: %s", args.config, exc)
         return 1
     log.info("resolved config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
-    bus = Bus.client(args.connect, name="env_server")
+    # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
+    bus = Bus.client(args.connect, name="env_server", **credentials_from_env())
     try:
         bus.open(retry_s=min(10.0, cfg.start_timeout_s))
     except Exception as exc:

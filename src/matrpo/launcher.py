@@ -9,6 +9,13 @@ It shows a progress bar over iterations (from ``<run-dir>/env_server/returns.jso
 everything on Ctrl-C, on a failed process or after ``--timeout-s``, and on success writes
 ``<run-dir>/learning_curve.png``. All keys of the run live under ``matrpo/<run_id>/``.
 
+The embedded router authenticates every process with its own user name and a fresh random
+password and enforces an access policy generated from the topology (``bus.access``; README,
+"Security"): the credentials live in ``<run-dir>/credentials/`` (mode 0700, files 0600) and
+each child finds its file through ``$MATRPO_CREDENTIALS``, never on a command line.
+``--no-auth`` turns this off; with ``--connect``, ``--credentials DIR`` (from ``matrpo-access``)
+gives the processes their credentials for an external router that enforces them.
+
 Exit codes: 0 success; 1 a process failed, the router did not come up, or the timeout passed;
 2 bad arguments; 130 Ctrl-C (SIGINT); 143 SIGTERM.
 """
@@ -36,6 +43,8 @@ from typing import IO, Any
 
 from tqdm import tqdm
 
+from bus.access import CREDENTIALS_ENV, credentials_file
+from matrpo.access import write_run_access
 from matrpo.config import MODES, TASKS, RunConfig
 from matrpo.plots import plot_learning_curve, read_returns
 
@@ -112,6 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "tcp/127.0.0.1:7447 (default: a free port on 127.0.0.1)")  # fmt: skip
     g.add_argument("--connect", default=None, help="use the external Zenoh router at this "
                    "endpoint instead of starting one")  # fmt: skip
+    g.add_argument("--no-auth", action="store_true", help="embedded router without "
+                   "authentication and access control (e.g. for a debugging listener)")  # fmt: skip
+    g.add_argument("--credentials", type=Path, default=None, help="with --connect: directory "
+                   "of per-process credentials written by matrpo-access")  # fmt: skip
     g.add_argument("--timeout-s", type=float, default=24 * 3600.0,
                    help="stop everything and fail after this many seconds")  # fmt: skip
     g.add_argument("--grace-s", type=float, default=10.0,
@@ -198,12 +211,13 @@ class Child:
     log_path: Path
     proc: subprocess.Popen | None = None
     exited_at: float | None = None
+    extra_env: dict[str, str] = field(default_factory=dict)
     _log: IO[bytes] | None = field(default=None, repr=False)
 
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed in close_log()
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **self.extra_env)
         self.proc = subprocess.Popen(
             self.cmd,
             stdin=subprocess.DEVNULL,
@@ -343,10 +357,21 @@ class Progress:
         self.bar.close()
 
 
-def plan_router(listen: str, run_dir: Path, level: str) -> Child:
-    """The embedded router process, not started."""
+def plan_router(listen: str, run_dir: Path, level: str, access: Path | None = None) -> Child:
+    """The embedded router process, not started (``access``: its auth + ACL config)."""
     cmd = [*module_cmd(ROUTER_MODULE), "--listen", listen, "--log-level", level]
+    if access is not None:
+        cmd += ["--access", str(access)]
     return Child("router", cmd, run_dir / "logs" / "router.log")
+
+
+def give_credentials(children: Sequence[Child], directory: Path) -> None:
+    """Point each child at its own credentials file (user name = process name)."""
+    for child in children:
+        path = credentials_file(directory, child.name)
+        if not path.exists():
+            raise LaunchError(f"no credentials for {child.name} in {directory}")
+        child.extra_env[CREDENTIALS_ENV] = str(path)
 
 
 def start_router(router: Child, listen: str) -> None:
@@ -433,6 +458,10 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
     level = args.log_level.upper()
     key_prefix = f"matrpo/{cfg.run_id}/"
     where = f"external router {endpoint}" if args.connect else f"embedded router on {listen}"
+    if args.connect:
+        where += ", with credentials" if args.credentials else ""
+    elif not args.no_auth:
+        where += " (authenticated, access control)"
     tqdm.write(f"matrpo-run: key prefix {key_prefix} | {where} | {cfg.agents} agents, "
                f"mode {cfg.mode} | run dir {run_dir}", file=sys.stdout)  # fmt: skip
     log.info("key prefix %s, %s, config %s", key_prefix, where, run_dir / "config.json")
@@ -440,10 +469,16 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
     router: Child | None = None
     progress = Progress(returns, cfg.iterations, disable=args.no_progress)
     try:
+        creds = args.credentials.resolve() if args.credentials else None
+        access = None
+        if not args.connect and not args.no_auth:
+            creds, access = write_run_access(cfg, run_dir / "credentials")
         if not args.connect:
-            router = plan_router(listen, run_dir, level)
+            router = plan_router(listen, run_dir, level, access)
             start_router(router, listen)
         children = plan_children(cfg, run_dir, endpoint, level)
+        if creds is not None:
+            give_credentials(children, creds)
         for child in children:
             child.start()
         supervise(children, progress, args.timeout_s, router)
@@ -480,6 +515,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(exc))
     if args.connect and args.listen:
         parser.error("give --listen (embedded router) or --connect (external), not both")
+    if args.credentials and not args.connect:
+        parser.error("--credentials is for an external router (--connect)")
     args.run_dir.mkdir(parents=True, exist_ok=True)
     _setup_logging(args.log_level, args.run_dir)
     previous = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}

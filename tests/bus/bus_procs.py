@@ -48,9 +48,10 @@ def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
             stream.close()
 
 
-def start_router(port: int, timeout: float = 10.0) -> subprocess.Popen:
-    """Start ``python -m bus.router`` on 127.0.0.1:port and wait until it accepts connections."""
-    proc = spawn("-m", "bus.router", "--listen", f"tcp/127.0.0.1:{port}")
+def start_router(port: int, *args: str, timeout: float = 10.0) -> subprocess.Popen:
+    """Start ``python -m bus.router`` on 127.0.0.1:port (more router flags in ``args``, e.g.
+    ``--access FILE``) and wait until it accepts connections."""
+    proc = spawn("-m", "bus.router", "--listen", f"tcp/127.0.0.1:{port}", *args)
     if not wait_until(lambda: port_open(port) or proc.poll() is not None, timeout):
         kill(proc)
         raise RuntimeError(f"router on port {port} did not come up in {timeout} s")

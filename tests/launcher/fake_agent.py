@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from bus import ActionMsg, Bus, CtlMsg, DropCounter, ObsMsg, action_key, alive_key, ctl_key, obs_key
+from bus.access import credentials_from_env
 from env_server import BatchedEnv
 from matrpo.config import RunConfig
 
@@ -132,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     cfg = RunConfig.load(args.config)
-    with Bus.client(args.connect, name=f"fake_agent_{args.id}").open(retry_s=10) as bus:
+    auth = credentials_from_env()  # the launcher's embedded router authenticates
+    with Bus.client(args.connect, name=f"fake_agent_{args.id}", **auth).open(retry_s=10) as bus:
         try:
             run(cfg, args.run_dir, bus, args.id)
         except ProtocolViolation as exc:

@@ -6,6 +6,7 @@ whose command line mentions the run directory may be alive and the router port m
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -181,3 +182,79 @@ def test_busy_router_port_fails_naming_the_router(tmp_path):
     assert "router failed" in err
     assert str(run_dir / "logs" / "router.log") in err
     _assert_nothing_left(run_dir)
+
+
+# ---------------------------------------------------------------------- authentication
+
+
+def _passwords(path: Path) -> list[str]:
+    return [line.split(":", 1)[1] for line in path.read_text().splitlines()]
+
+
+@pytest.mark.parametrize("no_auth", [False, True], ids=["default", "no-auth"])
+def test_embedded_router_authenticates_every_process(tmp_path, no_auth):
+    run_dir = tmp_path / "run"
+    port = free_port()
+    extra = ["--listen", f"tcp/127.0.0.1:{port}", "--no-progress"]
+    code, out, err = _finish(_launch(run_dir, *extra, *(["--no-auth"] if no_auth else [])))
+    assert code == 0, err
+    router_log = (run_dir / "logs" / "router.log").read_text()
+    creds = run_dir / "credentials"
+    if no_auth:
+        assert "access control" not in router_log and not creds.exists()
+        _assert_nothing_left(run_dir, port)
+        return
+    assert "access control on (default deny" in router_log
+    assert "authentication on" in router_log
+    assert "(authenticated, access control)" in out
+    assert oct(creds.stat().st_mode & 0o777) == "0o700"
+    users = ["env_server", "agent_0", "agent_1", "agent_2"]
+    for user in users:
+        assert oct((creds / f"{user}.json").stat().st_mode & 0o777) == "0o600", user
+    secrets = _passwords(creds / "passwords.txt")
+    assert len(secrets) == len(users)
+    # the launcher logs every child's full command line: no password may be on one
+    launcher_log = (run_dir / "logs" / "launcher.log").read_text()
+    assert "started agent_2" in launcher_log
+    assert not any(s in launcher_log or s in out or s in err for s in secrets)
+    _assert_nothing_left(run_dir, port)
+
+
+def test_external_router_with_matrpo_access_credentials(tmp_path):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    access = tmp_path / "access"
+    gen = [sys.executable, "-m", "matrpo.access", "--out", str(access), "--agents", "3"]
+    gen += ["--run-id", "ext", "--listen", endpoint]
+    done = subprocess.run(gen, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    router = subprocess.Popen(
+        [sys.executable, "-m", "bus.router", "--listen", endpoint,
+         "--access", str(access / "zenohd.json5")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )  # fmt: skip
+    try:
+        assert wait_until(lambda: port_open(port), 20)
+        run_dir = tmp_path / "with"
+        code, out, err = _finish(
+            _launch(run_dir, "--connect", endpoint, "--credentials", str(access),
+                    "--run-id", "ext", "--no-progress")
+        )  # fmt: skip
+        assert code == 0, err
+        assert len((run_dir / "env_server" / "returns.jsonl").read_text().splitlines()) == 2
+        _assert_nothing_left(run_dir)
+        # negative control: the same router refuses processes without credentials
+        cfg = dataclasses.replace(RunConfig(), run_id="ext", start_timeout_s=2.0)
+        cfg.save(tmp_path / "fast.json")
+        run_dir = tmp_path / "without"
+        code, out, err = _finish(
+            _launch(run_dir, "--connect", endpoint, "--config", str(tmp_path / "fast.json"),
+                    "--no-progress"), timeout=40,
+        )  # fmt: skip
+        assert code == 1, err
+        assert "failed" in err
+        assert "Unable to connect" in (run_dir / "logs" / "env_server.log").read_text()
+        _assert_nothing_left(run_dir)
+    finally:
+        router.kill()
+        router.wait(timeout=10)

@@ -1,0 +1,312 @@
+"""Authentication and access control (issue 7): the generated policy (pure) and a real router
+process enforcing it on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+from bus_procs import kill, start_router
+from tests.procs import free_port, wait_until
+
+from bus import Bus, action_key, alive_key, all_action_keys, all_alive_keys, obs_key
+from bus.access import (
+    CREDENTIALS_ENV,
+    PASSWORDS_FILE,
+    access_control,
+    access_sections,
+    agent_user,
+    credentials_from_env,
+    includes,
+    load_credentials,
+    new_credentials,
+    users,
+    write_credentials,
+)
+from topology import from_edges, ring
+
+RUN = "acl"
+
+
+def _rules(acl: dict, user: str) -> dict[str, set[str]]:
+    """Rule name (after ``user/``) -> key expressions, for the rules of ``user``'s policy."""
+    (policy,) = [p for p in acl["policies"] if p["subjects"] == [user]]
+    by_id = {r["id"]: r for r in acl["rules"]}
+    return {rid.split("/", 1)[1]: set(by_id[rid]["key_exprs"]) for rid in policy["rules"]}
+
+
+def _no_nulls(value):
+    if isinstance(value, dict):
+        return {k: _no_nulls(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_no_nulls(v) for v in value]
+    return value
+
+
+# ---------------------------------------------------------------------- the policy (pure)
+
+
+def test_ring_of_4_agent_gets_exactly_its_links_keys():
+    # the ring built by hand, not by topology.ring: 0-1, 1-2, 2-3, 0-3
+    graph = from_edges(4, [(0, 1), (1, 2), (2, 3), (0, 3)])
+    acl = access_control(RUN, graph, "matrpo")
+    p = f"matrpo/{RUN}"
+    for q in range(4):
+        nbrs = {(q + 1) % 4, (q + 3) % 4}
+        edges = {(min(q, o), max(q, o)): o for o in nbrs}
+        sends = {f"{p}/link/{i}-{j}/{q}" for i, j in edges}
+        hears = {f"{p}/link/{i}-{j}/{o}" for (i, j), o in edges.items()}
+        rules = _rules(acl, f"agent_{q}")
+        links = {name: {k for k in keys if "/link/" in k} for name, keys in rules.items()}
+        assert links["put"] == sends, q
+        assert links["subscribe"] == hears, q
+        assert links["receive"] == hears, q
+        left = (q - 1) % 4
+        expected_put = {f"{p}/agent/{q}/action", f"{p}/ctl/error", f"{p}/scale/{q}", *sends}
+        expected_sub = {f"{p}/env/obs/{q}", f"{p}/ctl/error", f"{p}/scale/{left}", *hears}
+        if q == 0:
+            expected_put.add(f"{p}/scale/total")
+        else:
+            expected_sub.add(f"{p}/scale/total")
+        assert rules["put"] == expected_put, q
+        assert rules["subscribe"] == expected_sub, q
+        assert rules["token"] == {f"{p}/alive/agent/{q}"}
+        watched = {f"{p}/alive/env/0", *(f"{p}/alive/agent/{o}" for o in nbrs | {left})}
+        if q:
+            watched.add(f"{p}/alive/agent/0")
+        assert rules["watch"] == watched, q
+        # no other agent's observation, anywhere in agent q's grants
+        every = set().union(*rules.values())
+        assert {k for k in every if "/env/obs/" in k} == {f"{p}/env/obs/{q}"}
+
+
+def test_env_server_and_baselines():
+    p = f"matrpo/{RUN}"
+    acl = access_control(RUN, ring(3), "matrpo")
+    env = _rules(acl, "env_server")
+    assert env["put"] == {f"{p}/env/obs/{q}" for q in range(3)} | {
+        f"{p}/ctl/done",
+        f"{p}/ctl/error",
+    }
+    assert env["subscribe"] == {f"{p}/agent/*/action", f"{p}/ctl/error"}
+    assert env["receive"] == {f"{p}/agent/{q}/action" for q in range(3)} | {f"{p}/ctl/error"}
+    assert env["see-tokens"] == {f"{p}/alive/agent/{q}" for q in range(3)}
+    # a publisher must learn of the wildcard subscription of the env server
+    assert f"{p}/agent/*/action" in _rules(acl, "agent_1")["learn-subscribers"]
+    indep = _rules(access_control(RUN, ring(3), "independent"), "agent_1")
+    assert not any("/link/" in k or "/scale/" in k for k in set().union(*indep.values()))
+    central = access_control(RUN, ring(3), "centralized")
+    assert [s["id"] for s in central["subjects"]] == ["env_server", "central"]
+    rules = _rules(central, "central")
+    assert rules["put"] == {f"{p}/agent/{q}/action" for q in range(3)} | {f"{p}/ctl/error"}
+    assert _rules(central, "env_server")["watch"] == {f"{p}/alive/central/*"}
+
+
+def test_policy_shape_is_default_deny_and_valid_for_zenoh(tmp_path):
+    for mode in ("matrpo", "independent", "centralized"):
+        sections = access_sections(RUN, ring(5), mode, tmp_path / PASSWORDS_FILE)
+        acl = sections["access_control"]
+        assert acl["enabled"] is True and acl["default_permission"] == "deny"
+        assert all(r["permission"] == "allow" and len(r["flows"]) == 1 for r in acl["rules"])
+        ids = [r["id"] for r in acl["rules"]]
+        assert len(ids) == len(set(ids))
+        assert [s["usernames"] for s in acl["subjects"]] == [[u] for u in users(5, mode)]
+        # zenoh's own config schema accepts it (the same parser as zenohd's)
+        zenoh.Config.from_json5(json.dumps({"mode": "router", **sections}))
+
+
+def test_includes():
+    assert includes("a/*/c", "a/b/c") and not includes("a/*/c", "a/b/d")
+    assert includes("a/**", "a/b/c") and includes("a/**", "a")
+    assert not includes("a/b", "a/*") and not includes("a/*", "a/b/c")
+
+
+def test_credentials_files_are_private_and_consistent(tmp_path, monkeypatch):
+    creds = new_credentials(users(3, "matrpo"))
+    assert len(set(creds.values())) == 4 and all(len(p) >= 32 for p in creds.values())
+    directory = tmp_path / "creds"
+    passwords = write_credentials(directory, creds)
+    assert stat.S_IMODE(directory.stat().st_mode) == 0o700
+    for path in directory.iterdir():
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+    lines = dict(line.split(":", 1) for line in passwords.read_text().splitlines())
+    assert lines == creds
+    for user, password in creds.items():
+        assert load_credentials(directory / f"{user}.json") == {"user": user, "password": password}
+    monkeypatch.setenv(CREDENTIALS_ENV, str(directory / "agent_2.json"))
+    assert credentials_from_env()["user"] == "agent_2"
+    monkeypatch.delenv(CREDENTIALS_ENV)
+    assert credentials_from_env() == {}
+    with pytest.raises(ValueError):
+        new_credentials(["bad:name"])
+
+
+def test_matrpo_access_writes_a_zenohd_config(tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "matrpo.access", "--out", str(out), "--agents", "4"]
+    cmd += ["--run-id", "compose", "--dictionary-path", "/etc/zenoh/passwords.txt"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    text = (out / "zenohd.json5").read_text()
+    assert text.startswith("//")  # a JSON5 comment: zenoh's parser must take it
+    cfg = zenoh.Config.from_file(str(out / "zenohd.json5"))
+    assert json.loads(cfg.get_json("mode")) == "router"
+    usrpwd = json.loads(cfg.get_json("transport/auth/usrpwd"))
+    assert usrpwd["dictionary_file"] == "/etc/zenoh/passwords.txt"
+    acl = json.loads(cfg.get_json("access_control"))
+    assert acl["default_permission"] == "deny"
+    # zenoh fills every unset field with null
+    assert _no_nulls(acl) == access_control("compose", ring(4), "matrpo")
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted([*(f"{u}.json" for u in users(4, "matrpo")), PASSWORDS_FILE,
+                            "zenohd.json5"])  # fmt: skip
+    for user in users(4, "matrpo"):
+        assert stat.S_IMODE((out / f"{user}.json").stat().st_mode) == 0o600
+    # no password is ever printed
+    for line in (out / PASSWORDS_FILE).read_text().splitlines():
+        assert line.split(":", 1)[1] not in done.stdout + done.stderr
+
+
+# ---------------------------------------------------------------------- a real router
+
+
+@pytest.fixture(scope="module")
+def acl_router(tmp_path_factory):
+    """A router process enforcing the ring-of-4 policy; credentials for every agent, the env
+    server, and 'intruder': a valid user the policy does not mention."""
+    directory = tmp_path_factory.mktemp("acl")
+    creds = new_credentials([*users(4, "matrpo"), "intruder"])
+    passwords = write_credentials(directory, creds)
+    access = directory / "access.json5"
+    access.write_text(json.dumps(access_sections(RUN, ring(4), "matrpo", passwords)))
+    port = free_port()
+    proc = start_router(port, "--access", str(access))
+    try:
+        yield f"tcp/127.0.0.1:{port}", creds
+        assert proc.poll() is None, "router died during the tests"
+    finally:
+        kill(proc)
+
+
+def _client(endpoint: str, creds: dict[str, str], user: str) -> Bus:
+    return Bus.client(endpoint, name=user, user=user, password=creds[user]).open()
+
+
+def _deliver(tx: Bus, key: str, positive: Bus, sub: str, n: int = 5) -> None:
+    """Put on ``key`` until ``positive`` (subscribed to ``sub``) receives, then ``n`` more
+    puts, all of which ``positive`` must receive (bounded waits)."""
+    deadline = time.monotonic() + 5
+    while positive.recv(sub, timeout=0.05) is None:
+        assert time.monotonic() < deadline, f"positive control got nothing on {sub}"
+        tx.put(key, b"probe")
+    time.sleep(0.2)
+    while positive.recv(sub, timeout=0) is not None:  # probes in flight
+        pass
+    for i in range(n):
+        tx.put(key, b"msg%d" % i)
+    assert wait_until(lambda: positive.pending(sub) >= n, 5), positive.pending(sub)
+    time.sleep(0.3)  # give the denied ones time to arrive, if they could
+
+
+def test_valid_user_without_policy_and_other_agents_receive_no_observation(acl_router):
+    endpoint, creds = acl_router
+    key0, key1 = obs_key(RUN, 0), obs_key(RUN, 1)
+    every = f"matrpo/{RUN}/**"
+    with (
+        _client(endpoint, creds, "env_server") as env,
+        _client(endpoint, creds, "agent_0") as a0,
+        _client(endpoint, creds, "agent_1") as a1,
+        _client(endpoint, creds, "intruder") as intruder,
+    ):
+        intruder.subscribe(key0)
+        intruder.subscribe(every)
+        a1.subscribe(key0)  # another agent's observation key
+        a1.subscribe(key1)  # its own: the positive control for agent_1
+        a0.subscribe(key0)
+        _deliver(env, key0, a0, key0)
+        _deliver(env, key1, a1, key1)
+        assert a0.pending(key0) == 5
+        assert a1.pending(key1) == 5
+        assert a1.pending(key0) == 0
+        assert intruder.pending(key0) == 0
+        assert intruder.pending(every) == 0
+
+
+def test_agent_cannot_forge_another_agents_action_or_token(acl_router):
+    endpoint, creds = acl_router
+    actions = all_action_keys(RUN)
+    with (
+        _client(endpoint, creds, "agent_0") as a0,
+        _client(endpoint, creds, "agent_1") as a1,
+        _client(endpoint, creds, "intruder") as intruder,
+        _client(endpoint, creds, "env_server") as env,
+    ):
+        # publishers declared before the env server's wildcard subscription: they must learn
+        # of it (the 'learn-subscribers' grant), else nothing would arrive at all
+        a0.publisher(action_key(RUN, 0))
+        a1.publisher(action_key(RUN, 0))
+        intruder.publisher(action_key(RUN, 0))
+        time.sleep(0.3)
+        env.subscribe(actions)
+        seen: list[tuple[str, bool]] = []
+        env.watch_tokens(all_alive_keys(RUN, "agent"), lambda k, alive: seen.append((k, alive)))
+        _deliver(a0, action_key(RUN, 0), env, actions)  # the path works end to end
+        while env.recv(actions, timeout=0) is not None:
+            pass
+        a1.declare_token(alive_key(RUN, "agent", 3))  # agent_1 posing as agent_3
+        intruder.declare_token(alive_key(RUN, "agent", 2))
+        for _ in range(5):
+            a1.put(action_key(RUN, 0), b"forged")
+            intruder.put(action_key(RUN, 0), b"forged")
+        a0.declare_token(alive_key(RUN, "agent", 0))
+        for i in range(5):
+            a0.put(action_key(RUN, 0), b"late%d" % i)
+        assert wait_until(lambda: env.pending(actions) >= 5, 5)
+        assert wait_until(lambda: (alive_key(RUN, "agent", 0), True) in seen, 5)
+        time.sleep(0.3)  # time for the forged ones to arrive, if they could
+        payloads = []
+        while (got := env.recv(actions, timeout=0)) is not None:
+            payloads.append(got[1])
+        assert payloads == [b"late%d" % i for i in range(5)]
+        assert seen == [(alive_key(RUN, "agent", 0), True)]
+
+
+@pytest.mark.parametrize(
+    "user,password",
+    [("agent_0", "wrong-password"), ("nobody", "x"), (None, None)],
+    ids=["wrong-password", "unknown-user", "no-credentials"],
+)
+def test_bad_credentials_are_refused_at_open(acl_router, user, password):
+    endpoint, creds = acl_router
+    auth = {} if user is None else {"user": user, "password": password}
+    t0 = time.monotonic()
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        Bus.client(endpoint, name="bad", **auth).open()
+    assert time.monotonic() - t0 < 5  # refused at once, not a timeout
+    # positive control: the right password for the same user opens
+    with Bus.client(endpoint, name="good", user="agent_0", password=creds["agent_0"]):
+        pass
+
+
+def test_router_rejects_a_broken_access_file(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text('{access_control: {enabled: true, default_permission: "maybe"}}')
+    port = free_port()
+    done = subprocess.run(
+        [sys.executable, "-m", "bus.router", "--listen", f"tcp/127.0.0.1:{port}",
+         "--access", str(bad)],
+        capture_output=True, text=True, timeout=30, env=dict(os.environ),
+    )  # fmt: skip
+    assert done.returncode == 1
+    assert "cannot load access config" in done.stderr
+
+
+def test_agent_user_names_match_process_names():
+    assert agent_user(7) == "agent_7"
+    assert users(2, "matrpo") == ["env_server", "agent_0", "agent_1"]
