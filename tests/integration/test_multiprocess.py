@@ -37,6 +37,7 @@ def test_multiprocess_run_equals_inprocess_run(tmp_path, kind):
     run_dir = tmp_path / kind
     code, out = run_to_end(launch(run_dir, *SMALL, "--schedule", kind))
     assert code == 0, out
+    assert "(authenticated, access control)" in out  # the default: README, "Security"
     reference = inprocess_params(run_dir)
     for q in range(N):
         theta, state = checkpoint_params(run_dir, q)
