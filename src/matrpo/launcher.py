@@ -469,6 +469,9 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
     router: Child | None = None
     progress = Progress(returns, cfg.iterations, disable=args.no_progress)
     try:
+        # each child gets its own file or none: never an inherited one (a client presenting
+        # credentials to a router without usrpwd is refused)
+        os.environ.pop(CREDENTIALS_ENV, None)
         creds = args.credentials.resolve() if args.credentials else None
         access = None
         if not args.connect and not args.no_auth:
