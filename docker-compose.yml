@@ -1,9 +1,13 @@
-# A MATRPO run as containers: a zenohd router, a one-shot `config` step, the env server and
-# N = 3 agents (one image, built from ./Dockerfile). Every client reaches the router through its
-# explicit endpoint tcp/zenohd:7447; multicast scouting is off everywhere.
+# A MATRPO run as containers: a zenohd router, two one-shot steps (`config`, `access`), the env
+# server and N = 3 agents (one image, built from ./Dockerfile). Every client reaches the router
+# through its explicit endpoint tcp/zenohd:7447; multicast scouting is off everywhere. The
+# router authenticates every process (user/password) and enforces the run's default-deny
+# access policy; the `access` step generates both, with fresh passwords, into the volume
+# `access`, of which each container mounts only its own directory (README, "docker-compose and
+# many hosts"; needs Docker Compose >= 2.26 for `volume: subpath`).
 #
 #   docker compose up --build --exit-code-from env_server     # train; stops when it is done
-#   docker compose down                                       # remove the containers
+#   docker compose down -v                                    # remove containers and volumes
 #
 # Variables (shell or .env): MATRPO_ITERATIONS, MATRPO_EPISODES, MATRPO_STEPS,
 # MATRPO_ADMM_ACTIVATIONS, MATRPO_SEED, MATRPO_AGENTS (must equal the number of agent_<q>
@@ -19,17 +23,19 @@ x-matrpo: &matrpo
     dockerfile: Dockerfile
   volumes:
     - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
-  environment:
+  environment: &environment
     PYTHONUNBUFFERED: "1"
     # one torch thread per process: N + 1 processes share the host's cores
     OMP_NUM_THREADS: "1"
 
-# The services that join the run wait for the config step and for the router container;
+# The services that join the run wait for the two one-shot steps and for the router container;
 # their zenoh sessions retry the router for start_timeout_s (RunConfig) while it comes up.
 x-client: &client
   <<: *matrpo
   depends_on:
     config:
+      condition: service_completed_successfully
+    access:
       condition: service_completed_successfully
     zenohd:
       condition: service_started
@@ -40,14 +46,21 @@ services:
     init: true
     command:
       - --config
-      - /etc/zenoh/zenohd.json5
+      - /matrpo/access/router/zenohd.json5
       - --listen
       - tcp/0.0.0.0:7447
       - --no-multicast-scouting
+    depends_on:
+      access:
+        condition: service_completed_successfully
     volumes:
-      # TODO(issue 7, auth): the access-control config written by the policy generator
-      # replaces this file; it stays the router's only config file.
-      - ./deploy/zenohd.json5:/etc/zenoh/zenohd.json5:ro
+      # the generated config (usrpwd + access_control) and the passwords it names; the router
+      # sees these two files only, at the very path the access step wrote them to
+      - type: volume
+        source: access
+        target: /matrpo/access/router
+        read_only: true
+        volume: { subpath: router }
     environment:
       RUST_LOG: ${RUST_LOG:-info}
     ports:
@@ -83,25 +96,81 @@ services:
       - --seed
       - ${MATRPO_SEED:-0}
 
+  # Fresh credentials for this run and the router's config (authentication + the access policy
+  # of the run's topology, from config.json), one directory per reader in the volume `access`:
+  # router/{zenohd.json5,passwords.txt} and <user>/<user>.json. No secret is in the repository.
+  access:
+    <<: *matrpo
+    depends_on:
+      config:
+        condition: service_completed_successfully
+    command: [python, -m, matrpo.access, --config, /matrpo/run/config.json,
+              --out, /matrpo/access, --per-process-dirs,
+              --dictionary-path, /matrpo/access/router/passwords.txt]
+    volumes:
+      - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+      - access:/matrpo/access
+
   env_server:
     <<: *client
     command: [python, -m, env_server.server, --config, /matrpo/run/config.json,
               --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
+    volumes:
+      - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+      - type: volume
+        source: access
+        target: /matrpo/access/env_server
+        read_only: true
+        volume: { subpath: env_server }
+    environment:
+      <<: *environment
+      MATRPO_CREDENTIALS: /matrpo/access/env_server/env_server.json
 
   agent_0:
     <<: *client
     command: [python, -m, agent_node.process, --id, "0", --config, /matrpo/run/config.json,
               --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
+    volumes:
+      - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+      - type: volume
+        source: access
+        target: /matrpo/access/agent_0
+        read_only: true
+        volume: { subpath: agent_0 }
+    environment:
+      <<: *environment
+      MATRPO_CREDENTIALS: /matrpo/access/agent_0/agent_0.json
 
   agent_1:
     <<: *client
     command: [python, -m, agent_node.process, --id, "1", --config, /matrpo/run/config.json,
               --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
+    volumes:
+      - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+      - type: volume
+        source: access
+        target: /matrpo/access/agent_1
+        read_only: true
+        volume: { subpath: agent_1 }
+    environment:
+      <<: *environment
+      MATRPO_CREDENTIALS: /matrpo/access/agent_1/agent_1.json
 
   agent_2:
     <<: *client
     command: [python, -m, agent_node.process, --id, "2", --config, /matrpo/run/config.json,
               --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
+    volumes:
+      - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+      - type: volume
+        source: access
+        target: /matrpo/access/agent_2
+        read_only: true
+        volume: { subpath: agent_2 }
+    environment:
+      <<: *environment
+      MATRPO_CREDENTIALS: /matrpo/access/agent_2/agent_2.json
 
 volumes:
   run: {}
+  access: {} # credentials: `docker compose down -v` removes them with the run

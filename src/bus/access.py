@@ -272,15 +272,28 @@ def _write_private(path: Path, text: str) -> None:
         os.close(fd)
 
 
+def write_user_credentials(directory: Path, user: str, password: str) -> Path:
+    """Write ``directory/<user>.json`` (directory 0700, file 0600); return its path."""
+    directory.mkdir(parents=True, exist_ok=True)
+    os.chmod(directory, 0o700)
+    path = credentials_file(directory, user)
+    _write_private(path, json.dumps({"user": user, "password": password}) + "\n")
+    return path
+
+
 def write_credentials(directory: Path, credentials: Mapping[str, str]) -> Path:
     """Write the router's dictionary file and one ``<user>.json`` per user into ``directory``
     (mode 0700; files 0600); return the dictionary file's path."""
+    for user, password in credentials.items():
+        write_user_credentials(directory, user, password)
+    return write_dictionary(directory, credentials)
+
+
+def write_dictionary(directory: Path, credentials: Mapping[str, str]) -> Path:
+    """Write only the router's dictionary file ``directory/passwords.txt`` (directory 0700,
+    file 0600); return its path."""
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
-    for user, password in credentials.items():
-        _write_private(
-            directory / f"{user}.json", json.dumps({"user": user, "password": password}) + "\n"
-        )
     passwords = directory / PASSWORDS_FILE
     _write_private(passwords, "".join(f"{u}:{p}\n" for u, p in credentials.items()))
     return passwords

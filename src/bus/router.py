@@ -10,6 +10,8 @@ same command line and the same mounted JSON5 file run either router (tests/deplo
 ``--access FILE`` takes the ``transport/auth/usrpwd`` and ``access_control`` sections of a
 zenoh JSON5 config (e.g. the launcher's ``router_access.json5`` or a ``zenohd.json5`` written
 by ``matrpo-access``): clients must then authenticate and only reach the keys granted to them.
+A ``--config FILE`` with those sections (``matrpo-access``'s ``zenohd.json5``, as
+docker-compose.yml gives zenohd) enforces them just the same.
 """
 
 from __future__ import annotations
@@ -109,11 +111,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (zenoh.ZError, OSError, ValueError) as exc:
         log.error("cannot load access config %s: %s", args.access, exc)
         return 1
-    if extra:
-        acl = extra["access_control"]
+    # what the router will enforce: --access on top of the --config file (as zenohd reads
+    # transport/auth/usrpwd and access_control from its config file)
+    try:
+        enforced = extra or (access_extra(str(args.config)) if args.config else None)
+    except (zenoh.ZError, OSError, ValueError) as exc:
+        log.error("cannot load config %s: %s", args.config, exc)
+        return 1
+    if enforced:
+        acl = enforced["access_control"]
         log.info("access control %s (default %s, %d rules); authentication %s",
                  "on" if acl.get("enabled") else "off", acl.get("default_permission"),
-                 len(acl.get("rules") or []), "on" if "transport" in extra else "off")  # fmt: skip
+                 len(acl.get("rules") or []), "on" if "transport" in enforced else "off")  # fmt: skip
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -177,25 +177,54 @@ class Process:
     """the address it runs at (the service's hostname translated)."""
     listens: list[int] = field(default_factory=list)
     """container ports it listens on."""
+    mounts: dict[str, Path] = field(default_factory=dict)
+    """{container path: host path}; like Docker, each must exist when the process starts."""
+
+
+def _mount_entry(entry: Any) -> tuple[str, str, str]:
+    """(source, target, subpath) of a ``volumes`` entry, short ("source:target[:mode]") or
+    long syntax (``type``/``source``/``target`` mappings, ``volume: {subpath: ...}``)."""
+    if isinstance(entry, dict):
+        kind, source, target = entry.get("type"), entry.get("source"), entry.get("target")
+        if kind not in ("volume", "bind") or not source or not target:
+            raise ComposeError(f"volume entry {entry!r}: need type volume/bind, source, target")
+        subpath = str((entry.get("volume") or {}).get("subpath") or "")
+        if subpath and (kind != "volume" or subpath.startswith("/") or ".." in subpath.split("/")):
+            raise ComposeError(f"volume entry {entry!r}: subpath must be relative, in a volume")
+        return str(source), str(target), subpath
+    parts = str(entry).split(":")
+    if len(parts) not in (2, 3):
+        raise ComposeError(f"volume entry {entry!r}: expected source:target[:mode]")
+    return parts[0], parts[1], ""
 
 
 def _mounts(service: dict, volumes: dict, compose_dir: Path, volume_dirs: dict) -> dict[str, Path]:
     out = {}
     for entry in service.get("volumes") or []:
-        parts = str(entry).split(":")
-        if len(parts) not in (2, 3):
-            raise ComposeError(f"volume entry {entry!r}: expected source:target[:mode]")
-        source, target = parts[0], parts[1]
+        source, target, subpath = _mount_entry(entry)
         if source.startswith((".", "/", "~")):
             host = (compose_dir / source).resolve()
             if not host.exists():
                 raise ComposeError(f"bind mount source {source} does not exist")
         elif source in volumes:
-            host = volume_dirs[source]
+            # a subpath may not exist yet: a one-shot step may create it (checked at start)
+            host = volume_dirs[source] / subpath if subpath else volume_dirs[source]
         else:
             raise ComposeError(f"volume {source!r} is not declared under top-level volumes")
         out[target.rstrip("/")] = host
     return out
+
+
+def mounts_of(compose: dict, name: str, volume_dirs: Mapping[str, Path], compose_dir: Path = ROOT
+              ) -> dict[str, Path]:  # fmt: skip
+    """{container path: host path} of the mounts of service ``name``."""
+    volumes = compose.get("volumes") or {}
+    return _mounts(compose["services"][name], volumes, compose_dir, dict(volume_dirs))
+
+
+def host_path(path: str, mounts: Mapping[str, Path]) -> str:
+    """The host path that container path ``path`` stands for, given a service's mounts."""
+    return _translate_path(path, dict(mounts), "path")
 
 
 def _translate_path(arg: str, mounts: dict[str, Path], where: str) -> str:
@@ -286,6 +315,7 @@ def plan(
                 one_shot=name in awaited,
                 host=host_of(name),
                 listens=listens.get(name, []),
+                mounts=mounts,
             )
         )
     return processes
@@ -347,6 +377,11 @@ def run(
     deadline = time.monotonic() + timeout_s
     try:
         for p in processes:
+            # Docker refuses to start a container whose mount source (e.g. a volume subpath
+            # that a one-shot step was to create) does not exist
+            missing = [str(h) for h in p.mounts.values() if not h.exists()]
+            if missing:
+                raise ComposeError(f"{p.name}: mount sources missing at start: {missing}")
             logs[p.name] = log_dir / f"{p.name}.log"
             with open(logs[p.name], "wb") as out:
                 started[p.name] = subprocess.Popen(

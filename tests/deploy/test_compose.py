@@ -6,20 +6,24 @@ file; a short training completes and leaves its outputs in the run-volume direct
 from __future__ import annotations
 
 import copy
+import json
 import re
 import subprocess
 import sys
 from importlib.metadata import version
 
 import pytest
-
+import zenoh
 from tests.procs import free_port, leftovers, port_open, wait_until
+
+from bus.access import CREDENTIALS_ENV, PASSWORDS_FILE, load_credentials
 
 from . import compose
 from .compose import SHORT, ComposeError, agent_services, check_short_training
 
 RUN_TIMEOUT_S = 180.0
 RUN_MOUNT = "/matrpo/run"
+CLIENTS = ("env_server", "agent_0", "agent_1", "agent_2")
 
 
 def local_plan(data, tmp_path):
@@ -41,19 +45,35 @@ def test_compose_services_run_as_local_processes_and_train(tmp_path):
     data = compose.load(variables=SHORT)
     processes, volume_dirs = local_plan(data, tmp_path)
     by_name = {p.name: p for p in processes}
-    assert set(by_name) == {"zenohd", "config", "env_server", "agent_0", "agent_1", "agent_2"}
+    assert set(by_name) == {"zenohd", "config", "access", *CLIENTS}
     # the router is the official image at the installed Python package's release
     image = data["services"]["zenohd"]["image"]
     assert image == f"eclipse/zenoh:{version('eclipse-zenoh')}", image
     router = by_name["zenohd"]
-    assert router.daemon and by_name["config"].one_shot
-    assert str(compose.ROOT / "deploy" / "zenohd.json5") in router.argv
+    assert router.daemon and by_name["config"].one_shot and by_name["access"].one_shot
+    # the router's only config file is the one the access step generates in its volume
+    generated = str(volume_dirs["access"] / "router" / "zenohd.json5")
+    assert router.argv[router.argv.index("--config") + 1] == generated
 
     outcome = compose.run(processes, tmp_path / "logs", timeout_s=RUN_TIMEOUT_S)
     try:
         assert all(outcome.codes[p.name] == 0 for p in processes), outcome.report()
         assert len(agent_services(data)) == 3
         check_short_training(volume_dirs["run"], data)
+        # the training went through a router enforcing authentication and the policy
+        router_log = outcome.logs["zenohd"].read_text()
+        assert "access control on (default deny" in router_log, router_log
+        assert "authentication on" in router_log, router_log
+        acl = json.loads(zenoh.Config.from_file(generated).get_json("access_control"))
+        assert {s["id"] for s in acl["subjects"]} == set(CLIENTS)
+        # every client presented its own credentials file, and no password reached a log
+        for name in CLIENTS:
+            assert load_credentials(by_name[name].env[CREDENTIALS_ENV])["user"] == name
+        passwords = (volume_dirs["access"] / "router" / PASSWORDS_FILE).read_text()
+        secrets = [line.split(":", 1)[1] for line in passwords.splitlines()]
+        assert len(secrets) == len(CLIENTS)
+        logs = "".join(path.read_text(errors="replace") for path in outcome.logs.values())
+        assert not any(secret in logs for secret in secrets)
     finally:
         assert leftovers(str(tmp_path)) == []
 
