@@ -120,9 +120,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     if enforced:
         acl = enforced["access_control"]
+        auth = "on" if "transport" in enforced else "off"
         log.info("access control %s (default %s, %d rules); authentication %s",
                  "on" if acl.get("enabled") else "off", acl.get("default_permission"),
-                 len(acl.get("rules") or []), "on" if "transport" in enforced else "off")  # fmt: skip
+                 len(acl.get("rules") or []), auth)  # fmt: skip
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

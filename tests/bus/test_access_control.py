@@ -173,6 +173,34 @@ def test_matrpo_access_writes_a_zenohd_config(tmp_path):
         assert line.split(":", 1)[1] not in done.stdout + done.stderr
 
 
+def test_matrpo_access_per_process_dirs_give_each_reader_only_its_files(tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "matrpo.access", "--out", str(out), "--agents", "2"]
+    cmd += ["--run-id", "compose", "--per-process-dirs"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    tree = {p.relative_to(out).as_posix() for p in out.rglob("*")}
+    expected = {"router", "router/zenohd.json5", f"router/{PASSWORDS_FILE}"}
+    for user in users(2, "matrpo"):
+        expected |= {user, f"{user}/{user}.json"}
+    assert tree == expected
+    for user in users(2, "matrpo"):
+        assert stat.S_IMODE((out / user).stat().st_mode) == 0o700
+        assert stat.S_IMODE((out / user / f"{user}.json").stat().st_mode) == 0o600
+    assert stat.S_IMODE((out / "router" / PASSWORDS_FILE).stat().st_mode) == 0o600
+    # the dictionary and each process's file hold the same password; the config names the
+    # dictionary next to it (no --dictionary-path)
+    lines = dict(x.split(":", 1) for x in (out / "router" / PASSWORDS_FILE).read_text().split())
+    for user in users(2, "matrpo"):
+        assert load_credentials(out / user / f"{user}.json") == {
+            "user": user,
+            "password": lines[user],
+        }
+    cfg = zenoh.Config.from_file(str(out / "router" / "zenohd.json5"))
+    usrpwd = json.loads(cfg.get_json("transport/auth/usrpwd"))
+    assert usrpwd["dictionary_file"] == str((out / "router" / PASSWORDS_FILE).resolve())
+
+
 # ---------------------------------------------------------------------- a real router
 
 

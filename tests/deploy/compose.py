@@ -341,6 +341,31 @@ def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
         os.killpg(proc.pid, signal.SIGKILL)  # anything the leader left behind in its group
 
 
+def start(
+    p: Process,
+    log: Path,
+    *,
+    prefix: list[str] | None = None,
+    base_env: Mapping[str, str] | None = None,
+) -> subprocess.Popen:
+    """Start one process (own session, output to ``log``); stop it with :func:`stop`."""
+    # Docker refuses to start a container whose mount source (e.g. a volume subpath that a
+    # one-shot step was to create) does not exist
+    missing = [str(h) for h in p.mounts.values() if not h.exists()]
+    if missing:
+        raise ComposeError(f"{p.name}: mount sources missing at start: {missing}")
+    env0 = dict(base_env if base_env is not None else os.environ)
+    with open(log, "wb") as out:
+        return subprocess.Popen(
+            [*(prefix or []), *p.argv],
+            env={**env0, **p.env},
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+
+
 @dataclass
 class Outcome:
     codes: dict[str, int | None]
@@ -377,21 +402,8 @@ def run(
     deadline = time.monotonic() + timeout_s
     try:
         for p in processes:
-            # Docker refuses to start a container whose mount source (e.g. a volume subpath
-            # that a one-shot step was to create) does not exist
-            missing = [str(h) for h in p.mounts.values() if not h.exists()]
-            if missing:
-                raise ComposeError(f"{p.name}: mount sources missing at start: {missing}")
             logs[p.name] = log_dir / f"{p.name}.log"
-            with open(logs[p.name], "wb") as out:
-                started[p.name] = subprocess.Popen(
-                    [*prefix(p), *p.argv],
-                    env={**env0, **p.env},
-                    stdin=subprocess.DEVNULL,
-                    stdout=out,
-                    stderr=subprocess.STDOUT,
-                    start_new_session=True,
-                )
+            started[p.name] = start(p, logs[p.name], prefix=prefix(p), base_env=env0)
             if p.one_shot:
                 try:
                     codes[p.name] = started[p.name].wait(max(0.0, deadline - time.monotonic()))

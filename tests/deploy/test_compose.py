@@ -10,13 +10,16 @@ import json
 import re
 import subprocess
 import sys
+import time
 from importlib.metadata import version
+from pathlib import Path
 
 import pytest
 import zenoh
-from tests.procs import free_port, leftovers, port_open, wait_until
 
+from bus import Bus, obs_key
 from bus.access import CREDENTIALS_ENV, PASSWORDS_FILE, load_credentials
+from tests.procs import free_port, leftovers, port_open, wait_until
 
 from . import compose
 from .compose import SHORT, ComposeError, agent_services, check_short_training
@@ -78,6 +81,99 @@ def test_compose_services_run_as_local_processes_and_train(tmp_path):
         assert leftovers(str(tmp_path)) == []
 
 
+def _deliver(tx: Bus, key: str, rx: Bus, n: int = 5) -> None:
+    """Put on ``key`` until ``rx`` (subscribed to it) receives, then ``n`` more puts, all of
+    which ``rx`` must receive (bounded waits)."""
+    deadline = time.monotonic() + 10
+    while rx.recv(key, timeout=0.05) is None:
+        assert time.monotonic() < deadline, f"positive control got nothing on {key}"
+        tx.put(key, b"probe")
+    time.sleep(0.2)
+    while rx.recv(key, timeout=0) is not None:  # probes in flight
+        pass
+    for i in range(n):
+        tx.put(key, b"msg%d" % i)
+    assert wait_until(lambda: rx.pending(key) >= n, 5), rx.pending(key)
+    time.sleep(0.3)  # time for the denied ones to arrive, if they could
+
+
+def test_compose_router_refuses_bad_credentials_and_enforces_the_policy(tmp_path):
+    """The router as the compose file starts it (the access step's config, the harness's Python
+    router): no credentials, a wrong password or an unknown user are refused at open; with its
+    own credentials agent_1 receives its observation but not agent_0's."""
+    data = compose.load(variables=SHORT)
+    processes, _ = local_plan(data, tmp_path)
+    by_name = {p.name: p for p in processes}
+    logs = tmp_path / "logs"
+    steps = compose.run([by_name["config"], by_name["access"]], logs, timeout_s=90)
+    assert steps.codes == {"config": 0, "access": 0}, steps.report()
+    router = by_name["zenohd"]
+    endpoint = router.argv[router.argv.index("--listen") + 1]
+    port = int(endpoint.rsplit(":", 1)[1])
+    creds = {n: load_credentials(by_name[n].env[CREDENTIALS_ENV]) for n in CLIENTS}
+    run_id = SHORT["MATRPO_RUN_ID"]
+    obs0, obs1 = obs_key(run_id, 0), obs_key(run_id, 1)
+    proc = compose.start(router, logs / "zenohd.log")
+    try:
+        assert wait_until(lambda: port_open(port) or proc.poll() is not None, 20)
+        assert proc.poll() is None, (logs / "zenohd.log").read_text()
+        wrong = {"user": "agent_0", "password": creds["agent_1"]["password"]}
+        for auth in (wrong, {}, {"user": "nobody", "password": "x"}):
+            t0 = time.monotonic()
+            with pytest.raises(zenoh.ZError, match="Unable to connect"):
+                Bus.client(endpoint, name="bad", **auth).open()
+            assert time.monotonic() - t0 < 5  # refused at once, not a timeout
+        with (
+            Bus.client(endpoint, name="env_server", **creds["env_server"]).open() as env,
+            Bus.client(endpoint, name="agent_0", **creds["agent_0"]).open() as a0,
+            Bus.client(endpoint, name="agent_1", **creds["agent_1"]).open() as a1,
+        ):
+            a1.subscribe(obs0)  # another agent's observation key
+            a1.subscribe(obs1)  # its own: the positive control for agent_1
+            a0.subscribe(obs0)
+            _deliver(env, obs0, a0)
+            _deliver(env, obs1, a1)
+            assert a0.pending(obs0) == 5 and a1.pending(obs1) == 5
+            assert a1.pending(obs0) == 0
+        assert proc.poll() is None, "router died during the test"
+    finally:
+        compose.stop(proc)
+    assert proc.returncode == 0  # a clean stop on SIGTERM
+    assert leftovers(str(tmp_path)) == []
+
+
+def test_each_container_sees_only_its_own_credentials(tmp_path):
+    """Container paths agree across services: the router reads its config and dictionary where
+    the access step writes them, each client's $MATRPO_CREDENTIALS is its own user's file, and
+    no client mounts the router's directory or another client's."""
+    data = compose.load(variables={})
+    volume_dirs = {name: tmp_path / name for name in data["volumes"]}
+    access_cmd = compose.command_of(data["services"]["access"])
+    access_mounts = compose.mounts_of(data, "access", volume_dirs)
+    out = Path(compose.host_path(access_cmd[access_cmd.index("--out") + 1], access_mounts))
+    assert "--per-process-dirs" in access_cmd
+    dictionary = access_cmd[access_cmd.index("--dictionary-path") + 1]
+    router_cmd = compose.command_of(data["services"]["zenohd"])
+    router_mounts = compose.mounts_of(data, "zenohd", volume_dirs)
+    # the same container path names the same host file in the access step and the router
+    assert compose.host_path(dictionary, access_mounts) == str(out / "router" / PASSWORDS_FILE)
+    assert compose.host_path(dictionary, router_mounts) == str(out / "router" / PASSWORDS_FILE)
+    config = router_cmd[router_cmd.index("--config") + 1]
+    assert compose.host_path(config, router_mounts) == str(out / "router" / "zenohd.json5")
+    assert [str(h) for h in router_mounts.values()] == [str(out / "router")]
+    clients = ["env_server", *sorted(agent_services(data))]
+    for name in clients:
+        mounts = compose.mounts_of(data, name, volume_dirs)
+        env = compose.environment_of(data["services"][name])
+        assert compose.host_path(env[CREDENTIALS_ENV], mounts) == str(out / name / f"{name}.json")
+        under_access = [h for h in mounts.values() if h.is_relative_to(out)]
+        assert under_access == [out / name], (name, mounts)
+    # every client waits for the access step (directly: its subpath must exist at start)
+    for name in [*clients, "zenohd"]:
+        deps = compose.dependencies(data["services"][name])
+        assert deps.get("access") == "service_completed_successfully", name
+
+
 def test_agent_services_match_the_number_of_agents():
     data = compose.load(variables={})
     ids = agent_services(data)
@@ -113,11 +209,23 @@ def test_environment_paths_on_a_volume_are_translated(tmp_path):
 
 @pytest.mark.slow
 def test_a_fourth_agent_as_the_readme_says(tmp_path):
-    """README: copy agent_2 to agent_3 with --id 3 and set MATRPO_AGENTS=4."""
+    """README: copy agent_2 to agent_3, with agent_3 for agent_2 and --id 3, and set
+    MATRPO_AGENTS=4 (the access step then writes agent_3's credentials too)."""
     data = compose.load(variables={**SHORT, "MATRPO_AGENTS": "4"})
-    agent_3 = copy.deepcopy(data["services"]["agent_2"])
+
+    def renamed(node):
+        if isinstance(node, str):
+            return node.replace("agent_2", "agent_3")
+        if isinstance(node, list):
+            return [renamed(x) for x in node]
+        if isinstance(node, dict):
+            return {k: renamed(v) for k, v in node.items()}
+        return node
+
+    agent_3 = renamed(copy.deepcopy(data["services"]["agent_2"]))
     cmd = agent_3["command"]
     cmd[cmd.index("--id") + 1] = "3"
+    assert agent_3["environment"][CREDENTIALS_ENV] == "/matrpo/access/agent_3/agent_3.json"
     data["services"]["agent_3"] = agent_3
     processes, volume_dirs = local_plan(data, tmp_path)
     outcome = compose.run(processes, tmp_path / "logs", timeout_s=RUN_TIMEOUT_S)
@@ -178,11 +286,35 @@ def _replace(cmd, old, new):
         ),
         # an undeclared volume
         (lambda s: s["agent_2"].update(volumes=["other:/matrpo/run"]), "not declared"),
+        # a subpath escaping its volume
+        (lambda s: s["agent_1"]["volumes"][1]["volume"].update(subpath="../run"), "subpath"),
+        # the credentials file on a path the service does not mount
+        (
+            lambda s: s["agent_1"]["environment"].update(
+                MATRPO_CREDENTIALS="/matrpo/access/agent_0/agent_0.json"
+            ),
+            "on no volume",
+        ),
     ],
 )
 def test_wrong_compose_wiring_is_refused(tmp_path, edit, match):
     with pytest.raises(ComposeError, match=match):
         local_plan(_mutated(edit), tmp_path)
+
+
+def test_a_subpath_nobody_wrote_fails_at_start(tmp_path):
+    """Like Docker, a container whose volume subpath does not exist does not start."""
+
+    def edit(services):
+        services["agent_0"]["volumes"][1]["volume"]["subpath"] = "agent_9"
+
+    processes, volume_dirs = local_plan(_mutated(edit), tmp_path)
+    agent = next(p for p in processes if p.name == "agent_0")
+    (volume_dirs["access"] / "agent_0").mkdir()  # what the access step writes for agent_0
+    with pytest.raises(ComposeError, match="mount sources missing"):
+        compose.start(agent, tmp_path / "agent_0.log")
+    agent.mounts.pop("/matrpo/access/agent_0")  # the control: the rest of its mounts exist
+    assert all(h.exists() for h in agent.mounts.values())
 
 
 def test_wrong_flag_fails_its_process(tmp_path):
@@ -195,8 +327,12 @@ def test_wrong_flag_fails_its_process(tmp_path):
             services["zenohd"]["command"], "^--listen$", "--listn"
         )
 
-    processes, _ = local_plan(_mutated(edit), tmp_path)
+    processes, volume_dirs = local_plan(_mutated(edit), tmp_path)
     keep = [p for p in processes if p.name in ("zenohd", "env_server")]
+    # the access step does not run: its (empty) directories let the mounts exist, and both
+    # programs stop at their command line before reading any file
+    for name in ("router", "env_server"):
+        (volume_dirs["access"] / name).mkdir()
     for p in keep:
         p.one_shot = False
         p.daemon = False

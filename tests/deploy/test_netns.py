@@ -1,8 +1,9 @@
 """Many hosts, on one machine: the router, the env server and each agent in its own network
 namespace, joined by veth links to a bridge in the router's namespace (subnet 10.213.77.0/24,
 which exists only inside those namespaces). Each process is docker-compose.yml's command for its
-service, run with ``ip netns exec NS``; clients connect to the router's veth address. The short
-training (two iterations) must complete.
+service, run with ``ip netns exec NS``; clients connect to the router's veth address, with the
+credentials and the router config (authentication + access policy) of the compose file's
+``access`` step. The short training (two iterations) must complete.
 
 Run on demand, as root: ``.venv/bin/python -m pytest -m slow tests/deploy/test_netns.py``.
 Skipped unless root and ``ip netns`` works. Everything it creates (namespaces, their bridge and
@@ -85,13 +86,15 @@ def test_router_env_server_and_agents_in_separate_namespaces_train(tmp_path, nam
     data = compose.load(variables=SHORT)
     nodes = ["env_server", *sorted(agent_services(data))]
     address = {"zenohd": ROUTER_ADDRESS} | {n: f"{SUBNET}.{10 + i}" for i, n in enumerate(nodes)}
-    run_dir = tmp_path / "volume-run"
-    run_dir.mkdir()
+    volume_dirs = {name: tmp_path / f"volume-{name}" for name in data["volumes"]}
+    for d in volume_dirs.values():
+        d.mkdir()
+    run_dir = volume_dirs["run"]
     processes = compose.plan(
         data,
         host_of=lambda name: address.get(name, "127.0.0.1"),
         port_of=lambda _name, port: port,  # every namespace has its own ports
-        volume_dirs={"run": run_dir},
+        volume_dirs=volume_dirs,
     )
     for p in processes:
         if p.name in nodes:
@@ -100,12 +103,16 @@ def test_router_env_server_and_agents_in_separate_namespaces_train(tmp_path, nam
             assert f"tcp/{ROUTER_ADDRESS}:7447" in p.argv, p.argv
 
     def prefix(p: compose.Process) -> list[str]:
-        # the config step only writes a file: it runs on the host
+        # the config and access steps only write files: they run on the host
         return ["ip", "netns", "exec", namespaces[p.name]] if p.name in namespaces else []
 
     outcome = compose.run(processes, tmp_path / "logs", timeout_s=RUN_TIMEOUT_S, prefix=prefix)
     try:
         assert all(outcome.codes[p.name] == 0 for p in processes), outcome.report()
         check_short_training(run_dir, data)
+        # with authentication and the access policy on, as in docker-compose.yml
+        router_log = outcome.logs["zenohd"].read_text()
+        assert "access control on (default deny" in router_log, router_log
+        assert "authentication on" in router_log, router_log
     finally:
         assert leftovers(str(tmp_path)) == []
