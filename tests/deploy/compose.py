@@ -12,8 +12,16 @@ service into one process:
   endpoint naming a service or a port nobody listens on is an error, as are published ports
   that no listener has;
 - paths under a volume's mount point, in the command or the environment, go to a host
-  directory (a temporary directory for a named volume, the repository file for a bind
-  mount); any other absolute path is an error.
+  directory (a temporary directory for a named volume, its subdirectory for a long-syntax
+  ``volume: {subpath: ...}`` mount, the repository file for a bind mount); any other absolute
+  path is an error, and, as with Docker, a process whose mount source does not exist when it
+  starts (a subpath no one-shot step wrote) is not started.
+
+Files written by one service for another (the ``access`` step's router config, which names the
+router's password dictionary by path) need no extra translation: the compose file mounts them
+at the same container path in the writer and in the reader, so the writer's translated
+argument is the reader's file too (tests/deploy/test_compose.py checks that the two mounts
+agree).
 
 Strict on purpose: a typo in the compose file (a flag, a port, a path, a variable) fails here.
 """
