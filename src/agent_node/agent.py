@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import os
+import random
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -298,6 +299,13 @@ class Agent:
             "optimizer": self.optimizer.state_dict(),
             "act_gen": self.act_gen.get_state(),
             "critic_gen": self.critic_gen.get_state(),
+            # the agent draws only from its own generators; the global streams are saved too
+            # so that a resumed process continues exactly even if some library draws from them
+            "global_rng": {
+                "torch": torch.get_rng_state(),
+                "numpy": np.random.get_state(),
+                "python": random.getstate(),
+            },
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -306,15 +314,29 @@ class Agent:
         self.optimizer.load_state_dict(state["optimizer"])
         self.act_gen.set_state(state["act_gen"])
         self.critic_gen.set_state(state["critic_gen"])
+        rng = state.get("global_rng")  # absent in checkpoints of older versions
+        if rng is not None:
+            torch.set_rng_state(rng["torch"])
+            np.random.set_state(rng["numpy"])
+            random.setstate(rng["python"])
         self.iteration = int(state["iteration"])
         self.theta = flat_params(self.policy)
 
     def save_checkpoint(self, path: Path) -> None:
-        """Write the agent's state atomically (write to a temporary file, then rename)."""
+        """Write the agent's state atomically: to a temporary file in the same directory,
+        fsynced, then renamed over ``path``, so ``path`` is never half-written (a kill
+        mid-write leaves only the temporary, which resuming removes)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "wb") as f:
+                torch.save(self.state_dict(), f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
 
 @contextmanager

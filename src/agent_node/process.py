@@ -48,11 +48,15 @@ from bus import (
 )
 from bus.schemas import Message
 from env_server import BatchedEnv
+from matrpo import resume
 from matrpo.config import RunConfig
 from topology import activations_of, build, incident_edges, other_end, schedule
 
 POLL_S = 0.05
 """how often a waiting loop checks for peer failures between messages."""
+LOST_GRACE_S = 1.0
+"""after the token of the peer being waited on disappears, how long its last message may still
+arrive (a peer that sent its last message and exited is not a failure)."""
 
 
 class PeerFailure(RuntimeError):
@@ -72,7 +76,7 @@ class AgentProcess:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.graph = build(cfg.topology, cfg.agents, cfg.edges or None)
         self.lost: set[str] = set()
-        """peers ("agent/1", "env/0") whose liveliness token disappeared."""
+        """peers (process names: "agent_1", "env_server") whose liveliness token disappeared."""
         self._lost_lock = threading.Lock()
         self.agent: Agent | None = None
         # which agents' observations this process reads and whose actions it sends
@@ -89,15 +93,35 @@ class AgentProcess:
                 raise PeerFailure(f"{msg.source or 'a peer'} failed: {msg.body.get('reason')}")
 
     def wait(
-        self, key: str, expect: type[Message], timeout: float, what: str, **validate: Any
+        self,
+        key: str,
+        expect: type[Message],
+        timeout: float,
+        what: str,
+        peer: str,
+        **validate: Any,
     ) -> Any:
-        """The next valid message on subscription `key`; malformed ones are counted drops."""
+        """The next valid message from process `peer` on subscription `key`; malformed ones are
+        counted drops. Raises PeerFailure naming `peer` if its liveliness token disappears (and
+        nothing arrives within LOST_GRACE_S) or after `timeout` seconds of silence."""
         deadline = time.monotonic() + timeout
+        lost_at: float | None = None
         while True:
             self.check()
-            left = deadline - time.monotonic()
+            now = time.monotonic()
+            if lost_at is None and peer in self.lost:
+                lost_at = now
+            if lost_at is not None and now - lost_at > LOST_GRACE_S:
+                raise PeerFailure(
+                    f"{self.name}: lost {peer} (liveliness token disappeared) while waiting for "
+                    f"{what}"
+                )
+            left = deadline - now
             if left <= 0:
-                raise PeerFailure(f"{self.name}: no {what} within {timeout:.0f} s")
+                raise PeerFailure(
+                    f"{self.name}: no {what} from {peer} within {timeout:g} s (timeout; {peer} "
+                    f"{'lost' if peer in self.lost else 'still alive'})"
+                )
             got = self.bus.recv(key, timeout=min(POLL_S, left))
             if got is None:
                 continue
@@ -137,8 +161,11 @@ class AgentProcess:
 
     def _on_token(self, key: str, alive: bool) -> None:
         if not alive:
+            role, ident = key.rsplit("/", 2)[-2:]
+            name = {"env": "env_server", "central": "central"}.get(role, f"{role}_{ident}")
+            self.log.warning("%s left (liveliness token disappeared)", name)
             with self._lost_lock:
-                self.lost.add("/".join(key.rsplit("/", 2)[-2:]))
+                self.lost.add(name)
 
     # ------------------------------------------------------------------ iteration
 
@@ -153,6 +180,7 @@ class AgentProcess:
                     ObsMsg,
                     cfg.step_timeout_s,
                     f"observation {k}/{t}",
+                    "env_server",
                     match={"iteration": k, "step": t},
                     shape={"obs": (b, None), "last_action": (b, cfg.agents)},
                 )
@@ -203,6 +231,7 @@ class AgentProcess:
                 ScaleMsg,
                 wait,
                 "masked scale sum",
+                f"agent_{n - 1}",
                 match={"iteration": k, "hop": n - 1},
                 senders={n - 1},
             )
@@ -214,6 +243,7 @@ class AgentProcess:
                 ScaleMsg,
                 wait,
                 "masked scale sum",
+                f"agent_{self.q - 1}",
                 match={"iteration": k, "hop": self.q - 1},
                 senders={self.q - 1},
             )
@@ -226,6 +256,7 @@ class AgentProcess:
                 ScaleMsg,
                 wait,
                 "scale total",
+                "agent_0",
                 match={"iteration": k, "hop": n},
                 senders={0},
             ).value
@@ -249,7 +280,8 @@ class AgentProcess:
                     link_key(run, edge[0], edge[1], other),
                     LinkMsg,
                     cfg.link_timeout_s,
-                    f"link {edge} activation {a}",
+                    f"link {edge} message of activation {a} (iteration {k})",
+                    f"agent_{other}",
                     match={"iteration": k, "activation": a, "edge": edge},
                     senders={other},
                     shape={"r": shape},
@@ -283,10 +315,21 @@ class AgentProcess:
         with metrics_path.open("a") as out:
             for k in range(agent.iteration, self.cfg.iterations):
                 metrics = self.iteration(k)
+                # the line first, then the checkpoint: a kill in between leaves a line that a
+                # resume from this checkpoint's predecessor removes, never a missing line
                 out.write(json.dumps(metrics) + "\n")
                 out.flush()
-                agent.save_checkpoint(self.out_dir / "checkpoint.pt")
+                self.checkpoint()
                 self.log.info("iteration %d done: kl %.5f", k, metrics.get("trpo/kl", 0.0))
+
+    def checkpoint(self) -> None:
+        """Save the state after this iteration (atomically) as checkpoints/iteration_<k>.pt,
+        point checkpoint.pt at it, keep the last KEEP_CHECKPOINTS."""
+        path = resume.checkpoint_path(self.out_dir, self.agent.iteration)
+        self.agent.save_checkpoint(path)
+        resume.fsync_dir(path.parent)
+        resume.link_latest(path, self.out_dir / resume.LATEST)
+        resume.prune(self.out_dir)
 
     def report_error(self, reason: str) -> None:
         try:
@@ -305,7 +348,13 @@ def parse_args(argv: list[str] | None, with_id: bool) -> argparse.Namespace:
     p.add_argument("--run-dir", type=Path, required=True, help="the run directory")
     p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
-    p.add_argument("--resume", action="store_true", help="continue from the saved checkpoint")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true",
+                   help="continue from this learner's newest checkpoint")  # fmt: skip
+    g.add_argument("--resume-from", type=int, default=0, metavar="K",
+                   help="start at iteration K from checkpoints/iteration_K.pt (0: from scratch); "
+                   "later checkpoints and metrics lines of iterations >= K are removed first "
+                   "(matrpo-run --resume picks K for every process)")  # fmt: skip
     return p.parse_args(argv)
 
 
@@ -333,10 +382,26 @@ def serve(argv: list[str] | None, role: str | None) -> int:
     name = "central" if role == "centralized" else f"agent_{agent_id}"
     log = logging.getLogger(f"agent_node.{name}")
     log.info("resolved config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
-    checkpoint = args.run_dir / name / "checkpoint.pt"
-    if args.resume and checkpoint.exists():
-        agent.load_state_dict(torch.load(checkpoint, weights_only=False))
+    out_dir = args.run_dir / name
+    start = args.resume_from
+    if args.resume:
+        done = resume.completed(out_dir)
+        start = done[-1] if done else 0
+    if start < 0:
+        log.error("--resume-from %d: must be >= 0", start)
+        return 2
+    if start > 0:
+        checkpoint = resume.checkpoint_path(out_dir, start)
+        try:
+            agent.load_state_dict(torch.load(checkpoint, weights_only=False))
+        except (OSError, RuntimeError, KeyError, ValueError) as err:
+            log.error("cannot resume at iteration %d from %s: %s", start, checkpoint, err)
+            return 1
+        if agent.iteration != start:
+            log.error("%s holds iteration %d, not %d", checkpoint, agent.iteration, start)
+            return 1
         log.info("resumed from %s at iteration %d", checkpoint, agent.iteration)
+    resume.prepare_learner_dir(out_dir, start)
     bus = Bus.client(args.connect, name=name).open(retry_s=cfg.start_timeout_s)
     with bus:
         proc = AgentProcess(cfg, args.run_dir, bus, agent_id, role)

@@ -4,7 +4,8 @@ Run it as ``python -m env_server.server --config <run-dir>/config.json --run-dir
 --connect tcp/127.0.0.1:PORT`` (docs/protocol.md). Per iteration k it resets its B copies with
 seed ``seed * 1_000_003 + k``, publishes to agent q only q's own observation slice and reward
 (plus done flags and the last joint action), collects every agent's action for each step and
-appends one line to ``<run-dir>/env_server/returns.jsonl``.
+appends one line to ``<run-dir>/env_server/returns.jsonl``. ``--resume-from K`` starts at
+iteration K (the reset seed depends only on the run seed and k, so k is the whole state).
 
 Exit codes: 0 after the last iteration; 1 on a run failure (an agent lost, a step timeout, an
 error reported by a peer, bad configuration); 128 + signal number on SIGTERM / SIGINT.
@@ -42,6 +43,7 @@ from bus import (
 from bus.schemas import SENDER, STALE, VALUE
 from env_server.batched import BatchedEnv, StepResult
 from matrpo.config import RunConfig
+from matrpo.resume import truncate_jsonl
 
 log = logging.getLogger("env_server")
 
@@ -126,8 +128,13 @@ class Peers:
 class EnvServer:
     """The server loop over an open :class:`bus.Bus` (see the module docstring)."""
 
-    def __init__(self, cfg: RunConfig, run_dir: Path, bus: Bus, stop: StopFlag) -> None:
+    def __init__(
+        self, cfg: RunConfig, run_dir: Path, bus: Bus, stop: StopFlag, start: int = 0
+    ) -> None:
         self.cfg = cfg
+        self.first = start
+        """the first iteration to run (> 0 when resuming: the envs are reset from
+        ``cfg.reset_seed(k)`` at every iteration, so k is all the state there is)."""
         self.run = cfg.run_id
         self.n = cfg.agents
         self.b = cfg.episodes
@@ -144,6 +151,7 @@ class EnvServer:
         self.error_sub = ctl_key(self.run, "error")
         self.peers = Peers(self._peer_keys())
         self.t0 = 0.0
+        self.last_line: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ set-up
 
@@ -292,8 +300,10 @@ class EnvServer:
 
     # ------------------------------------------------------------------ iterations
 
-    def iteration(self, k: int) -> np.ndarray:
-        """Run iteration k; return the (B, N) sums of rewards within it."""
+    def iteration(self, k: int, out: IO[str] | None = None) -> np.ndarray:
+        """Run iteration k; return the (B, N) sums of rewards within it. With ``out``, its
+        returns line is written before the last observation goes out, so no agent completes an
+        iteration whose line is missing (what resuming relies on)."""
         res = self._reset(k)
         last_action = np.full((self.b, self.n), -1, dtype=np.int64)
         totals = np.zeros((self.b, self.n), dtype=np.float64)
@@ -302,6 +312,8 @@ class EnvServer:
             last_action = self.collect(k, t, self._step_timeout(t))
             res = self.env.step(last_action)
             totals += res.rewards
+        if out is not None:
+            self.record(out, k, totals)
         self.publish(k, self.cfg.steps, res, last_action)
         return totals
 
@@ -317,15 +329,28 @@ class EnvServer:
         }
         out.write(json.dumps(line) + "\n")
         out.flush()
+        self.last_line = line
         return line
+
+    def _recorded_wall_s(self, path: Path) -> float:
+        if self.first == 0:
+            return 0.0
+        try:
+            return float(json.loads(path.read_text(encoding="utf-8").splitlines()[-1])["wall_s"])
+        except (OSError, IndexError, ValueError, KeyError, TypeError):
+            return 0.0
 
     def loop(self) -> None:
         """Every iteration, one returns line and one ``ctl/done`` each."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.t0 = time.monotonic()
-        with open(self.out_dir / "returns.jsonl", "w", encoding="utf-8") as out:
-            for k in range(self.cfg.iterations):
-                line = self.record(out, k, self.iteration(k))
+        path = self.out_dir / "returns.jsonl"
+        truncate_jsonl(path, self.first)
+        # a resumed run's wall_s continues from the last recorded line
+        self.t0 = time.monotonic() - self._recorded_wall_s(path)
+        with open(path, "a", encoding="utf-8") as out:
+            for k in range(self.first, self.cfg.iterations):
+                self.iteration(k, out)
+                line = self.last_line
                 self.bus.put(ctl_key(self.run, "done"), CtlMsg.done(k, SOURCE).encode())
                 log.info("iteration %d: team_return %.4f, env_steps %d, drops %d",
                          k, line["team_return"], line["env_steps"], self.drops.total)  # fmt: skip
@@ -382,6 +407,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--connect", required=True, help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447"
     )
     p.add_argument("--log-level", default="INFO", help="python log level (default INFO)")
+    p.add_argument("--resume-from", type=int, default=0, metavar="K",
+                   help="start at iteration K (lines of iterations >= K are removed from "
+                   "returns.jsonl first); matrpo-run --resume picks K")  # fmt: skip
     return p.parse_args(argv)
 
 
@@ -415,7 +443,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     server = None
     try:
-        server = EnvServer(cfg, args.run_dir, bus, stop)
+        server = EnvServer(cfg, args.run_dir, bus, stop, start=max(0, args.resume_from))
         code = server.run_all()
     except ValueError as exc:
         log.error("bad configuration: %s", exc)

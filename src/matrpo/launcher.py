@@ -8,6 +8,8 @@ N agents (``python -m agent_node.process --id q``) or, in centralized mode, one 
 It shows a progress bar over iterations (from ``<run-dir>/env_server/returns.jsonl``), stops
 everything on Ctrl-C, on a failed process or after ``--timeout-s``, and on success writes
 ``<run-dir>/learning_curve.png``. All keys of the run live under ``matrpo/<run_id>/``.
+``--resume`` restarts a stopped run in the same run dir at the last iteration every process
+completed (``matrpo.resume``); the continuation computes what the uninterrupted run would have.
 
 Exit codes: 0 success; 1 a process failed, the router did not come up, or the timeout passed;
 2 bad arguments; 130 Ctrl-C (SIGINT); 143 SIGTERM.
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import atexit
 import contextlib
+import ctypes
 import dataclasses
 import json
 import logging
@@ -38,6 +41,7 @@ from tqdm import tqdm
 
 from matrpo.config import MODES, TASKS, RunConfig
 from matrpo.plots import plot_learning_curve, read_returns
+from matrpo.resume import resume_point, truncate_jsonl
 
 log = logging.getLogger("matrpo.launcher")
 
@@ -103,6 +107,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--admm-activations", type=int, default=None, help="ADMM rounds per iteration")
     g.add_argument("--beta", type=float, default=None, help="ADMM penalty beta")
     g.add_argument("--max-kl", type=float, default=None, help="per-agent KL bound delta/N")
+    g = p.add_argument_group("faults")
+    g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from "
+                   "the last iteration every process completed (its config.json is the base; "
+                   "only --iterations and timeouts may change)")  # fmt: skip
+    g.add_argument("--step-timeout-s", type=float, default=None, help="env server: wait for "
+                   "one step's actions; agents: for an observation")  # fmt: skip
+    g.add_argument("--link-timeout-s", type=float, default=None,
+                   help="agents: wait for a neighbour's link or scale message")  # fmt: skip
+    g.add_argument("--start-timeout-s", type=float, default=None,
+                   help="every process: wait for its peers' tokens at start")  # fmt: skip
     g = p.add_argument_group("run")
     g.add_argument("--run-dir", type=Path, required=True, help="directory for every output")
     g.add_argument("--run-id", default=None, help="names the key space matrpo/<run_id>/ "
@@ -140,19 +154,37 @@ TOP_FLAGS = {
     "mode": "mode",
     "schedule": "schedule",
     "topology": "topology",
+    "step_timeout_s": "step_timeout_s",
+    "link_timeout_s": "link_timeout_s",
+    "start_timeout_s": "start_timeout_s",
 }
+RESUMABLE_CHANGES = {"iterations", "step_timeout_s", "link_timeout_s", "start_timeout_s"}
+"""RunConfig fields a resumed run may change: the others define what is computed."""
 UPDATE_FLAGS = {"admm_activations": "admm_activations", "beta": "beta", "max_kl": "max_kl"}
 
 
 def build_config(args: argparse.Namespace) -> RunConfig:
     """The RunConfig of ``--config`` (or defaults) with every given flag applied."""
+    saved = Path(args.run_dir) / "config.json"
+    if args.resume and not args.config:
+        if not saved.exists():
+            raise ValueError(f"--resume: no {saved} (nothing to resume)")
+        args.config = saved
     base = RunConfig.load(args.config) if args.config else RunConfig()
     top: dict[str, Any] = {
         f: getattr(args, a) for a, f in TOP_FLAGS.items() if getattr(args, a) is not None
     }
     upd = {f: getattr(args, a) for a, f in UPDATE_FLAGS.items() if getattr(args, a) is not None}
     top["run_id"] = args.run_id or sanitise_run_id(Path(args.run_dir).resolve().name)
-    return dataclasses.replace(base, **top, update=dataclasses.replace(base.update, **upd))
+    cfg = dataclasses.replace(base, **top, update=dataclasses.replace(base.update, **upd))
+    if args.resume and saved.exists():
+        before, after = RunConfig.load(saved).to_dict(), cfg.to_dict()
+        changed = sorted(
+            k for k in after if before.get(k) != after[k] and k not in RESUMABLE_CHANGES
+        )
+        if changed:
+            raise ValueError(f"--resume cannot change {', '.join(changed)} of {saved}")
+    return cfg
 
 
 # ---------------------------------------------------------------------- endpoints
@@ -211,6 +243,7 @@ class Child:
             stderr=subprocess.STDOUT,
             start_new_session=True,
             env=env,
+            preexec_fn=_die_with_launcher(),  # noqa: PLW1509 - one libc call, no Python locks
         )
         _LIVE.add(self)
         threading.Thread(target=self._watch, name=f"wait-{self.name}", daemon=True).start()
@@ -220,6 +253,7 @@ class Child:
         assert self.proc is not None
         self.proc.wait()
         self.exited_at = time.monotonic()
+        log.info("%s exited (%s)", self.name, self.describe_exit())
 
     @property
     def returncode(self) -> int | None:
@@ -248,6 +282,27 @@ class Child:
 
 
 _LIVE: set[Child] = set()
+
+
+def _die_with_launcher() -> Any:
+    """A preexec_fn that makes the child get SIGTERM when the launcher dies (Linux
+    PR_SET_PDEATHSIG): a SIGKILLed launcher runs no clean-up, and its children lead their own
+    sessions, so without this they would run on. None where prctl is unavailable."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        prctl = libc.prctl
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(1, signal.SIGTERM, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the launcher died before prctl took effect
+            os._exit(143)
+
+    return preexec
 
 
 def _atexit_guard() -> None:
@@ -288,11 +343,21 @@ def module_cmd(target: str) -> list[str]:
     return [sys.executable, "-m", target]
 
 
-def plan_children(cfg: RunConfig, run_dir: Path, endpoint: str, level: str) -> list[Child]:
-    """The env server and the agents (or the central learner), not started."""
+def learner_names(cfg: RunConfig) -> list[str]:
+    """The learner processes of a run (their run-dir folders and log names)."""
+    return ["central"] if cfg.mode == "centralized" else [f"agent_{q}" for q in range(cfg.agents)]
+
+
+def plan_children(
+    cfg: RunConfig, run_dir: Path, endpoint: str, level: str, start: int = 0
+) -> list[Child]:
+    """The env server and the agents (or the central learner), not started; every one starts
+    at iteration ``start``."""
     logs = run_dir / "logs"
     common = ["--config", str(run_dir / "config.json"), "--run-dir", str(run_dir)]
     common += ["--connect", endpoint]
+    if start:
+        common += ["--resume-from", str(start)]
     env_cmd = [*module_cmd(ENV_MODULE), *common, "--log-level", level]
     children = [Child("env_server", env_cmd, logs / "env_server.log")]
     if cfg.mode == "centralized":
@@ -312,11 +377,11 @@ def plan_children(cfg: RunConfig, run_dir: Path, endpoint: str, level: str) -> l
 class Progress:
     """A tqdm bar over iterations, fed by tailing returns.jsonl."""
 
-    def __init__(self, path: Path, total: int, disable: bool) -> None:
+    def __init__(self, path: Path, total: int, disable: bool, initial: int = 0) -> None:
         self.path = path
-        self.offset = 0
-        self.done = 0
-        self.bar = tqdm(total=total, desc="iterations", unit="it", disable=disable)
+        self.offset = path.stat().st_size if initial and path.exists() else 0
+        self.done = initial
+        self.bar = tqdm(total=total, initial=initial, desc="iterations", unit="it", disable=disable)
 
     def update(self) -> None:
         """Consume the complete lines appended since the last call."""
@@ -373,6 +438,39 @@ def first_failure(children: Sequence[Child]) -> Child | None:
     return min(failed, key=lambda c: c.exited_at or 0.0) if failed else None
 
 
+SETTLE_S = 10.0
+"""after the first failure, how long the other processes get to stop on their own."""
+
+
+def last_error(log_path: Path) -> str | None:
+    """The message of the last ERROR record in a process's log (None if there is none)."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 65536))
+            tail = f.read().decode(errors="replace")
+    except OSError:
+        return None
+    for line in reversed(tail.splitlines()):
+        head, sep, message = line.partition(" ERROR ")
+        if sep and not head.startswith(" "):
+            return message.strip()
+    return None
+
+
+def failure_report(failed: Child, children: Sequence[Child]) -> str:
+    """Which process failed first and how (with its last logged error), then the others."""
+    why = last_error(failed.log_path)
+    text = f"{failed.name} failed ({failed.describe_exit()}"
+    text += f": {why}); see {failed.log_path}" if why else f"); see {failed.log_path}"
+    for c in children:
+        if c is failed:
+            continue
+        state = "still running" if c.returncode is None else c.describe_exit()
+        reason = last_error(c.log_path) if c.returncode not in (None, 0) else None
+        text += f"; {c.name} {state}" + (f": {reason}" if reason else "")
+    return text
+
+
 def supervise(
     children: Sequence[Child], progress: Progress, timeout_s: float, router: Child | None = None
 ) -> None:
@@ -383,11 +481,12 @@ def supervise(
         progress.update()
         failed = first_failure(children)
         if failed is not None:
-            others = [c for c in children if c is not failed and c.returncode not in (None, 0)]
-            also = "".join(f"; then {c.name} ({c.describe_exit()})" for c in others)
-            raise LaunchError(
-                f"{failed.name} failed ({failed.describe_exit()}); see {failed.log_path}{also}"
-            )
+            # the others notice the failure themselves (liveliness, ctl/error, timeouts) and
+            # log why; give them a moment to, so their logs name the cause, before stopping them
+            settle = time.monotonic() + SETTLE_S
+            while any(c.returncode is None for c in children) and time.monotonic() < settle:
+                time.sleep(POLL_S)
+            raise LaunchError(failure_report(failed, children))
         if all(c.returncode == 0 for c in children):
             progress.update()
             return
@@ -427,7 +526,15 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
     run_dir: Path = args.run_dir.resolve()
     cfg.save(run_dir / "config.json")
     returns = run_dir / "env_server" / "returns.jsonl"
-    returns.unlink(missing_ok=True)
+    start = 0
+    if args.resume:
+        start = min(resume_point(run_dir, learner_names(cfg)), cfg.iterations)
+        truncate_jsonl(returns, start)
+        tqdm.write(f"matrpo-run: resuming {run_dir} at iteration {start} of {cfg.iterations}",
+                   file=sys.stdout)  # fmt: skip
+        log.info("resuming at iteration %d", start)
+    else:
+        returns.unlink(missing_ok=True)
     listen = args.listen or free_endpoint()
     endpoint = args.connect or listen
     level = args.log_level.upper()
@@ -438,12 +545,12 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
     log.info("key prefix %s, %s, config %s", key_prefix, where, run_dir / "config.json")
     children: list[Child] = []
     router: Child | None = None
-    progress = Progress(returns, cfg.iterations, disable=args.no_progress)
+    progress = Progress(returns, cfg.iterations, disable=args.no_progress, initial=start)
     try:
         if not args.connect:
             router = plan_router(listen, run_dir, level)
             start_router(router, listen)
-        children = plan_children(cfg, run_dir, endpoint, level)
+        children = plan_children(cfg, run_dir, endpoint, level, start)
         for child in children:
             child.start()
         supervise(children, progress, args.timeout_s, router)

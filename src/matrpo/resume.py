@@ -1,0 +1,162 @@
+"""Files that make a run resumable: per-iteration checkpoints and per-iteration JSON lines.
+
+Layout (per learner ``<run-dir>/<name>/``, name ``agent_<q>`` or ``central``)::
+
+    checkpoints/iteration_000004.pt   the learner's state after 4 completed iterations
+    checkpoint.pt                     a hard link to the newest of them (same bytes)
+    metrics.jsonl                     one line per completed iteration
+
+Every checkpoint is written to a temporary file in the same directory, fsynced and renamed
+over its final name (``os.replace``), so a file with the final name is always complete; a
+process killed mid-write leaves at most a ``*.tmp<pid>`` file, which the next start removes.
+Each learner keeps its last :data:`KEEP_CHECKPOINTS` checkpoints: the lockstep rollout lets no
+learner complete iteration k+1 before every learner has completed k (each needs everyone's
+actions of iteration k+1), so the iterations completed by any two learners differ by at most
+one, and the newest iteration every learner has is always among each learner's last two.
+
+``matrpo-run --resume`` restarts every process at :func:`resume_point`, the last iteration that
+every learner has a checkpoint of and the env server has a returns line for. No torch here:
+the launcher imports this module and must start fast.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import re
+from collections.abc import Iterable
+from pathlib import Path
+
+log = logging.getLogger("matrpo.resume")
+
+KEEP_CHECKPOINTS = 2
+"""checkpoints kept per learner (see the module docstring for why two suffice)."""
+CHECKPOINT_DIR = "checkpoints"
+LATEST = "checkpoint.pt"
+_NAME = re.compile(r"iteration_(\d+)\.pt")
+_TMP = ".tmp"
+
+
+def checkpoint_path(out_dir: Path, iteration: int) -> Path:
+    """Where a learner's state after ``iteration`` completed iterations lives."""
+    return Path(out_dir) / CHECKPOINT_DIR / f"iteration_{iteration:06d}.pt"
+
+
+def temp_path(path: Path) -> Path:
+    """The temporary name a file is written under before its atomic rename."""
+    return path.with_name(f"{path.name}{_TMP}{os.getpid()}")
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a rename in directory ``path`` durable (best effort: not every OS allows it)."""
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def completed(out_dir: Path) -> list[int]:
+    """Iterations a learner has complete checkpoints of (ascending; temporaries ignored)."""
+    folder = Path(out_dir) / CHECKPOINT_DIR
+    if not folder.is_dir():
+        return []
+    found = (_NAME.fullmatch(p.name) for p in folder.iterdir())
+    return sorted(int(m.group(1)) for m in found if m)
+
+
+def jsonl_iterations(path: Path) -> list[int]:
+    """The ``iteration`` of every complete JSON line of ``path`` (a torn last line is skipped)."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return []
+    out = []
+    for line in text.splitlines(keepends=True):
+        if not line.endswith("\n"):
+            break
+        with contextlib.suppress(ValueError, TypeError, KeyError):
+            out.append(int(json.loads(line)["iteration"]))
+    return out
+
+
+def resume_point(run_dir: Path, learners: Iterable[str]) -> int:
+    """The last iteration k every learner has a checkpoint of and the env server has recorded
+    iterations 0..k-1 for (0: start from scratch)."""
+    run_dir = Path(run_dir)
+    common = {0}
+    sets = [set(completed(run_dir / name)) | {0} for name in learners]
+    if sets:
+        common = set.intersection(*sets)
+    recorded = jsonl_iterations(run_dir / "env_server" / "returns.jsonl")
+    env_done = 0
+    while env_done in recorded:  # iterations 0..env_done-1 all recorded
+        env_done += 1
+    return max(k for k in common if k <= env_done)
+
+
+def truncate_jsonl(path: Path, iteration: int) -> int:
+    """Keep only the complete lines of ``path`` with ``iteration`` < the given one (atomic
+    rewrite; untouched when nothing goes). Returns the number of lines kept."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return 0
+    lines = text.splitlines(keepends=True)
+    kept = []
+    for line in lines:
+        try:
+            ok = line.endswith("\n") and int(json.loads(line)["iteration"]) < iteration
+        except (ValueError, TypeError, KeyError):
+            ok = False
+        if ok:
+            kept.append(line)
+    if len(kept) == len(lines):
+        return len(kept)
+    tmp = temp_path(path)
+    tmp.write_text("".join(kept), encoding="utf-8")
+    os.replace(tmp, path)
+    log.info("%s: kept %d of %d lines (iterations < %d)", path, len(kept), len(lines), iteration)
+    return len(kept)
+
+
+def prepare_learner_dir(out_dir: Path, iteration: int) -> None:
+    """Before (re)starting a learner at ``iteration``: drop leftover temporaries, checkpoints of
+    later iterations (an abandoned continuation) and metrics lines of iterations >= it."""
+    out_dir = Path(out_dir)
+    folder = out_dir / CHECKPOINT_DIR
+    for parent in (out_dir, folder):
+        if parent.is_dir():
+            for p in parent.iterdir():
+                if _TMP in p.name:
+                    p.unlink(missing_ok=True)
+    for k in completed(out_dir):
+        if k > iteration:
+            checkpoint_path(out_dir, k).unlink(missing_ok=True)
+    if iteration == 0:
+        (out_dir / LATEST).unlink(missing_ok=True)
+    else:
+        link_latest(checkpoint_path(out_dir, iteration), out_dir / LATEST)
+    truncate_jsonl(out_dir / "metrics.jsonl", iteration)
+
+
+def link_latest(source: Path, latest: Path) -> None:
+    """Point ``latest`` at ``source`` atomically (hard link renamed over it; copy if links are
+    not supported)."""
+    tmp = temp_path(latest)
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(source, tmp)
+    except OSError:
+        tmp.write_bytes(Path(source).read_bytes())
+    os.replace(tmp, latest)
+
+
+def prune(out_dir: Path, keep: int = KEEP_CHECKPOINTS) -> None:
+    """Delete all but the newest ``keep`` checkpoints of a learner."""
+    for k in completed(out_dir)[:-keep]:
+        checkpoint_path(out_dir, k).unlink(missing_ok=True)

@@ -1,0 +1,377 @@
+"""Faults with nothing lost (issue 7 item 3), with real processes on 127.0.0.1: a killed agent or
+env server stops the run with an error naming it, every checkpoint on disk is complete,
+``matrpo-run --resume`` ends with the parameters of the uninterrupted run and every iteration's
+line exactly once, and a live but silent neighbour fails the run after its timeout instead of
+hanging. Plus the file logic of ``matrpo.resume`` on its own."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from agent_node.agent import Agent
+from agent_node.config import CriticConfig, NetworkConfig, UpdateConfig
+from agent_node.inprocess import train_inprocess
+from matrpo import resume
+from matrpo.config import RunConfig
+from tests.procs import wait_until
+
+from .cluster import launch, processes_mentioning, run_to_end, stop
+
+N = 3
+TINY = ["--task", "navigation", "--agents", str(N), "--episodes", "4", "--steps", "25",
+        "--admm-activations", "4", "--seed", "5", "--grace-s", "5"]  # fmt: skip
+LEARNERS = [f"agent_{q}" for q in range(N)]
+RUN_S = 180.0
+"""bound on every launcher run of these tests (the machine may be shared and slow)."""
+
+
+# ---------------------------------------------------------------------- helpers
+
+
+def child_pid(run_dir: Path, name: str, timeout: float = 60.0) -> int:
+    """The pid of process `name` from the launcher's log (waits until it is started)."""
+    pattern = re.compile(rf"started {name} \(pid (\d+)\)")
+    log = run_dir / "logs" / "launcher.log"
+    found: list[int] = []
+
+    def started() -> bool:
+        text = log.read_text() if log.exists() else ""
+        found[:] = [int(m) for m in pattern.findall(text)]
+        return bool(found)
+
+    assert wait_until(started, timeout, poll=0.05), f"{name} not started within {timeout} s"
+    return found[-1]
+
+
+def pid_alive(pid: int) -> bool:
+    """True if `pid` exists and is not a zombie."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def lines(path: Path) -> int:
+    return len(path.read_text().splitlines()) if path.exists() else 0
+
+
+def wait_iterations(run_dir: Path, name: str, n: int, proc, timeout: float = RUN_S) -> None:
+    """Wait until learner `name` has completed `n` iterations (bounded; fails if the run ends)."""
+    path = run_dir / name / "metrics.jsonl"
+    ok = wait_until(lambda: lines(path) >= n or proc.poll() is not None, timeout, poll=0.01)
+    assert ok and proc.poll() is None, f"run ended or stalled before {name} did {n} iterations"
+
+
+def kill_group(pid: int, sig: int = signal.SIGKILL) -> None:
+    try:
+        os.killpg(pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def iterations_of(path: Path) -> list[int]:
+    return [int(json.loads(x)["iteration"]) for x in path.read_text().splitlines()]
+
+
+def assert_every_checkpoint_complete(run_dir: Path, killed_pids: set[int] = frozenset()) -> None:
+    """Every checkpoint file loads, holds every part of the state, and its iteration matches
+    its name; a temporary file may only be left by a SIGKILLed process."""
+    keys = {"iteration", "policy", "critic", "optimizer", "act_gen", "critic_gen", "global_rng"}
+    for name in LEARNERS:
+        out = run_dir / name
+        for k in resume.completed(out):
+            state = torch.load(resume.checkpoint_path(out, k), weights_only=False)
+            assert keys <= set(state), (name, k, set(state))
+            assert state["iteration"] == k, (name, k)
+            assert state["optimizer"]["state"], "the critic's Adam moments are saved"
+        latest = out / resume.LATEST
+        if latest.exists():
+            assert torch.load(latest, weights_only=False)["iteration"] == max(resume.completed(out))
+        for tmp in out.rglob("*.tmp*"):
+            pid = int(tmp.name.rsplit(".tmp", 1)[1])
+            assert pid in killed_pids, f"stray temporary {tmp} of a process that was not killed"
+
+
+def reference(run_dir: Path) -> list[Agent]:
+    """The uninterrupted run of the same config (the in-process run, which the multi-process
+    run is proven equal to in test_multiprocess)."""
+    torch.set_num_threads(1)
+    return train_inprocess(RunConfig.load(run_dir / "config.json"))
+
+
+def assert_same_as(run_dir: Path, expected: dict[str, dict], iterations: int) -> None:
+    """Final checkpoints equal `expected` (name -> state dict) and every per-iteration file has
+    each iteration exactly once."""
+    for name in LEARNERS:
+        state = torch.load(run_dir / name / resume.LATEST, weights_only=False)
+        assert state["iteration"] == iterations, name
+        for part in ("policy", "critic"):
+            for key, tensor in expected[name][part].items():
+                assert torch.allclose(state[part][key], tensor, atol=1e-6, rtol=0), (name, key)
+        assert iterations_of(run_dir / name / "metrics.jsonl") == list(range(iterations)), name
+    returns = run_dir / "env_server" / "returns.jsonl"
+    assert iterations_of(returns) == list(range(iterations))
+
+
+def states_of(agents: list[Agent]) -> dict[str, dict]:
+    return {f"agent_{a.q}": a.state_dict() for a in agents}
+
+
+def launcher_message(out: str) -> str:
+    found = [line for line in out.splitlines() if "run failed:" in line]
+    assert found, out
+    return found[-1]
+
+
+def error_lines(run_dir: Path, name: str) -> list[str]:
+    return [x for x in (run_dir / "logs" / f"{name}.log").read_text().splitlines() if " ERROR " in x]
+
+
+# ---------------------------------------------------------------------- the file logic
+
+
+def make_learner_dir(out: Path, done: list[int], metrics: int) -> None:
+    (out / resume.CHECKPOINT_DIR).mkdir(parents=True)
+    for k in done:
+        resume.checkpoint_path(out, k).write_bytes(b"state %d" % k)
+    rows = "".join(json.dumps({"iteration": k}) + "\n" for k in range(metrics))
+    (out / "metrics.jsonl").write_text(rows)
+
+
+def test_resume_point_is_the_last_iteration_every_process_completed(tmp_path):
+    # agent_0 got one iteration further than the others before the run stopped
+    make_learner_dir(tmp_path / "agent_0", [4, 5], 5)
+    make_learner_dir(tmp_path / "agent_1", [3, 4], 4)
+    make_learner_dir(tmp_path / "agent_2", [3, 4], 5)  # its line 4 was written, not its ckpt
+    returns = tmp_path / "env_server" / "returns.jsonl"
+    returns.parent.mkdir()
+    returns.write_text("".join(json.dumps({"iteration": k}) + "\n" for k in range(5)))
+    assert resume.resume_point(tmp_path, LEARNERS) == 4
+    # the env server's lines bound it too: with 0..2 recorded, 3 is the latest (all have it)
+    returns.write_text("".join(json.dumps({"iteration": k}) + "\n" for k in range(3)))
+    assert resume.resume_point(tmp_path, ["agent_1", "agent_2"]) == 3
+    returns.write_text('{"iteration": 0}\n{"iteration": 1}\n{"iteration": 2}\n{"iterat')
+    assert resume.resume_point(tmp_path, ["agent_1", "agent_2"]) == 3  # a torn line: not done
+    # no iteration every learner has a checkpoint of: from scratch
+    assert resume.resume_point(tmp_path, LEARNERS) == 0
+    assert resume.resume_point(tmp_path, [*LEARNERS, "agent_3"]) == 0
+
+
+def test_preparing_a_learner_dir_drops_later_state_and_temporaries(tmp_path):
+    out = tmp_path / "agent_0"
+    make_learner_dir(out, [4, 5], 6)
+    (out / resume.CHECKPOINT_DIR / "iteration_000006.pt.tmp123").write_bytes(b"half")
+    (out / "metrics.jsonl").write_text((out / "metrics.jsonl").read_text() + '{"iter')
+    resume.prepare_learner_dir(out, 4)
+    assert resume.completed(out) == [4]
+    assert not list(out.rglob("*.tmp*"))
+    assert iterations_of(out / "metrics.jsonl") == [0, 1, 2, 3]
+    assert (out / resume.LATEST).read_bytes() == b"state 4"
+    resume.prepare_learner_dir(out, 0)  # a fresh start keeps no metrics and no latest link
+    assert iterations_of(out / "metrics.jsonl") == [] and not (out / resume.LATEST).exists()
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    cfg = RunConfig()
+    agent = Agent("matrpo", 0, 14, 3, 0, cfg.update, cfg.critic, cfg.network)
+    path = tmp_path / "checkpoint.pt"
+    agent.save_checkpoint(path)
+    before = path.read_bytes()
+    agent.iteration = 7
+    real_save = torch.save
+
+    def dies_half_way(obj, f, *args, **kwargs):
+        real_save(obj, f, *args, **kwargs)
+        f.truncate(len(before) // 2)  # half the bytes are out when the process "dies"
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", dies_half_way)
+    with pytest.raises(KeyboardInterrupt):
+        agent.save_checkpoint(path)
+    monkeypatch.undo()
+    assert path.read_bytes() == before
+    assert torch.load(path, weights_only=False)["iteration"] == 0
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
+
+
+def test_a_checkpoint_restores_every_random_stream_and_the_optimizer():
+    """Save after some use, keep going, load into a fresh agent: it continues identically."""
+    cfg = RunConfig(episodes=2, steps=10, iterations=2, seed=3)
+    upd, crit, net = (
+        UpdateConfig(admm_activations=2),
+        CriticConfig(),
+        NetworkConfig(hidden=(8,)),
+    )
+    cfg = RunConfig(**{**cfg.to_dict(), "update": upd, "critic": crit, "network": net})
+    torch.set_num_threads(1)
+    first = train_inprocess(cfg)
+    state = first[1].state_dict()
+    fresh = Agent("matrpo", 1, 14, 3, 99, upd, crit, net)  # another seed: nothing shared
+    fresh.load_state_dict(state)
+    obs = torch.randn(5, 14).numpy()
+    assert (fresh.act(obs) == first[1].act(obs)).all()
+    assert torch.equal(fresh.critic_gen.get_state(), first[1].critic_gen.get_state())
+    adam, adam_fresh = first[1].optimizer.state_dict(), fresh.optimizer.state_dict()
+    for k, v in adam["state"].items():
+        assert torch.equal(v["exp_avg"], adam_fresh["state"][k]["exp_avg"])
+
+
+# ---------------------------------------------------------------------- processes
+
+
+def test_killed_agent_stops_everything_naming_it_and_resume_equals_the_uninterrupted_run(
+    tmp_path,
+):
+    run_dir, iterations = tmp_path / "killed", 6
+    proc = launch(run_dir, *TINY, "--iterations", str(iterations))
+    try:
+        victim = child_pid(run_dir, "agent_1")
+        router = child_pid(run_dir, "router")
+        wait_iterations(run_dir, "agent_1", 2, proc)
+        kill_group(victim)
+        started = time.monotonic()
+        code, out = run_to_end(proc, timeout=60)
+        stopped_s = time.monotonic() - started
+    finally:
+        stop(proc)
+    assert code == 1, out
+    message = launcher_message(out)
+    assert "agent_1 failed (killed by SIGKILL)" in message, message
+    assert "lost agent_1" in message, message  # the others' reasons, as the launcher saw them
+    # every survivor stopped on its own, with an error naming the dead agent
+    for name in ("env_server", "agent_0", "agent_2"):
+        assert any("agent_1" in x for x in error_lines(run_dir, name)), name
+        assert f"{name} exit code" in message, (name, message)
+    assert stopped_s < 30, stopped_s
+    assert processes_mentioning(str(run_dir)) == [] and not pid_alive(router)
+    assert_every_checkpoint_complete(run_dir, killed_pids={victim})
+    done = iterations_of(run_dir / "env_server" / "returns.jsonl")
+    assert 2 <= len(done) < iterations, done  # it really stopped mid-run
+
+    code, out = run_to_end(launch(run_dir, "--resume"), timeout=RUN_S)
+    assert code == 0, out
+    # agent_1 was killed after its 2nd iteration's metrics line, perhaps before its checkpoint
+    start = int(re.search(r"resuming \S+ at iteration (\d+)", out).group(1))
+    assert 1 <= start <= len(done), out
+    assert_same_as(run_dir, states_of(reference(run_dir)), iterations)
+    assert_every_checkpoint_complete(run_dir)
+    assert processes_mentioning(str(run_dir)) == []
+
+
+def test_silent_neighbour_fails_the_run_after_the_link_timeout(tmp_path, monkeypatch):
+    here = Path(__file__).parent
+    monkeypatch.setenv("MATRPO_AGENT_MODULE", str(here / "silent_agent.py"))
+    monkeypatch.setenv("SILENT_AGENT", "1")
+    run_dir = tmp_path / "silent"
+    proc = launch(run_dir, *TINY, "--iterations", "3", "--link-timeout-s", "3")
+    code, out = run_to_end(proc, timeout=RUN_S)
+    assert code == 1, out
+    message = launcher_message(out)
+    # a neighbour of agent 1 gives up, saying whom it waited for, for how long, and that agent 1
+    # was alive: a silent peer, not a dead one (the launcher reports every process's reason)
+    assert re.search(r"agent_[02]: no link .* from agent_1 within 3 s \(timeout; agent_1 "
+                     r"still alive\)", message), message  # fmt: skip
+    for name in ("agent_0", "agent_2", "env_server"):
+        assert re.search(rf"{name} (failed \()?exit code", message), message  # stopped itself
+    assert not (run_dir / "agent_1" / "metrics.jsonl").read_text()  # no iteration completed
+    assert processes_mentioning(str(run_dir)) == []
+
+
+@pytest.mark.slow
+def test_killed_env_server_stops_everything_naming_it_and_resume_matches(tmp_path):
+    """The env server is SIGKILLed; then one agent is made to lag one checkpoint behind (as if
+    it had died before saving), so --resume must restart everybody one iteration earlier than
+    the others' newest checkpoints; the result equals an uninterrupted multi-process run."""
+    iterations = 6
+    whole = tmp_path / "whole"
+    code, out = run_to_end(launch(whole, *TINY, "--iterations", str(iterations)), timeout=RUN_S)
+    assert code == 0, out
+    expected = {n: torch.load(whole / n / resume.LATEST, weights_only=False) for n in LEARNERS}
+
+    run_dir = tmp_path / "envkill"
+    proc = launch(run_dir, *TINY, "--iterations", str(iterations))
+    try:
+        victim = child_pid(run_dir, "env_server")
+        wait_iterations(run_dir, "agent_0", 3, proc)
+        kill_group(victim)
+        code, out = run_to_end(proc, timeout=60)
+    finally:
+        stop(proc)
+    assert code == 1, out
+    message = launcher_message(out)
+    assert "env_server failed (killed by SIGKILL)" in message, message
+    for name in LEARNERS:
+        assert any("lost env_server" in x for x in error_lines(run_dir, name)), name
+    assert processes_mentioning(str(run_dir)) == []
+    assert_every_checkpoint_complete(run_dir, killed_pids={victim})
+    newest = resume.completed(run_dir / "agent_2")[-1]
+    resume.checkpoint_path(run_dir / "agent_2", newest).unlink()
+    assert resume.resume_point(run_dir, LEARNERS) == newest - 1
+
+    code, out = run_to_end(launch(run_dir, "--resume"), timeout=RUN_S)
+    assert code == 0, out
+    assert f"at iteration {newest - 1} of {iterations}" in out, out
+    assert_same_as(run_dir, expected, iterations)
+    assert processes_mentioning(str(run_dir)) == []
+
+
+@pytest.mark.slow
+def test_killed_launcher_takes_its_children_along_and_resume_completes(tmp_path):
+    run_dir, iterations = tmp_path / "launcher", 6
+    proc = launch(run_dir, *TINY, "--iterations", str(iterations))
+    try:
+        router = child_pid(run_dir, "router")
+        wait_iterations(run_dir, "agent_0", 2, proc)
+        os.kill(proc.pid, signal.SIGKILL)  # no clean-up code runs in the launcher
+        proc.wait(timeout=10)
+        gone = wait_until(
+            lambda: not processes_mentioning(str(run_dir)) and not pid_alive(router), 30
+        )
+    finally:
+        for pid in processes_mentioning(str(run_dir)):
+            kill_group(pid)
+        stop(proc)
+    assert gone, "children outlived the launcher"
+    assert_every_checkpoint_complete(run_dir)
+    code, out = run_to_end(launch(run_dir, "--resume"), timeout=RUN_S)
+    assert code == 0, out
+    assert_same_as(run_dir, states_of(reference(run_dir)), iterations)
+
+
+@pytest.mark.slow
+def test_stopped_agent_fails_the_run_within_the_timeouts(tmp_path):
+    """SIGSTOP freezes an agent with its zenoh threads: depending on where it stops, the env
+    server's step timeout, a neighbour's link timeout or the router's lease (the token goes)
+    fires first; either way the run ends with an error naming agent_1, and the launcher kills
+    the frozen process (SIGTERM stays pending; SIGKILL after --grace-s)."""
+    run_dir = tmp_path / "stopped"
+    args = ["--iterations", "40", "--link-timeout-s", "4", "--step-timeout-s", "4"]
+    proc = launch(run_dir, *TINY, *args)
+    victim = None
+    try:
+        victim = child_pid(run_dir, "agent_1")
+        wait_iterations(run_dir, "agent_1", 1, proc)
+        kill_group(victim, signal.SIGSTOP)
+        started = time.monotonic()
+        code, out = run_to_end(proc, timeout=90)
+        took = time.monotonic() - started
+    finally:
+        if victim is not None:
+            kill_group(victim, signal.SIGCONT)
+            kill_group(victim, signal.SIGKILL)
+        stop(proc)
+    assert code == 1, out
+    message = launcher_message(out)
+    assert "agent_1" in message, message
+    assert re.search(r"within 4 s|lost agent_1", message), message
+    assert took < 60, took
+    assert processes_mentioning(str(run_dir)) == []
