@@ -6,6 +6,7 @@ hanging. Plus the file logic of ``matrpo.resume`` on its own."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -72,10 +73,8 @@ def wait_iterations(run_dir: Path, name: str, n: int, proc, timeout: float = RUN
 
 
 def kill_group(pid: int, sig: int = signal.SIGKILL) -> None:
-    try:
+    with contextlib.suppress(ProcessLookupError):
         os.killpg(pid, sig)
-    except ProcessLookupError:
-        pass
 
 
 def iterations_of(path: Path) -> list[int]:
@@ -133,7 +132,8 @@ def launcher_message(out: str) -> str:
 
 
 def error_lines(run_dir: Path, name: str) -> list[str]:
-    return [x for x in (run_dir / "logs" / f"{name}.log").read_text().splitlines() if " ERROR " in x]
+    text = (run_dir / "logs" / f"{name}.log").read_text()
+    return [x for x in text.splitlines() if " ERROR " in x]
 
 
 # ---------------------------------------------------------------------- the file logic
