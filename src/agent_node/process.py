@@ -152,7 +152,9 @@ class AgentProcess:
                     peers.append(alive_key(run, "agent", 0))
         peers = sorted(set(peers))
         for key in peers:
-            bus.watch_tokens(key, self._on_token, history=False)
+            # history on: a token must be seen present before its loss is reported (Bus
+            # reports changes only), so a watcher that joins after the peer still sees it go
+            bus.watch_tokens(key, self._on_token)
         role_key = "central" if self.role == "centralized" else "agent"
         bus.declare_token(alive_key(run, role_key, self.q))
         if not bus.wait_for_tokens(peers, cfg.start_timeout_s):

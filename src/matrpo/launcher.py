@@ -524,17 +524,21 @@ def _setup_logging(level: str, run_dir: Path) -> None:
 def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
     """Start and supervise every process of the run; the exit code."""
     run_dir: Path = args.run_dir.resolve()
-    cfg.save(run_dir / "config.json")
     returns = run_dir / "env_server" / "returns.jsonl"
     start = 0
     if args.resume:
-        start = min(resume_point(run_dir, learner_names(cfg)), cfg.iterations)
+        start = resume_point(run_dir, learner_names(cfg))
+        if start > cfg.iterations:
+            log.error("--resume: the run has %d iterations, more than --iterations %d",
+                      start, cfg.iterations)  # fmt: skip
+            return 2
         truncate_jsonl(returns, start)
         tqdm.write(f"matrpo-run: resuming {run_dir} at iteration {start} of {cfg.iterations}",
                    file=sys.stdout)  # fmt: skip
         log.info("resuming at iteration %d", start)
     else:
         returns.unlink(missing_ok=True)
+    cfg.save(run_dir / "config.json")
     listen = args.listen or free_endpoint()
     endpoint = args.connect or listen
     level = args.log_level.upper()

@@ -93,8 +93,9 @@ def assert_every_checkpoint_complete(run_dir: Path, killed_pids: set[int] = froz
             assert state["iteration"] == k, (name, k)
             assert state["optimizer"]["state"], "the critic's Adam moments are saved"
         latest = out / resume.LATEST
-        if latest.exists():
-            assert torch.load(latest, weights_only=False)["iteration"] == max(resume.completed(out))
+        if latest.exists():  # relinked after each save: the newest or, if killed, the one before
+            k = torch.load(latest, weights_only=False)["iteration"]
+            assert k in resume.completed(out)[-2:], (name, k)
         for tmp in out.rglob("*.tmp*"):
             pid = int(tmp.name.rsplit(".tmp", 1)[1])
             assert pid in killed_pids, f"stray temporary {tmp} of a process that was not killed"
@@ -223,6 +224,21 @@ def test_a_checkpoint_restores_every_random_stream_and_the_optimizer():
     adam, adam_fresh = first[1].optimizer.state_dict(), fresh.optimizer.state_dict()
     for k, v in adam["state"].items():
         assert torch.equal(v["exp_avg"], adam_fresh["state"][k]["exp_avg"])
+
+
+def test_resume_refuses_what_would_change_the_computation(tmp_path, capsys):
+    from matrpo.launcher import main
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        main(["--run-dir", str(run_dir), "--resume"])
+    assert exc.value.code == 2 and "nothing to resume" in capsys.readouterr().err
+    run_dir.mkdir()
+    RunConfig(run_id="run", episodes=4).save(run_dir / "config.json")
+    with pytest.raises(SystemExit) as exc:
+        main(["--run-dir", str(run_dir), "--resume", "--episodes", "5", "--seed", "2"])
+    assert exc.value.code == 2
+    assert "--resume cannot change episodes, seed" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------- processes
