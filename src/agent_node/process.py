@@ -104,10 +104,19 @@ class AgentProcess:
         """The next valid message from process `peer` on subscription `key`; malformed ones are
         counted drops. Raises PeerFailure naming `peer` if its liveliness token disappears (and
         nothing arrives within LOST_GRACE_S) or after `timeout` seconds of silence."""
-        deadline = time.monotonic() + timeout
+        begun = time.monotonic()
+        deadline = begun + timeout
         lost_at: float | None = None
         while True:
-            self.check()
+            try:
+                self.check()
+            except PeerFailure as err:
+                # timeouts cascade along chains of waiting agents: say whom this one waited for,
+                # so the report leads from the first timeout back to the silent process
+                waited = time.monotonic() - begun
+                raise PeerFailure(
+                    f"{err} [{self.name} had waited {waited:.1f} s for {what} from {peer}]"
+                ) from None
             now = time.monotonic()
             if lost_at is None and peer in self.lost:
                 lost_at = now

@@ -292,10 +292,13 @@ def test_silent_neighbour_fails_the_run_after_the_link_timeout(tmp_path, monkeyp
     code, out = run_to_end(proc, timeout=RUN_S)
     assert code == 1, out
     message = launcher_message(out)
-    # a neighbour of agent 1 gives up, saying whom it waited for, for how long, and that agent 1
-    # was alive: a silent peer, not a dead one (the launcher reports every process's reason)
-    assert re.search(r"agent_[02]: no link .* from agent_1 within 3 s \(timeout; agent_1 "
-                     r"still alive\)", message), message  # fmt: skip
+    # a link timeout names the peer, the timeout and that the peer was alive (silent, not
+    # dead). Timeouts cascade: agent 2 may wait on agent 0 (itself waiting on agent 1) and give
+    # up first; then agent 0's reason says it had been waiting for agent 1.
+    direct = r"no link [^;]* from agent_1 within 3 s \(timeout; agent_1 still alive\)"
+    chained = r"\[agent_[02] had waited [\d.]+ s for link [^;]* from agent_1\]"
+    assert re.search(r"no link [^;]* within 3 s \(timeout; agent_\d still alive\)", message)
+    assert re.search(direct, message) or re.search(chained, message), message
     for name in ("agent_0", "agent_2", "env_server"):
         assert re.search(rf"{name} (failed \()?exit code", message), message  # stopped itself
     assert not (run_dir / "agent_1" / "metrics.jsonl").read_text()  # no iteration completed
