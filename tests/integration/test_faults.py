@@ -81,11 +81,13 @@ def iterations_of(path: Path) -> list[int]:
     return [int(json.loads(x)["iteration"]) for x in path.read_text().splitlines()]
 
 
-def assert_every_checkpoint_complete(run_dir: Path, killed_pids: set[int] = frozenset()) -> None:
+def assert_every_checkpoint_complete(
+    run_dir: Path, killed_pids: set[int] = frozenset(), names: list[str] = LEARNERS
+) -> None:
     """Every checkpoint file loads, holds every part of the state, and its iteration matches
     its name; a temporary file may only be left by a SIGKILLed process."""
     keys = {"iteration", "policy", "critic", "optimizer", "act_gen", "critic_gen", "global_rng"}
-    for name in LEARNERS:
+    for name in names:
         out = run_dir / name
         for k in resume.completed(out):
             state = torch.load(resume.checkpoint_path(out, k), weights_only=False)
@@ -111,7 +113,7 @@ def reference(run_dir: Path) -> list[Agent]:
 def assert_same_as(run_dir: Path, expected: dict[str, dict], iterations: int) -> None:
     """Final checkpoints equal `expected` (name -> state dict) and every per-iteration file has
     each iteration exactly once."""
-    for name in LEARNERS:
+    for name in expected:
         state = torch.load(run_dir / name / resume.LATEST, weights_only=False)
         assert state["iteration"] == iterations, name
         for part in ("policy", "critic"):
@@ -123,6 +125,8 @@ def assert_same_as(run_dir: Path, expected: dict[str, dict], iterations: int) ->
 
 
 def states_of(agents: list[Agent]) -> dict[str, dict]:
+    if agents[0].role == "centralized":
+        return {"central": agents[0].state_dict()}
     return {f"agent_{a.q}": a.state_dict() for a in agents}
 
 
@@ -393,4 +397,26 @@ def test_stopped_agent_fails_the_run_within_the_timeouts(tmp_path):
     assert "agent_1" in message, message
     assert re.search(r"within 4 s|lost agent_1", message), message
     assert took < 60, took
+    assert processes_mentioning(str(run_dir)) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["independent", "centralized"])
+def test_baseline_modes_resume_after_a_killed_learner(tmp_path, mode):
+    run_dir, iterations = tmp_path / mode, 5
+    name = "central" if mode == "centralized" else "agent_1"
+    proc = launch(run_dir, *TINY, "--mode", mode, "--iterations", str(iterations))
+    try:
+        victim = child_pid(run_dir, name)
+        wait_iterations(run_dir, name, 2, proc)
+        kill_group(victim)
+        code, out = run_to_end(proc, timeout=60)
+    finally:
+        stop(proc)
+    assert code == 1 and f"{name} failed (killed by SIGKILL)" in launcher_message(out), out
+    names = [name] if mode == "centralized" else LEARNERS
+    assert_every_checkpoint_complete(run_dir, {victim}, names)
+    code, out = run_to_end(launch(run_dir, "--resume"), timeout=RUN_S)
+    assert code == 0, out
+    assert_same_as(run_dir, states_of(reference(run_dir)), iterations)
     assert processes_mentioning(str(run_dir)) == []
