@@ -54,6 +54,10 @@ from topology import activations_of, build, incident_edges, other_end, schedule
 
 POLL_S = 0.05
 """how often a waiting loop checks for peer failures between messages."""
+OBS_MARGIN_S = 2.0
+"""an agent waits for observation t+1 as long as the env server waits for the actions of step
+t, plus this: the env server started waiting first, so when an agent is silent in the rollout
+the env server's error (naming it) comes before the other agents blame the env server."""
 LOST_GRACE_S = 1.0
 """after the token of the peer being waited on disappears, how long its last message may still
 arrive (a peer that sent its last message and exited is not a failure)."""
@@ -189,7 +193,7 @@ class AgentProcess:
                 self.wait(
                     obs_key(run, v),
                     ObsMsg,
-                    cfg.step_timeout_s,
+                    cfg.step_timeout_s if t == 0 else cfg.step_budget_s(t - 1) + OBS_MARGIN_S,
                     f"observation {k}/{t}",
                     "env_server",
                     match={"iteration": k, "step": t},

@@ -293,10 +293,7 @@ class EnvServer:
 
     def _step_timeout(self, t: int) -> float:
         """Step 0 waits for the agents' update too (ADMM), so it gets the update budget."""
-        if t > 0:
-            return self.cfg.step_timeout_s
-        activations = max(1, self.cfg.update.admm_activations)
-        return self.cfg.step_timeout_s + activations * self.cfg.link_timeout_s
+        return self.cfg.step_budget_s(t)
 
     # ------------------------------------------------------------------ iterations
 

@@ -65,7 +65,8 @@ class RunConfig:
     torch_threads: int = 1
     """torch intra-op threads per process (N processes share the machine's cores)."""
     step_timeout_s: float = 60.0
-    """how long the env server waits for all actions of one step, and an agent for its obs."""
+    """how long the env server waits for all actions of one step (see step_budget_s; agents
+    wait for an observation a little longer than the env server waits for the step before)."""
     link_timeout_s: float = 120.0
     """how long an agent waits for a neighbour's link message."""
     start_timeout_s: float = 120.0
@@ -100,6 +101,13 @@ class RunConfig:
     def samples(self) -> int:
         """M = B·T samples per iteration."""
         return self.episodes * self.steps
+
+    def step_budget_s(self, step: int) -> float:
+        """How long the env server waits for the actions of `step`: at step 0 the agents may
+        still be updating (ADMM), so it gets the update's budget too (docs/protocol.md)."""
+        if step > 0:
+            return self.step_timeout_s
+        return self.step_timeout_s + max(1, self.update.admm_activations) * self.link_timeout_s
 
     def reset_seed(self, iteration: int) -> int:
         """Seed of the env server's reset at the start of `iteration` (docs/protocol.md)."""

@@ -371,11 +371,13 @@ def test_killed_launcher_takes_its_children_along_and_resume_completes(tmp_path)
 
 
 @pytest.mark.slow
-def test_stopped_agent_fails_the_run_within_the_timeouts(tmp_path):
+@pytest.mark.parametrize("delay_s", [0.0, 0.1, 0.25])
+def test_stopped_agent_fails_the_run_within_the_timeouts(tmp_path, delay_s):
     """SIGSTOP freezes an agent with its zenoh threads: depending on where it stops, the env
     server's step timeout, a neighbour's link timeout or the router's lease (the token goes)
     fires first; either way the run ends with an error naming agent_1, and the launcher kills
-    the frozen process (SIGTERM stays pending; SIGKILL after --grace-s)."""
+    the frozen process (SIGTERM stays pending; SIGKILL after --grace-s). Repeated at a few
+    points of the run, since where it stops decides which wait notices."""
     run_dir = tmp_path / "stopped"
     args = ["--iterations", "40", "--link-timeout-s", "4", "--step-timeout-s", "4"]
     proc = launch(run_dir, *TINY, *args)
@@ -383,6 +385,7 @@ def test_stopped_agent_fails_the_run_within_the_timeouts(tmp_path):
     try:
         victim = child_pid(run_dir, "agent_1")
         wait_iterations(run_dir, "agent_1", 1, proc)
+        time.sleep(delay_s)
         kill_group(victim, signal.SIGSTOP)
         started = time.monotonic()
         code, out = run_to_end(proc, timeout=90)
@@ -394,8 +397,11 @@ def test_stopped_agent_fails_the_run_within_the_timeouts(tmp_path):
         stop(proc)
     assert code == 1, out
     message = launcher_message(out)
-    assert "agent_1" in message, message
-    assert re.search(r"within 4 s|lost agent_1", message), message
+    # the reason blames agent_1 (the env server's step timeout, a link timeout or its trail,
+    # or the lost token), never a process that was merely waiting for it
+    blame = r"no action from agent_1|lost agent_1|from agent_1 within 4 s|from agent_1\]"
+    assert re.search(blame, message), message
+    assert "from env_server within" not in message, message
     assert took < 60, took
     assert processes_mentioning(str(run_dir)) == []
 
