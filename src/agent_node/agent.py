@@ -180,6 +180,18 @@ class Agent:
             raise ValueError(f"advantage scale must be positive, got {scale}")
         self._batch["adv"] = self._batch["adv"] / scale
 
+    def batch_advantages(self) -> Tensor:
+        """(M,) this iteration's centred, scaled advantages (a copy)."""
+        return self._batch["adv"].clone()
+
+    def replace_advantages(self, adv: Tensor) -> None:
+        """Step on other advantages (M,), e.g. the team-advantage diagnostic reference."""
+        if adv.shape != self._batch["adv"].shape:
+            raise ValueError(
+                f"expected advantages {tuple(self._batch['adv'].shape)}, got {tuple(adv.shape)}"
+            )
+        self._batch["adv"] = adv.clone()
+
     # ------------------------------------------------------------------ critic
 
     def fit_critic(self) -> float:

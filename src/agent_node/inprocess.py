@@ -83,6 +83,30 @@ def update_agents(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
         agent.stats["time/update_s"] = elapsed / len(agents)
 
 
+def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
+    """Diagnostic reference, NOT a decentralized method: independent-TRPO agents (own head,
+    own critic) that all step on the team advantage Σ_q Â^q (pooled scale, as MATRPO).
+
+    At consensus the linearised MATRPO problem drives every agent's own head by Σ_q Â^q
+    (eq. 23 with Υ^n(θ^i) = Υ^n(θ^n)), so this is what MATRPO approaches when ADMM converges,
+    with the agents' private advantages pooled in one place. `cfg.mode` must be
+    'independent'. Used by `matrpo-experiment --methods team_advantage` only.
+    """
+    if cfg.mode != "independent":
+        raise ValueError("the team-advantage reference runs independent-TRPO agents")
+    sums = [a.prepare() for a in agents]
+    scale = common_scale(sum(sums), cfg.samples * len(agents))
+    for agent in agents:
+        agent.set_scale(scale)
+    team = sum(a.batch_advantages() for a in agents)
+    for agent in agents:
+        agent.replace_advantages(team)
+        with timed(agent, "time/critic_s"):
+            agent.fit_critic()
+        with timed(agent, "time/update_s"):
+            agent.trpo_update()
+
+
 @dataclass
 class IterationResult:
     """What the env server would log for one iteration, plus each learner's metrics."""
@@ -133,8 +157,12 @@ def train_inprocess(
     cfg: RunConfig,
     on_iteration: Callable[[IterationResult], None] | None = None,
     agents: list[Agent] | None = None,
+    update: Callable[[RunConfig, list[Agent], int], None] = update_agents,
 ) -> list[Agent]:
-    """Run `cfg.iterations` policy iterations in this process; returns the trained learners."""
+    """Run `cfg.iterations` policy iterations in this process; returns the trained learners.
+
+    `update` replaces the policy update (a diagnostic reference such as
+    `update_with_team_advantage`); the default is the run's method."""
     env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs())
     agents = agents if agents is not None else make_agents(cfg, env.obs_dims)
     start = time.perf_counter()
@@ -144,7 +172,7 @@ def train_inprocess(
         totals = rollout(cfg, env, agents, k)
         for a in agents:
             a.stats["time/rollout_s"] = time.perf_counter() - t0
-        update_agents(cfg, agents, k)
+        update(cfg, agents, k)
         result = IterationResult(
             k,
             float(totals.sum(1).mean()),

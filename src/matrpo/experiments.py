@@ -65,6 +65,11 @@ PAPER_TABLE = {
     ("treasure", 12): (0.001, 500, 5.0),
 }
 CONFIDENCE = 0.95
+#: diagnostic references, trained like a method but not decentralized: method -> RunConfig mode
+#: ('team_advantage': independent-TRPO agents all stepping on Σ_q Â^q, what MATRPO's consensus
+#: converges to; `agent_node.inprocess.update_with_team_advantage`)
+REFERENCES = {"team_advantage": "independent"}
+METHODS = (*MODES, *REFERENCES)
 
 
 def paper_update(cfg: RunConfig) -> RunConfig:
@@ -83,12 +88,20 @@ def mean_metric(metrics: Sequence[dict[str, float]], name: str) -> float | str:
     return float(np.mean(values)) if values else ""
 
 
-def run_one(cfg: RunConfig, save_dir: Path | None = None) -> list[dict]:
+def run_one(method: str, cfg: RunConfig, save_dir: Path | None = None) -> list[dict]:
     """Train one (method, seed) in this process; the rows of its learning curve. With
     `save_dir`, leave the run's config and every learner's checkpoint there."""
     import torch
 
-    from agent_node.inprocess import train_inprocess
+    from agent_node import inprocess
+
+    if cfg.mode != REFERENCES.get(method, method):
+        raise ValueError(f"method {method!r} does not run with mode {cfg.mode!r}")
+    update = (
+        inprocess.update_with_team_advantage
+        if method == "team_advantage"
+        else inprocess.update_agents
+    )
 
     torch.set_num_threads(cfg.torch_threads)
     rows: list[dict] = []
@@ -97,7 +110,7 @@ def run_one(cfg: RunConfig, save_dir: Path | None = None) -> list[dict]:
         rows.append(
             row(
                 cfg,
-                cfg.mode,
+                method,
                 r.iteration,
                 r.env_steps,
                 r.team_return,
@@ -107,7 +120,7 @@ def run_one(cfg: RunConfig, save_dir: Path | None = None) -> list[dict]:
             )
         )
 
-    agents = train_inprocess(cfg, on_iteration)
+    agents = inprocess.train_inprocess(cfg, on_iteration, update=update)
     if save_dir is not None:
         save_dir.mkdir(parents=True, exist_ok=True)
         cfg.save(save_dir / "config.json")
@@ -117,7 +130,7 @@ def run_one(cfg: RunConfig, save_dir: Path | None = None) -> list[dict]:
     return rows
 
 
-def run_saved(job: tuple[RunConfig, Path | None]) -> list[dict]:
+def run_saved(job: tuple[str, RunConfig, Path | None]) -> list[dict]:
     """`run_one` for a process pool (one picklable argument)."""
     return run_one(*job)
 
@@ -269,9 +282,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--methods",
         nargs="+",
-        choices=MODES,
+        choices=METHODS,
         default=list(MODES),
-        help="methods to train (default all three)",
+        help="methods to train (default the three of the paper; team_advantage is a "
+        "diagnostic reference that pools the agents' advantages)",
     )
     p.add_argument("--task", choices=TASKS, default="navigation", help="which task")
     p.add_argument("--agents", type=int, default=3, help="navigation: N")
@@ -308,7 +322,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def configs(args: argparse.Namespace) -> list[RunConfig]:
+def configs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
+    """(method, RunConfig) of every run the arguments ask for."""
     from agent_node.config import NetworkConfig
 
     base = RunConfig(
@@ -331,7 +346,11 @@ def configs(args: argparse.Namespace) -> list[RunConfig]:
         base = dataclasses.replace(base, update=dataclasses.replace(base.update, **overrides))
     if args.hidden:
         base = dataclasses.replace(base, network=NetworkConfig(hidden=tuple(args.hidden)))
-    return [dataclasses.replace(base, mode=m, seed=s) for m in args.methods for s in args.seeds]
+    return [
+        (m, dataclasses.replace(base, mode=REFERENCES.get(m, m), seed=s))
+        for m in args.methods
+        for s in args.seeds
+    ]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -353,19 +372,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     start = time.perf_counter()
     rows: list[dict] = []
     for s in args.seeds:
-        rows += run_random(dataclasses.replace(runs[0], seed=s))
+        rows += run_random(dataclasses.replace(runs[0][1], seed=s))
     with ProcessPoolExecutor(
         max_workers=max(1, args.jobs), mp_context=get_context("spawn")
     ) as pool:
         jobs = [
-            (cfg, args.out / "runs" / f"{cfg.mode}_seed{cfg.seed}" if args.checkpoints else None)
-            for cfg in runs
+            (m, cfg, args.out / "runs" / f"{m}_seed{cfg.seed}" if args.checkpoints else None)
+            for m, cfg in runs
         ]
-        for cfg, result in zip(runs, pool.map(run_saved, jobs), strict=True):
+        for (method, cfg), result in zip(runs, pool.map(run_saved, jobs), strict=True):
             rows += result
             log.warning(
                 "done: %s seed %d, final team return %.2f",
-                cfg.mode,
+                method,
                 cfg.seed,
                 result[-1]["team_return"],
             )
@@ -373,7 +392,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         writer = csv.DictWriter(f, fieldnames=FIELDS)
         writer.writeheader()
         writer.writerows(rows)
-    title = f"{args.task} N={runs[0].agents}, {args.episodes}×{args.steps} steps per iteration"
+    title = f"{args.task} N={runs[0][1].agents}, {args.episodes}×{args.steps} steps per iteration"
     plot(rows, args.out / "learning_curves.png", title)
     text_rows = [{k: str(v) for k, v in r.items()} for r in rows]
     (args.out / "summary.txt").write_text(summary(text_rows))

@@ -51,7 +51,8 @@ def test_runner_writes_rows_equal_to_direct_runs_and_a_plot(tmp_path):
         assert reader.fieldnames == FIELDS
         rows = list(reader)
     assert len(rows) == 3 * 2 * 2  # (two methods + random) × two seeds × two iterations
-    for cfg in configs(parse_args([*ARGS, "--out", str(tmp_path)])):
+    for method, cfg in configs(parse_args([*ARGS, "--out", str(tmp_path)])):
+        assert method == cfg.mode
         direct = []
         agents = train_inprocess(cfg, lambda r, out=direct: out.append(r))
         mine = [r for r in rows if r["method"] == cfg.mode and int(r["seed"]) == cfg.seed]
@@ -116,9 +117,52 @@ def test_paper_defaults_follow_table_one():
 
 def test_command_line_overrides_replace_table_one_values(tmp_path):
     base = [*ARGS, "--out", str(tmp_path)]
-    (plain,) = {c.update for c in configs(parse_args(base))}
+    (plain,) = {c.update for _, c in configs(parse_args(base))}
     assert (plain.admm_activations, plain.beta, plain.max_kl) == (2, 1.0, 0.003)
-    over = configs(parse_args([*base, "--beta", "2.5", "--max-kl", "0.01"]))
+    over = [c for _, c in configs(parse_args([*base, "--beta", "2.5", "--max-kl", "0.01"]))]
     assert {(c.update.admm_activations, c.update.beta, c.update.max_kl) for c in over} == {
         (2, 2.5, 0.01)
     }
+
+
+def test_team_advantage_reference_steps_every_agent_on_the_sum_of_advantages():
+    from agent_node import inprocess
+    from agent_node.advantages import common_scale
+    from env_server import BatchedEnv
+
+    cfg = RunConfig(mode="independent", iterations=1, episodes=3, steps=10)
+    cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, hidden=(8,)))
+
+    def rolled_out():
+        env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
+        agents = inprocess.make_agents(cfg, env.obs_dims)
+        inprocess.rollout(cfg, env, agents, 0)
+        return agents
+
+    ref = rolled_out()
+    inprocess.update_with_team_advantage(cfg, ref, 0)
+    # by hand: own GAE, one pooled scale, the sum over agents, then each agent's plain TRPO step
+    hand = rolled_out()
+    sums = [a.prepare() for a in hand]
+    scale = common_scale(sum(sums), cfg.samples * len(hand))
+    advs = [a.batch_advantages() / scale for a in hand]
+    for a in hand:
+        a.replace_advantages(torch.stack(advs).sum(0))
+        a.fit_critic()
+        a.trpo_update()
+    own = rolled_out()
+    inprocess.update_agents(cfg, own, 0)  # independent TRPO on own advantages
+    for r, h, o in zip(ref, hand, own, strict=True):
+        assert torch.equal(r.theta, h.theta)
+        assert not torch.allclose(r.theta, o.theta)  # the team advantage changed the step
+    with pytest.raises(ValueError):
+        inprocess.update_with_team_advantage(dataclasses.replace(cfg, mode="matrpo"), ref, 0)
+
+
+def test_team_advantage_method_is_labelled_and_runs_independent_agents(tmp_path):
+    args = parse_args([*ARGS[:1], "team_advantage", *ARGS[3:], "--out", str(tmp_path)])
+    assert [(m, c.mode) for m, c in configs(args)] == [("team_advantage", "independent")] * 2
+    one_seed = [*ARGS[:1], "team_advantage", "--seeds", "0", *ARGS[6:]]
+    assert main([*one_seed, "--out", str(tmp_path)]) == 0
+    rows = list(csv.DictReader((tmp_path / "returns.csv").open()))
+    assert {r["method"] for r in rows} == {"team_advantage", "random"} and len(rows) == 4
