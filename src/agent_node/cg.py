@@ -88,30 +88,43 @@ class KrylovRecycler:
         if size < 1:
             raise ValueError(f"recycler size must be >= 1, got {size}")
         self.size, self.rcond = size, rcond
-        self._p: list[Tensor] = []
-        self._hp: list[Tensor] = []
+        # ring buffers of the pairs and their Gram matrix G[i, j] = p_i·Hp_j, kept up to
+        # date one row per `add` so that a guess costs O(k·D), not the O(k²·D) of a new Gram
+        self._p: Tensor | None = None
+        self._hp: Tensor | None = None
+        self._gram = torch.zeros(size, size, dtype=torch.float64)
+        self._count = 0
+        self._next = 0
 
     def __len__(self) -> int:
-        return len(self._p)
+        return self._count
 
     def add(self, p: Tensor, hp: Tensor) -> None:
         """Remember a direction p (D,) and its product Hp (D,); the oldest leaves when full."""
         norm = torch.linalg.vector_norm(p)
         if norm.item() == 0.0:
             return
-        self._p.append(p / norm)
-        self._hp.append(hp / norm)
-        if len(self._p) > self.size:
-            del self._p[0], self._hp[0]
+        if self._p is None:
+            self._p = p.new_zeros(self.size, p.numel())
+            self._hp = p.new_zeros(self.size, p.numel())
+        i = self._next
+        self._p[i] = p / norm
+        self._hp[i] = hp / norm
+        self._count = min(self._count + 1, self.size)
+        self._next = (i + 1) % self.size
+        n = self._count
+        # H is symmetric: p_j·Hp_i = p_i·Hp_j; average the two float products
+        col = 0.5 * (self._p[:n] @ self._hp[i] + self._hp[:n] @ self._p[i]).double()
+        self._gram[:n, i] = col
+        self._gram[i, :n] = col
 
     def initial_guess(self, b: Tensor) -> tuple[Tensor, Tensor] | None:
         """(x₀, H x₀) for H x = b from the remembered span, or None when it is empty."""
-        if not self._p:
+        if self._count == 0:
             return None
-        p, hp = torch.stack(self._p), torch.stack(self._hp)  # (k, D)
-        gram = (p @ hp.T).double()
-        gram = 0.5 * (gram + gram.T)  # PᵀHP is symmetric; float32 products are not exactly
-        evals, evecs = torch.linalg.eigh(gram)
+        n = self._count
+        p, hp = self._p[:n], self._hp[:n]  # (k, D)
+        evals, evecs = torch.linalg.eigh(self._gram[:n, :n])
         keep = evals > self.rcond * evals.max().clamp_min(0.0)
         if not bool(keep.any()):
             return None

@@ -75,7 +75,7 @@ def test_krylov_recycling_leaves_residual_and_kl_unchanged_with_fewer_fisher_pro
     _, agents = prepared(3)
     graph = build("ring", 3)
     out = {}
-    for name, upd in {"warm": BASE, "recycled": dataclasses.replace(BASE, cg_recycle=20)}.items():
+    for name, upd in {"warm": BASE, "recycled": dataclasses.replace(BASE, cg_recycle=40)}.items():
         learners = {a.q: a.learner(incident_edges(graph, a.q), upd) for a in agents}
         calls = [0]
         for lr in learners.values():  # count every Fisher product, the warm starts' included
