@@ -43,6 +43,7 @@ import zenoh  # only for the exception type of a refused open
 from bus import (
     ActionMsg,
     Bus,
+    DecodeError,
     LinkMsg,
     ObsMsg,
     ScaleMsg,
@@ -156,7 +157,11 @@ def main(argv: list[str] | None = None) -> int:
     stats: dict = {"user": USER, "rounds": 0, "sent_allowed": {}, "sent_denied": {}}
     bus = Bus.client(args.endpoint, name="forger", **creds)
     bus.open(retry_s=120)  # the router may still be starting
+    # a second session of agent_1 only reads: a session delivers its own puts to its own
+    # subscribers locally, without the router, so reading and forging must not share one
+    reader = Bus.client(args.endpoint, name="reader", **creds)
     try:
+        reader.open(retry_s=10)
         # the router is up and accepts agent_1: now an outsider must be refused
         stats["refused_at_start"] = {
             "no credentials": refused(args.endpoint),
@@ -165,24 +170,28 @@ def main(argv: list[str] | None = None) -> int:
         }
         own_obs, spy = obs_key(run, 1), [obs_key(run, 0), action_key(run, 0)]
         for key in (own_obs, *spy):
-            bus.subscribe(key)
+            reader.subscribe(key)
         forged = forged_messages(cfg)
         allowed, denied = allowed_targets(run), denied_targets(run)
         seen_spy = dict.fromkeys(spy, 0)
         k = t = -1
-        own_seen = 0
+        own_seen = own_bad = 0
         started = time.monotonic()
         while (
             not stop.is_set()
             and stats["rounds"] < args.max_rounds
             and time.monotonic() - started < args.max_s
         ):
-            while (got := bus.recv(own_obs, timeout=0)) is not None:
+            while (got := reader.recv(own_obs, timeout=0)) is not None:
                 own_seen += 1
-                msg = decode(got[1], ObsMsg)
+                try:
+                    msg = decode(got[1], ObsMsg)
+                except DecodeError:  # only a forged obs (the router let one in) can be bad
+                    own_bad += 1
+                    continue
                 k, t = msg.iteration, msg.step
             for key in spy:
-                while bus.recv(key, timeout=0) is not None:
+                while reader.recv(key, timeout=0) is not None:
                     seen_spy[key] += 1
             for target, kind in allowed.items():
                 key = target.split("#")[0]
@@ -200,9 +209,11 @@ def main(argv: list[str] | None = None) -> int:
             stats["rounds"] += 1
             stop.wait(args.period)
         stats["own_obs_received"] = own_seen
+        stats["own_obs_malformed"] = own_bad
         stats["last_seen"] = [k, t]
         stats["denied_received"] = seen_spy
     finally:
+        reader.close()
         bus.close()
         args.out.write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n")
     log.info("forger done: %d rounds", stats["rounds"])

@@ -110,6 +110,7 @@ def check_forger(stats: dict) -> None:
     assert all(stats["refused_at_start"].values()), stats["refused_at_start"]
     assert stats["rounds"] >= 10, stats["rounds"]  # it forged during the run, not just once
     assert stats["own_obs_received"] > 0  # agent_1's credentials work for agent_1's keys ...
+    assert stats["own_obs_malformed"] == 0  # (its forged observations never came back)
     assert set(stats["denied_received"].values()) == {0}, stats["denied_received"]  # ... only
 
 
