@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -74,17 +75,23 @@ class Peak:
     hwm_kb: int = 0
     rss_kb: int = 0
     pids: set[int] = field(default_factory=set)
-    rss_series: list[tuple[float, int]] = field(default_factory=list)
-    """(seconds since monitoring started, VmRSS kB) at each poll."""
+    rss_series: list[tuple[float, int, int]] = field(default_factory=list)
+    """(seconds since monitoring started, VmRSS kB, iterations done) at each poll."""
 
 
 class MemoryMonitor:
     """Polls the tree under ``root`` (plus ``extra`` pids) in a thread until :meth:`stop`."""
 
     def __init__(
-        self, root: int, extra: tuple[int, ...] = (), period: float = 0.5, max_s: float = 900
+        self,
+        root: int,
+        progress: Callable[[], int] = lambda: 0,
+        period: float = 0.5,
+        max_s: float = 900,
     ) -> None:
-        self.root, self.extra, self.period = root, extra, period
+        self.root, self.progress, self.period = root, progress, period
+        self.extra: tuple[int, ...] = ()
+        """more pids to sample (not descendants of root)."""
         self.max_samples = int(max_s / period)
         self.peaks: dict[str, Peak] = {}
         self.samples = 0
@@ -103,6 +110,7 @@ class MemoryMonitor:
 
     def poll(self) -> None:
         now = time.monotonic() - self._t0
+        done = self.progress()
         for pid in {*descendants(self.root), *self.extra}:
             got = _status_kb(pid)
             if got is None:
@@ -116,13 +124,27 @@ class MemoryMonitor:
             peak.hwm_kb = max(peak.hwm_kb, got[0])
             peak.rss_kb = max(peak.rss_kb, got[1])
             peak.pids.add(pid)
-            peak.rss_series.append((now, got[1]))
+            peak.rss_series.append((now, got[1], done))
         self.samples += 1
 
     def _run(self) -> None:
         while not self._stop.is_set() and self.samples < self.max_samples:
             self.poll()
             self._stop.wait(self.period)
+
+
+def early_late_mb(series: list[tuple[float, int, int]], span: int = 5) -> tuple[float, float]:
+    """Max VmRSS (MB) while iterations first+3 .. first+3+span were running, and while the last
+    `span` were (first, last: the iteration counts seen in `series`); (0, 0) if either window
+    has no sample. Start-up (imports, loading) is before the first window, so a process that
+    leaks a little every iteration shows a larger second figure."""
+    done = [d for _, _, d in series]
+    if not done:
+        return 0.0, 0.0
+    first, last = min(done), max(done)
+    early = [kb for _, kb, d in series if first + 3 <= d < first + 3 + span]
+    late = [kb for _, kb, d in series if last - span <= d < last]
+    return max(early, default=0) / 1024, max(late, default=0) / 1024
 
 
 ORDER = ["launcher", "router", "env_server", "agent_0", "agent_1", "agent_2", "forger"]
@@ -136,6 +158,11 @@ def as_json(parts: dict[str, dict[str, Peak]]) -> dict:
                 "peak_mb": round(p.hwm_kb / 1024, 1),
                 "max_rss_mb": round(p.rss_kb / 1024, 1),
                 "pids": sorted(p.pids),
+                "rss_early_late_mb": [round(x, 1) for x in early_late_mb(p.rss_series)],
+                "rss_series_mb": [  # (s, MB, iterations done), at most ~60 points
+                    (round(t, 1), round(kb / 1024, 1), d)
+                    for t, kb, d in p.rss_series[:: max(1, len(p.rss_series) // 60)]
+                ],
             }
             for name, p in peaks.items()
         }
@@ -148,9 +175,13 @@ def format_table(report: dict) -> str:
     parts = list(report)
     names = sorted({n for part in parts for n in report[part]},
                    key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))  # fmt: skip
-    head = "| process | " + " | ".join(f"peak MB, {p}" for p in parts) + " |"
-    rows = [head, "|---|" + "---|" * len(parts)]
+    last = parts[-1]
+    head = "| process | " + " | ".join(f"peak MB, {p}" for p in parts)
+    head += f" | RSS MB, {last}: iterations 3-8 -> last 5 |"
+    rows = [head, "|---|" + "---|" * (len(parts) + 1)]
     for n in names:
         cells = [f"{report[p][n]['peak_mb']:.0f}" if n in report[p] else "-" for p in parts]
+        trend = report[last].get(n, {}).get("rss_early_late_mb") or []
+        cells.append(" -> ".join(f"{x:.0f}" for x in trend) or "-")
         rows.append(f"| {n} | " + " | ".join(cells) + " |")
     return "\n".join(rows)

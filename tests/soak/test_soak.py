@@ -22,8 +22,9 @@ What is asserted, and why it is honest:
 - no process is left behind after either part;
 - memory: every process stays below 1.5 GB, and the resumed part (which runs more iterations
   than the first) shows no steady growth: each process's peak in the resumed part is at most
-  1.25 x its peak in the first part + 50 MB, and each agent's resident set in the last fifth of
-  the resumed part is at most 1.1 x its maximum between a fifth and half of it + 30 MB.
+  1.25 x its peak in the first part + 50 MB, and the resident set of each process but the
+  launcher during the last 5 resumed iterations is at most 20 MB above its maximum during
+  resumed iterations 3-8 (after start-up; ~25 iterations apart, so about 1 MB per iteration).
 
 Not sent: a well-formed LinkMsg of the activation in progress on agent_1's own link key, which
 the receivers would accept (a documented limit: authorisation is per key, not per content).
@@ -38,6 +39,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -60,7 +62,7 @@ from tests.integration.test_faults import (
 from tests.procs import free_port, wait_until
 
 from .forger import allowed_targets
-from .memory import MemoryMonitor, Peak, as_json, format_table
+from .memory import MemoryMonitor, Peak, as_json, early_late_mb, format_table
 
 pytestmark = pytest.mark.slow
 
@@ -71,6 +73,9 @@ SOAK = ["--task", "navigation", "--agents", str(N), "--episodes", "4", "--steps"
 PART_S = 420.0
 """bound on each part of the run (the machine is shared: generous)."""
 LIMIT_MB = 1536
+GROWTH_MB = 20
+"""allowed RSS growth from resumed iterations 3-8 to the last 5 (~25 iterations apart): a leak
+of about 1 MB per iteration would exceed it."""
 PROCESSES = ["launcher", "router", "env_server", *(f"agent_{q}" for q in range(N))]
 
 
@@ -133,19 +138,29 @@ def logged_drop_keys(run_dir: Path) -> dict[str, set[str]]:
     }
 
 
+def iterations_done(run_dir: Path) -> Callable[[], int]:
+    """Lines in the env server's returns.jsonl (the run's progress), for the memory monitor."""
+    path = run_dir / "env_server" / "returns.jsonl"
+
+    def done() -> int:
+        try:
+            return path.read_bytes().count(b"\n")
+        except OSError:
+            return 0
+
+    return done
+
+
 def check_growth(first: dict[str, Peak], resumed: dict[str, Peak]) -> None:
+    """No steady growth: the resumed part runs more iterations than the first, on the same
+    processes' code; and within it, the late iterations use no more than the early ones."""
     for name in PROCESSES:
         a, b = first[name].hwm_kb / 1024, resumed[name].hwm_kb / 1024
         assert b <= 1.25 * a + 50, f"{name}: peak {a:.0f} MB, then {b:.0f} MB after resume"
-    for name in (f"agent_{q}" for q in range(N)):
-        series = resumed[name].rss_series
-        t0, t1 = series[0][0], series[-1][0]
-        at = [(t - t0) / (t1 - t0) for t, _ in series]
-        middle = [kb for x, (_, kb) in zip(at, series, strict=True) if 0.2 <= x <= 0.5]
-        late = [kb for x, (_, kb) in zip(at, series, strict=True) if x >= 0.8]
-        assert middle and late, name
-        mid_mb, late_mb = max(middle) / 1024, max(late) / 1024
-        assert late_mb <= 1.1 * mid_mb + 30, f"{name}: RSS {mid_mb:.0f} -> {late_mb:.0f} MB"
+    for name in PROCESSES[1:]:  # the launcher plots (imports matplotlib) after the last one
+        early, late = early_late_mb(resumed[name].rss_series)
+        assert early > 0 and late > 0, (name, len(resumed[name].rss_series))
+        assert late <= early + GROWTH_MB, f"{name}: RSS {early:.0f} -> {late:.0f} MB"
 
 
 def test_soak_forged_messages_and_an_agent_restart(tmp_path):
@@ -160,7 +175,7 @@ def test_soak_forged_messages_and_an_agent_restart(tmp_path):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         proc = launch(run_dir, *SOAK, "--iterations", str(ITERATIONS), "--listen", endpoint)
         procs.append(proc)
-        monitors.append(MemoryMonitor(proc.pid, max_s=PART_S).start())
+        monitors.append(MemoryMonitor(proc.pid, iterations_done(run_dir), max_s=PART_S).start())
         out1 = tmp_path / "forger_first.json"
         forger = start_forger(run_dir, endpoint, out1, previous=None)
         procs.append(forger)
@@ -186,7 +201,7 @@ def test_soak_forged_messages_and_an_agent_restart(tmp_path):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         proc = launch(run_dir, "--resume", "--listen", endpoint, "--grace-s", "5")
         procs.append(proc)
-        monitors.append(MemoryMonitor(proc.pid, max_s=PART_S).start())
+        monitors.append(MemoryMonitor(proc.pid, iterations_done(run_dir), max_s=PART_S).start())
         out2 = tmp_path / "forger_resumed.json"
         forger = start_forger(run_dir, endpoint, out2, previous=password["password"])
         procs.append(forger)
