@@ -305,6 +305,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--max-kl", type=float, default=None, help="per-agent KL bound δ/N (default: Table I)"
     )
+    p.add_argument(
+        "--cg-recycle", type=int, default=None, help="CG Krylov recycling size (0 = off)"
+    )
     p.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden layer widths")
     p.add_argument(
         "--checkpoints",
@@ -340,6 +343,7 @@ def configs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
         "admm_activations": args.admm_activations,
         "beta": args.beta,
         "max_kl": args.max_kl,
+        "cg_recycle": args.cg_recycle,
     }
     overrides = {k: v for k, v in overrides.items() if v is not None}
     if overrides:

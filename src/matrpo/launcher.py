@@ -120,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--admm-activations", type=int, default=None, help="ADMM rounds per iteration")
     g.add_argument("--beta", type=float, default=None, help="ADMM penalty beta")
     g.add_argument("--max-kl", type=float, default=None, help="per-agent KL bound delta/N")
+    g.add_argument("--cg-recycle", type=int, default=None, help="CG Krylov recycling: "
+                   "directions kept per iteration (0 = off)")  # fmt: skip
     g = p.add_argument_group("faults")
     g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from "
                    "the last iteration every process completed (its config.json is the base; "
@@ -179,7 +181,12 @@ TOP_FLAGS = {
 }
 RESUMABLE_CHANGES = {"iterations", "step_timeout_s", "link_timeout_s", "start_timeout_s"}
 """RunConfig fields a resumed run may change: the others define what is computed."""
-UPDATE_FLAGS = {"admm_activations": "admm_activations", "beta": "beta", "max_kl": "max_kl"}
+UPDATE_FLAGS = {
+    "admm_activations": "admm_activations",
+    "beta": "beta",
+    "max_kl": "max_kl",
+    "cg_recycle": "cg_recycle",
+}
 
 
 def build_config(args: argparse.Namespace) -> RunConfig:

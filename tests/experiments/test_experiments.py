@@ -119,10 +119,12 @@ def test_command_line_overrides_replace_table_one_values(tmp_path):
     base = [*ARGS, "--out", str(tmp_path)]
     (plain,) = {c.update for _, c in configs(parse_args(base))}
     assert (plain.admm_activations, plain.beta, plain.max_kl) == (2, 1.0, 0.003)
-    over = [c for _, c in configs(parse_args([*base, "--beta", "2.5", "--max-kl", "0.01"]))]
-    assert {(c.update.admm_activations, c.update.beta, c.update.max_kl) for c in over} == {
-        (2, 2.5, 0.01)
-    }
+    flags = ["--beta", "2.5", "--max-kl", "0.01", "--cg-recycle", "7"]
+    over = [c for _, c in configs(parse_args([*base, *flags]))]
+    assert {
+        (c.update.admm_activations, c.update.beta, c.update.max_kl, c.update.cg_recycle)
+        for c in over
+    } == {(2, 2.5, 0.01, 7)}
 
 
 def test_team_advantage_reference_steps_every_agent_on_the_sum_of_advantages():
