@@ -53,3 +53,21 @@ def leftovers(marker: str) -> list[tuple[int, str]]:
         if marker in cmd and state != "Z":
             found.append((int(entry.name), cmd))
     return found
+
+
+def deliver(tx, key: str, rx, sub: str | None = None, n: int = 5, first_s: float = 5.0) -> None:
+    """Put on ``key`` from bus ``tx`` until bus ``rx`` (subscribed to ``sub``, default ``key``)
+    receives, drain the probes, then put ``n`` more, all of which ``rx`` must receive (bounded
+    waits); then wait a little so that messages a test expects to be denied could arrive."""
+    sub = sub or key
+    deadline = time.monotonic() + first_s
+    while rx.recv(sub, timeout=0.05) is None:
+        assert time.monotonic() < deadline, f"positive control got nothing on {sub}"
+        tx.put(key, b"probe")
+    time.sleep(0.2)
+    while rx.recv(sub, timeout=0) is not None:  # probes in flight
+        pass
+    for i in range(n):
+        tx.put(key, b"msg%d" % i)
+    assert wait_until(lambda: rx.pending(sub) >= n, 5), rx.pending(sub)
+    time.sleep(0.3)

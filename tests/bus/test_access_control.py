@@ -13,7 +13,7 @@ import time
 import pytest
 import zenoh
 from bus_procs import kill, start_router
-from tests.procs import free_port, wait_until
+from tests.procs import deliver, free_port, wait_until
 
 from bus import Bus, action_key, alive_key, all_action_keys, all_alive_keys, obs_key
 from bus.access import (
@@ -226,22 +226,6 @@ def _client(endpoint: str, creds: dict[str, str], user: str) -> Bus:
     return Bus.client(endpoint, name=user, user=user, password=creds[user]).open()
 
 
-def _deliver(tx: Bus, key: str, positive: Bus, sub: str, n: int = 5) -> None:
-    """Put on ``key`` until ``positive`` (subscribed to ``sub``) receives, then ``n`` more
-    puts, all of which ``positive`` must receive (bounded waits)."""
-    deadline = time.monotonic() + 5
-    while positive.recv(sub, timeout=0.05) is None:
-        assert time.monotonic() < deadline, f"positive control got nothing on {sub}"
-        tx.put(key, b"probe")
-    time.sleep(0.2)
-    while positive.recv(sub, timeout=0) is not None:  # probes in flight
-        pass
-    for i in range(n):
-        tx.put(key, b"msg%d" % i)
-    assert wait_until(lambda: positive.pending(sub) >= n, 5), positive.pending(sub)
-    time.sleep(0.3)  # give the denied ones time to arrive, if they could
-
-
 def test_valid_user_without_policy_and_other_agents_receive_no_observation(acl_router):
     endpoint, creds = acl_router
     key0, key1 = obs_key(RUN, 0), obs_key(RUN, 1)
@@ -257,8 +241,8 @@ def test_valid_user_without_policy_and_other_agents_receive_no_observation(acl_r
         a1.subscribe(key0)  # another agent's observation key
         a1.subscribe(key1)  # its own: the positive control for agent_1
         a0.subscribe(key0)
-        _deliver(env, key0, a0, key0)
-        _deliver(env, key1, a1, key1)
+        deliver(env, key0, a0, key0)
+        deliver(env, key1, a1, key1)
         assert a0.pending(key0) == 5
         assert a1.pending(key1) == 5
         assert a1.pending(key0) == 0
@@ -284,7 +268,7 @@ def test_agent_cannot_forge_another_agents_action_or_token(acl_router):
         env.subscribe(actions)
         seen: list[tuple[str, bool]] = []
         env.watch_tokens(all_alive_keys(RUN, "agent"), lambda k, alive: seen.append((k, alive)))
-        _deliver(a0, action_key(RUN, 0), env, actions)  # the path works end to end
+        deliver(a0, action_key(RUN, 0), env, actions)  # the path works end to end
         while env.recv(actions, timeout=0) is not None:
             pass
         a1.declare_token(alive_key(RUN, "agent", 3))  # agent_1 posing as agent_3

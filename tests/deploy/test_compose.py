@@ -19,7 +19,7 @@ import zenoh
 
 from bus import Bus, obs_key
 from bus.access import CREDENTIALS_ENV, PASSWORDS_FILE, load_credentials
-from tests.procs import free_port, leftovers, port_open, wait_until
+from tests.procs import deliver, free_port, leftovers, port_open, wait_until
 
 from . import compose
 from .compose import SHORT, ComposeError, agent_services, check_short_training
@@ -81,22 +81,6 @@ def test_compose_services_run_as_local_processes_and_train(tmp_path):
         assert leftovers(str(tmp_path)) == []
 
 
-def _deliver(tx: Bus, key: str, rx: Bus, n: int = 5) -> None:
-    """Put on ``key`` until ``rx`` (subscribed to it) receives, then ``n`` more puts, all of
-    which ``rx`` must receive (bounded waits)."""
-    deadline = time.monotonic() + 10
-    while rx.recv(key, timeout=0.05) is None:
-        assert time.monotonic() < deadline, f"positive control got nothing on {key}"
-        tx.put(key, b"probe")
-    time.sleep(0.2)
-    while rx.recv(key, timeout=0) is not None:  # probes in flight
-        pass
-    for i in range(n):
-        tx.put(key, b"msg%d" % i)
-    assert wait_until(lambda: rx.pending(key) >= n, 5), rx.pending(key)
-    time.sleep(0.3)  # time for the denied ones to arrive, if they could
-
-
 def test_compose_router_refuses_bad_credentials_and_enforces_the_policy(tmp_path):
     """The router as the compose file starts it (the access step's config, the harness's Python
     router): no credentials, a wrong password or an unknown user are refused at open; with its
@@ -131,8 +115,8 @@ def test_compose_router_refuses_bad_credentials_and_enforces_the_policy(tmp_path
             a1.subscribe(obs0)  # another agent's observation key
             a1.subscribe(obs1)  # its own: the positive control for agent_1
             a0.subscribe(obs0)
-            _deliver(env, obs0, a0)
-            _deliver(env, obs1, a1)
+            deliver(env, obs0, a0, first_s=10)
+            deliver(env, obs1, a1, first_s=10)
             assert a0.pending(obs0) == 5 and a1.pending(obs1) == 5
             assert a1.pending(obs0) == 0
         assert proc.poll() is None, "router died during the test"
