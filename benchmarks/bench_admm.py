@@ -46,6 +46,7 @@ FAST_PATHS = {
     "no warm start": {"warm_start": False},
     "Krylov recycling (last 20 directions)": {"cg_recycle": 20},
     "Krylov recycling (last 40 directions)": {"cg_recycle": 40},
+    "recycling 40 + guard KL only": {"cg_recycle": 40, "guard_merit": False},
     "Fisher on every sample (stride 1)": {"fisher_stride": 1},
     "autograd Jacobians (torch.func)": {"closed_form_jacobians": False},
     "CG to 1e-10 (10 iterations)": {"cg_tol": 1e-10},
