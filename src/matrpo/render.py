@@ -94,8 +94,11 @@ def play(
     cfg: RunConfig, agents: Sequence[Agent], render: RenderConfig
 ) -> tuple[list[np.ndarray], list[float]]:
     """Frames of `render.episodes` episodes and each episode's team return."""
-    steps = render.steps or cfg.max_cycles
-    env = BatchedEnv(cfg.task, 1, render.seed, backend=cfg.env_backend, **cfg.env_kwargs())
+    length = min(render.steps or cfg.max_cycles, cfg.max_cycles)
+    # one step more than is played: BatchedEnv resets a copy as soon as its episode ends, so
+    # at the task's own length the last frame would show the next episode's start
+    kwargs = {**cfg.env_kwargs(), "max_cycles": length + 1}
+    env = BatchedEnv(cfg.task, 1, render.seed, backend=cfg.env_backend, **kwargs)
     for agent in agents:
         agent.act_gen.manual_seed(render.seed)
     frames, returns = [], []
@@ -104,13 +107,13 @@ def play(
             obs = env.reset(seed=render.seed + episode)
             frames.append(env.render_rgb(0))
             total = 0.0
-            for _ in range(steps):
+            for _ in range(length):
                 res = env.step(team_actions(cfg, agents, obs, render.greedy))
                 total += float(res.rewards.sum())
-                obs = res.final_obs if (res.terminated[0] or res.truncated[0]) else res.obs
-                frames.append(env.render_rgb(0))
-                if res.terminated[0] or res.truncated[0]:
+                if res.terminated[0]:  # already reset: nothing of this episode left to draw
                     break
+                frames.append(env.render_rgb(0))
+                obs = res.obs
             returns.append(total)
     finally:
         env.close()
