@@ -50,8 +50,13 @@ def advantage_scales(cfg: RunConfig, sums: list[float], n_samples: int) -> list[
         return [1.0] * len(sums)
     if mode == "own" or len(sums) == 1:
         return [common_scale(s, n_samples) for s in sums]
+    return [pooled_scale(sums, n_samples)] * len(sums)
+
+
+def pooled_scale(sums: list[float], n_samples: int) -> float:
+    """One scale for all agents from every agent's Σ(centred Â)² over n_samples each."""
     total = sum(sums)  # left to right: the order of the masked ring sum, agent 0 first
-    return [common_scale(total, n_samples * len(sums))] * len(sums)
+    return common_scale(total, n_samples * len(sums))
 
 
 def scale_advantages(cfg: RunConfig, agents: list[Agent]) -> None:
@@ -94,8 +99,7 @@ def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: i
     """
     if cfg.mode != "independent":
         raise ValueError("the team-advantage reference runs independent-TRPO agents")
-    sums = [a.prepare() for a in agents]
-    scale = common_scale(sum(sums), cfg.samples * len(agents))
+    scale = pooled_scale([a.prepare() for a in agents], cfg.samples)
     for agent in agents:
         agent.set_scale(scale)
     team = sum(a.batch_advantages() for a in agents)

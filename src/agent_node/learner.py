@@ -147,12 +147,8 @@ class MatrpoLearner:
         cfg, recycler = self.cfg, self._recycler
         guess = recycler.initial_guess(v) if recycler is not None else None
         if guess is None:
-            x0 = self.solution if cfg.warm_start else None
-            return self._cg(v, x0, None)
-        return self._cg(v, *guess)
-
-    def _cg(self, v: Tensor, x0: Tensor | None, hx0: Tensor | None) -> CGResult:
-        cfg, recycler = self.cfg, self._recycler
+            guess = (self.solution if cfg.warm_start else None, None)
+        x0, hx0 = guess
         record = recycler.add if recycler is not None else None
         solve = conjugate_gradient(
             self._fvp, v, cfg.cg_iters, cfg.cg_tol, x0=x0, hx0=hx0, record=record
