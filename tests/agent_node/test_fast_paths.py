@@ -15,13 +15,13 @@ from env_server import BatchedEnv
 from matrpo.config import RunConfig
 from topology import build, incident_edges, schedule
 
+from .conftest import default_dtype
+
 
 @pytest.fixture(autouse=True)
 def _float32():
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float32)
-    yield
-    torch.set_default_dtype(previous)
+    with default_dtype(torch.float32):
+        yield
 
 
 def prepared(n_agents: int):
