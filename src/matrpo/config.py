@@ -113,6 +113,11 @@ class RunConfig:
         """Seed of the env server's reset at the start of `iteration` (docs/protocol.md)."""
         return self.seed * 1_000_003 + iteration
 
+    def learner_name(self, q: int) -> str:
+        """Process name (and run-dir folder) of learner q: 'central' for the centralized
+        learner, else 'agent_<q>'."""
+        return "central" if self.mode == "centralized" else f"agent_{q}"
+
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for env_server.make_env / BatchedEnv beyond the task name."""
         common = {"reward_mode": self.reward_mode, "max_cycles": self.max_cycles}

@@ -125,8 +125,7 @@ def run_one(method: str, cfg: RunConfig, save_dir: Path | None = None) -> list[d
         save_dir.mkdir(parents=True, exist_ok=True)
         cfg.save(save_dir / "config.json")
         for agent in agents:
-            name = "central" if cfg.mode == "centralized" else f"agent_{agent.q}"
-            agent.save_checkpoint(save_dir / name / "checkpoint.pt")
+            agent.save_checkpoint(save_dir / cfg.learner_name(agent.q) / "checkpoint.pt")
     return rows
 
 

@@ -372,7 +372,8 @@ def module_cmd(target: str) -> list[str]:
 
 def learner_names(cfg: RunConfig) -> list[str]:
     """The learner processes of a run (their run-dir folders and log names)."""
-    return ["central"] if cfg.mode == "centralized" else [f"agent_{q}" for q in range(cfg.agents)]
+    n = 1 if cfg.mode == "centralized" else cfg.agents
+    return [cfg.learner_name(q) for q in range(n)]
 
 
 def plan_children(

@@ -46,8 +46,7 @@ class RenderConfig:
 
 def checkpoint_path(run_dir: Path, cfg: RunConfig, q: int) -> Path:
     """Where learner `q` of a run keeps its checkpoint (the agent processes' layout)."""
-    name = "central" if cfg.mode == "centralized" else f"agent_{q}"
-    return run_dir / name / "checkpoint.pt"
+    return run_dir / cfg.learner_name(q) / "checkpoint.pt"
 
 
 def load_team(run_dir: Path) -> tuple[RunConfig, list[Agent]]:
