@@ -21,6 +21,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +63,26 @@ the env server's error (naming it) comes before the other agents blame the env s
 LOST_GRACE_S = 1.0
 """after the token of the peer being waited on disappears, how long its last message may still
 arrive (a peer that sent its last message and exited is not a failure)."""
+
+
+def join_chunks(msgs: Sequence[ObsMsg]) -> ObsMsg:
+    """One view's observation messages of the C chunks of a step as one message of all B
+    episodes (chunk c holds episodes c·B/C .. (c+1)·B/C − 1)."""
+    first = msgs[0]
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(m, name) for m in msgs], axis=0)
+
+    return ObsMsg(
+        first.iteration,
+        first.step,
+        cat("obs"),
+        cat("reward"),
+        cat("terminated"),
+        cat("truncated"),
+        cat("final_obs"),
+        cat("last_action"),
+    )
 
 
 class PeerFailure(RuntimeError):
@@ -186,32 +207,48 @@ class AgentProcess:
     # ------------------------------------------------------------------ iteration
 
     def rollout(self, k: int) -> None:
+        """Act on every step's observations and record the samples (docs/protocol.md).
+
+        With C rollout chunks the observations of a step come as C messages per view; the
+        agent answers each as it arrives (so the env server can step that chunk while the
+        agent acts on the next) and records the step once, in the batch's own episode order.
+        """
         cfg, run, agent = self.cfg, self.cfg.run_id, self.agent
-        b = cfg.episodes
+        bc = cfg.chunk_episodes
         previous: list[np.ndarray] | None = None
         for t in range(cfg.steps + 1):
-            msgs = [
-                self.wait(
-                    obs_key(run, v),
-                    ObsMsg,
-                    cfg.step_timeout_s if t == 0 else cfg.step_budget_s(t - 1) + OBS_MARGIN_S,
-                    f"observation {k}/{t}",
-                    "env_server",
-                    match={"iteration": k, "step": t},
-                    shape={"obs": (b, None), "last_action": (b, cfg.agents)},
-                )
-                for v in self.views
-            ]
+            timeout = cfg.step_timeout_s if t == 0 else cfg.step_budget_s(t - 1) + OBS_MARGIN_S
+            chunks: list[list[ObsMsg]] = []
+            for c in range(cfg.rollout_chunks):
+                msgs = [
+                    self.wait(
+                        obs_key(run, v),
+                        ObsMsg,
+                        timeout,
+                        f"observation {k}/{t}" + (f" chunk {c}" if cfg.rollout_chunks > 1 else ""),
+                        "env_server",
+                        match={"iteration": k, "step": t, "chunk": c},
+                        shape={"obs": (bc, None), "last_action": (bc, cfg.agents)},
+                    )
+                    for v in self.views
+                ]
+                chunks.append(msgs)
+                if t == cfg.steps:
+                    continue
+                obs = [m.obs for m in msgs]
+                seen = np.concatenate(obs, axis=1) if self.role == "centralized" else obs[0]
+                actions = agent.act(seen)
+                for col, v in enumerate(self.views):
+                    action = ActionMsg(k, t, v, actions[:, col], chunk=c)
+                    self.bus.put(action_key(run, v), action.encode())
+            msgs = chunks[0]
+            if len(chunks) > 1:
+                msgs = [join_chunks(view) for view in zip(*chunks, strict=True)]
             if previous is not None:
                 self._record(previous, msgs)
             if t == cfg.steps:
                 return
-            obs = [m.obs for m in msgs]
-            seen = np.concatenate(obs, axis=1) if self.role == "centralized" else obs[0]
-            actions = agent.act(seen)
-            for col, v in enumerate(self.views):
-                self.bus.put(action_key(run, v), ActionMsg(k, t, v, actions[:, col]).encode())
-            previous = obs
+            previous = [m.obs for m in msgs]
 
     def _record(self, previous: list[np.ndarray], msgs: list[ObsMsg]) -> None:
         m0 = msgs[0]

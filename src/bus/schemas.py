@@ -25,7 +25,8 @@ import numpy as np
 
 log = logging.getLogger("bus")
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: ObsMsg and ActionMsg carry `chunk` (the pipelined rollout)."""
 
 # Stable drop reasons (DecodeError.reason).
 GARBAGE = "garbage"  # not msgpack, or not a map
@@ -300,6 +301,8 @@ class ObsMsg(Message):
     truncated: np.ndarray  # bool (B,)
     final_obs: np.ndarray  # float32 (B, obs_dim)
     last_action: np.ndarray  # int64 (B, N)
+    chunk: int = 0
+    """which of the C rollout chunks these B/C episodes are (RunConfig.rollout_chunks)."""
 
     KIND: ClassVar[str] = "obs"
     SPEC: ClassVar[dict[str, _Spec]] = {
@@ -311,6 +314,7 @@ class ObsMsg(Message):
         "truncated": _Array("|b1", 1),
         "final_obs": _Array("<f4", 2),
         "last_action": _Array("<i8", 2),
+        "chunk": _Int(),
     }
 
     def _check(self) -> None:
@@ -332,6 +336,8 @@ class ActionMsg(Message):
     step: int
     sender: int
     action: np.ndarray  # int64 (B,)
+    chunk: int = 0
+    """the rollout chunk of the observation these actions answer."""
 
     KIND: ClassVar[str] = "action"
     SPEC: ClassVar[dict[str, _Spec]] = {
@@ -339,6 +345,7 @@ class ActionMsg(Message):
         "step": _Int(),
         "sender": _Int(),
         "action": _Array("<i8", 1),
+        "chunk": _Int(),
     }
 
     def _check(self) -> None:

@@ -49,18 +49,29 @@ def _make_backend(task: str, n_envs: int, backend: str, env_kwargs: dict[str, An
 class BatchedEnv:
     """``n_envs`` copies of ``make_env(task, **env_kwargs)`` stepped in lockstep.
 
-    Copy ``b`` is seeded with :func:`copy_seed` ``(seed, b)``. ``backend="vector"`` (default)
+    Copy ``b`` is seeded with :func:`copy_seed` ``(seed, first_copy + b)``, so the copies of
+    ``BatchedEnv(B, seed)`` can be split over several envs (the pipelined rollout, see
+    ``RunConfig.rollout_chunks``) without changing any trajectory. ``backend="vector"`` (default)
     steps all copies at once with numpy and reproduces mpe2's trajectories;
     ``backend="mpe2"`` steps B PettingZoo environments one by one.
     """
 
     def __init__(
-        self, task: str, n_envs: int, seed: int, backend: str = "vector", **env_kwargs: Any
+        self,
+        task: str,
+        n_envs: int,
+        seed: int,
+        backend: str = "vector",
+        first_copy: int = 0,
+        **env_kwargs: Any,
     ) -> None:
         if n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        if first_copy < 0:
+            raise ValueError(f"first_copy must be >= 0, got {first_copy}")
         self.task = task
         self.n_envs = n_envs
+        self.first_copy = first_copy
         self.backend_name = backend
         self._backend = _make_backend(task, n_envs, backend, env_kwargs)
         self.agent_names: list[str] = list(self._backend.agent_names)
@@ -82,12 +93,16 @@ class BatchedEnv:
     def reset(self, seed: int | None = None) -> list[np.ndarray]:
         """Reset every copy; return per agent a (B, obs_dim_q) float32 array.
 
-        With ``seed`` every copy b is reseeded from (seed, b); with ``None`` each copy
+        With ``seed`` every copy b is reseeded from (seed, first_copy + b); with ``None`` each copy
         continues its own random stream (the first reset uses the constructor's seed).
         """
         seed = self._pending_seed if seed is None else seed
         self._pending_seed = None
-        seeds = None if seed is None else [copy_seed(seed, b) for b in range(self.n_envs)]
+        seeds = (
+            None
+            if seed is None
+            else [copy_seed(seed, self.first_copy + b) for b in range(self.n_envs)]
+        )
         self._backend.reset(np.arange(self.n_envs), seeds)
         self._needs_reset = False
         return self._backend.observe()

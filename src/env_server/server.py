@@ -139,13 +139,27 @@ class EnvServer:
         self.run = cfg.run_id
         self.n = cfg.agents
         self.b = cfg.episodes
+        self.chunks = cfg.rollout_chunks
+        self.bc = cfg.chunk_episodes
         self.bus = bus
         self.stop = stop
         self.drops = DropCounter("env_server")
         self.out_dir = run_dir / "env_server"
-        self.env = BatchedEnv(
-            cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs()
-        )
+        # chunk c holds copies c·B/C .. (c+1)·B/C − 1 of the one batch, with their own seeds
+        self.envs = [
+            BatchedEnv(
+                cfg.task,
+                self.bc,
+                cfg.seed,
+                backend=cfg.env_backend,
+                first_copy=c * self.bc,
+                **cfg.env_kwargs(),
+            )
+            for c in range(self.chunks)
+        ]
+        self.env = self.envs[0]
+        self._early: dict[tuple[int, int], dict[int, np.ndarray]] = {}
+        """actions that arrived for a later (step, chunk) than the one being collected."""
         if self.env.n_agents != self.n:
             raise ValueError(f"env has {self.env.n_agents} agents, config says {self.n}")
         self.action_sub = all_action_keys(self.run)
@@ -218,17 +232,25 @@ class EnvServer:
         except (IndexError, ValueError):
             return None
 
-    def _decode_action(self, key: str, payload: bytes, k: int, t: int) -> ActionMsg | None:
-        """A valid action of step (k, t), or None after counting the drop."""
+    def _decode_action(self, key: str, payload: bytes, k: int) -> ActionMsg | None:
+        """A valid action of iteration k (any step and chunk), or None after counting the
+        drop."""
         msg = self.drops.decode(
             payload,
             ActionMsg,
             key,
-            shape={"action": (self.b,)},
+            shape={"action": (self.bc,)},
             senders=range(self.n),
-            match={"iteration": k, "step": t},
+            match={"iteration": k},
         )
         if msg is None:
+            return None
+        if msg.chunk >= self.chunks:
+            what = f"chunk {msg.chunk} >= rollout_chunks {self.chunks}"
+            self.drops.drop(DecodeError(VALUE, what), key)
+            return None
+        if msg.step >= self.cfg.steps:
+            self.drops.drop(DecodeError(STALE, f"step {msg.step} >= T = {self.cfg.steps}"), key)
             return None
         if key != action_key(self.run, msg.sender):
             what = f"sender {msg.sender} on key of agent {self._sender_of_key(key)}"
@@ -240,10 +262,16 @@ class EnvServer:
             return None
         return msg
 
-    def collect(self, k: int, t: int, timeout: float) -> np.ndarray:
-        """The joint action (B, N) of step t of iteration k: one action message per agent."""
-        actions = np.full((self.b, self.n), -1, dtype=np.int64)
-        got: set[int] = set()
+    def collect(self, k: int, t: int, timeout: float, c: int = 0) -> np.ndarray:
+        """The joint action (B/C, N) of chunk c of step t of iteration k: one action message
+        per agent. With C > 1 an agent may already answer a later chunk (it got that
+        observation earlier): such actions wait in ``_early``, anything behind is stale."""
+        actions = np.full((self.bc, self.n), -1, dtype=np.int64)
+        early = self._early.pop((t, c), {})
+        for sender, action in early.items():
+            actions[:, sender] = action
+        got: set[int] = set(early)
+        here = t * self.chunks + c
         deadline = time.monotonic() + timeout
         while len(got) < self.n:
             self._check_stop()
@@ -253,17 +281,28 @@ class EnvServer:
             if remaining <= 0:
                 missing = ", ".join(agent_name(q) for q in range(self.n) if q not in got)
                 raise RunFailure(
-                    f"step timeout: no action from {missing} at iteration {k} step {t} "
-                    f"within {timeout:g} s"
+                    f"step timeout: no action from {missing} at iteration {k} step {t}"
+                    f"{f' chunk {c}' if self.chunks > 1 else ''} within {timeout:g} s"
                 )
             item = self.bus.recv(self.action_sub, timeout=min(POLL_S, remaining))
             if item is None:
                 continue
-            msg = self._decode_action(*item, k, t)
+            msg = self._decode_action(*item, k)
             if msg is None:
                 continue
-            if msg.sender in got:
-                self.drops.drop(DecodeError(STALE, f"duplicate action of step {t}"), item[0])
+            there = msg.step * self.chunks + msg.chunk
+            # the env has published observations up to here + C − 1 only
+            if there < here or there >= here + self.chunks:
+                what = f"action of step {msg.step} chunk {msg.chunk} while at step {t} chunk {c}"
+                self.drops.drop(DecodeError(STALE, what), item[0])
+                continue
+            slot = self._early.setdefault((msg.step, msg.chunk), {}) if there > here else None
+            if msg.sender in (got if slot is None else slot):
+                what = f"duplicate action of step {msg.step} chunk {msg.chunk}"
+                self.drops.drop(DecodeError(STALE, what), item[0])
+                continue
+            if slot is not None:
+                slot[msg.sender] = msg.action
                 continue
             actions[:, msg.sender] = msg.action
             got.add(msg.sender)
@@ -271,8 +310,9 @@ class EnvServer:
 
     # ------------------------------------------------------------------ observations
 
-    def publish(self, k: int, t: int, res: StepResult, last_action: np.ndarray) -> None:
-        """Send agent q only its own slice of step t (outcome of step t-1, obs to act on)."""
+    def publish(self, k: int, t: int, res: StepResult, last_action: np.ndarray, c: int = 0) -> None:
+        """Send agent q only its own slice of chunk c of step t (outcome of step t-1, obs to
+        act on)."""
         for q in range(self.n):
             msg = ObsMsg(
                 iteration=k,
@@ -283,13 +323,14 @@ class EnvServer:
                 truncated=res.truncated,
                 final_obs=res.final_obs[q],
                 last_action=last_action,
+                chunk=c,
             )
             self.bus.put(obs_key(self.run, q), msg.encode())
 
-    def _reset(self, k: int) -> StepResult:
-        obs = self.env.reset(seed=self.cfg.reset_seed(k))
-        zeros = np.zeros((self.b, self.n), dtype=np.float32)
-        false = np.zeros(self.b, dtype=bool)
+    def _reset(self, k: int, c: int = 0) -> StepResult:
+        obs = self.envs[c].reset(seed=self.cfg.reset_seed(k))
+        zeros = np.zeros((self.bc, self.n), dtype=np.float32)
+        false = np.zeros(self.bc, dtype=bool)
         return StepResult(obs, zeros, false, false, obs)
 
     def _step_timeout(self, t: int) -> float:
@@ -301,18 +342,29 @@ class EnvServer:
     def iteration(self, k: int, out: IO[str] | None = None) -> np.ndarray:
         """Run iteration k; return the (B, N) sums of rewards within it. With ``out``, its
         returns line is written before the last observation goes out, so no agent completes an
-        iteration whose line is missing (what resuming relies on)."""
-        res = self._reset(k)
-        last_action = np.full((self.b, self.n), -1, dtype=np.int64)
+        iteration whose line is missing (what resuming relies on).
+
+        With C chunks the steps are pipelined: chunk c's next observation goes out as soon as
+        its actions are in and it is stepped, so the env steps one chunk while the agents act
+        on the others."""
+        chunks, bc, steps = range(self.chunks), self.bc, self.cfg.steps
+        res = [self._reset(k, c) for c in chunks]
+        last = [np.full((bc, self.n), -1, dtype=np.int64) for _ in chunks]
         totals = np.zeros((self.b, self.n), dtype=np.float64)
-        for t in range(self.cfg.steps):
-            self.publish(k, t, res, last_action)
-            last_action = self.collect(k, t, self._step_timeout(t))
-            res = self.env.step(last_action)
-            totals += res.rewards
+        self._early = {}
+        for c in chunks:
+            self.publish(k, 0, res[c], last[c], c)
+        for t in range(steps):
+            for c in chunks:
+                last[c] = self.collect(k, t, self._step_timeout(t), c)
+                res[c] = self.envs[c].step(last[c])
+                totals[c * bc : (c + 1) * bc] += res[c].rewards
+                if t + 1 < steps:
+                    self.publish(k, t + 1, res[c], last[c], c)
         if out is not None:
             self.record(out, k, totals)
-        self.publish(k, self.cfg.steps, res, last_action)
+        for c in chunks:
+            self.publish(k, steps, res[c], last[c], c)
         return totals
 
     def record(self, out: IO[str], k: int, totals: np.ndarray) -> dict[str, Any]:
@@ -387,7 +439,8 @@ class EnvServer:
         return 0
 
     def close(self) -> None:
-        self.env.close()
+        for env in self.envs:
+            env.close()
 
 
 # ---------------------------------------------------------------------- CLI

@@ -48,6 +48,10 @@ class RunConfig:
     """B: episodes stepped in lockstep per iteration."""
     steps: int = 100
     """T: steps per episode per iteration (M = B·T samples)."""
+    rollout_chunks: int = 1
+    """C: the B episodes are split into C equal chunks that the env server and the agents
+    pipeline over the bus (the env steps one chunk while the agents act on the next); the
+    samples are the same as with 1 (each episode keeps its seed and place in the batch)."""
     seed: int = 0
     """run seed: environment resets, network initialisation, action sampling, schedules."""
     topology: str = "ring"
@@ -80,9 +84,21 @@ class RunConfig:
             problems.append(f"task must be one of {TASKS}, got {self.task!r}")
         if self.mode not in MODES:
             problems.append(f"mode must be one of {MODES}, got {self.mode!r}")
-        for name in ("iterations", "episodes", "steps", "max_cycles", "torch_threads"):
+        for name in (
+            "iterations",
+            "episodes",
+            "steps",
+            "rollout_chunks",
+            "max_cycles",
+            "torch_threads",
+        ):
             if getattr(self, name) < 1:
                 problems.append(f"{name} must be >= 1")
+        if self.rollout_chunks >= 1 and self.episodes % self.rollout_chunks:
+            problems.append(
+                f"episodes ({self.episodes}) must be a multiple of rollout_chunks "
+                f"({self.rollout_chunks})"
+            )
         if self.task == "navigation" and self.n_agents < 2:
             problems.append("navigation needs n_agents >= 2")
         if self.task == "treasure" and (self.hunters < 1 or self.banks < 1):
@@ -101,6 +117,11 @@ class RunConfig:
     def samples(self) -> int:
         """M = B·T samples per iteration."""
         return self.episodes * self.steps
+
+    @property
+    def chunk_episodes(self) -> int:
+        """B / C: episodes per rollout chunk."""
+        return self.episodes // self.rollout_chunks
 
     def step_budget_s(self, step: int) -> float:
         """How long the env server waits for the actions of `step`: at step 0 the agents may

@@ -113,6 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--episodes", type=int, default=None, help="B episodes in lockstep per iter")
     g.add_argument("--steps", type=int, default=None, help="T steps per episode per iteration")
     g.add_argument("--seed", type=int, default=None, help="run seed (envs, nets, schedules)")
+    g.add_argument("--rollout-chunks", type=int, default=None, help="C: pipeline the B "
+                   "episodes in C chunks over the bus (same samples; C must divide B)")  # fmt: skip
     g.add_argument("--mode", choices=MODES, default=None, help="matrpo, independent TRPO, or "
                    "centralized TRPO (one learner process)")  # fmt: skip
     g.add_argument("--schedule", choices=SCHEDULES, default=None, help="ADMM link schedule")
@@ -171,6 +173,7 @@ TOP_FLAGS = {
     "iterations": "iterations",
     "episodes": "episodes",
     "steps": "steps",
+    "rollout_chunks": "rollout_chunks",
     "seed": "seed",
     "mode": "mode",
     "schedule": "schedule",

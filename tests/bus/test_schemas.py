@@ -101,7 +101,10 @@ def test_garbage(payload):
     assert _reason(payload, LinkMsg) == "garbage"
 
 
-@pytest.mark.parametrize("v", [0, 2, "1", None, 1.0])
+@pytest.mark.parametrize(
+    "v",
+    [0, SCHEMA_VERSION - 1, SCHEMA_VERSION + 1, str(SCHEMA_VERSION), None, float(SCHEMA_VERSION)],
+)
 def test_wrong_version(v):
     raw = _raw(make_link())
     raw["v"] = v
@@ -258,3 +261,16 @@ def test_drop_counter_counts_and_logs(caplog):
     assert len(records) == 4
     assert all(r.levelno == logging.WARNING for r in records)
     assert "k/1" in records[0].getMessage() and "agent-0" in records[0].getMessage()
+
+
+def test_chunk_travels_and_defaults_to_zero():
+    obs, action = make_obs(), make_action(1)
+    assert decode(encode(obs), ObsMsg).chunk == 0 == decode(encode(action), ActionMsg).chunk
+    raw = _raw(action)
+    raw["chunk"] = 3
+    assert decode(_pack(raw), ActionMsg).chunk == 3
+    raw["chunk"] = -1
+    assert _reason(_pack(raw), ActionMsg) == "value"
+    del raw["chunk"]
+    assert _reason(_pack(raw), ActionMsg) == "missing_field"
+    assert _reason(encode(obs), ObsMsg, match={"chunk": 1}) == "stale"

@@ -155,3 +155,36 @@ def test_render_png_gif(task: str, tmp_path) -> None:
         assert im.n_frames == len(frames) and im.size == (700, 700)
     with pytest.raises(IndexError):
         vec.render_rgb(2)
+
+
+@pytest.mark.parametrize(("task", "kwargs"), CASES[::2])
+def test_copies_split_over_envs_keep_their_trajectories(task: str, kwargs: dict) -> None:
+    """first_copy: copies 0..5 of one batch equal copies 0..2 and 3..5 of two (the chunked
+    rollout relies on it), through auto-resets and a reseed."""
+    whole = BatchedEnv(task, 6, 11, max_cycles=7, **kwargs)
+    parts = [BatchedEnv(task, 3, 11, max_cycles=7, first_copy=f, **kwargs) for f in (0, 3)]
+    rng = np.random.default_rng(4)
+    for seed in (None, 23):
+        got = [np.concatenate(x, 0) for x in zip(*(p.reset(seed) for p in parts), strict=True)]
+        for x, y in zip(whole.reset(seed), got, strict=True):
+            np.testing.assert_array_equal(x, y)
+        for _ in range(20):
+            acts = rng.integers(0, min(whole.n_actions), (6, whole.n_agents))
+            ref, split = (
+                whole.step(acts),
+                [p.step(acts[3 * i : 3 * i + 3]) for i, p in enumerate(parts)],
+            )
+            np.testing.assert_array_equal(ref.rewards, np.concatenate([s.rewards for s in split]))
+            np.testing.assert_array_equal(
+                ref.truncated, np.concatenate([s.truncated for s in split])
+            )
+            for q in range(whole.n_agents):
+                np.testing.assert_array_equal(ref.obs[q], np.concatenate([s.obs[q] for s in split]))
+                np.testing.assert_array_equal(
+                    ref.final_obs[q], np.concatenate([s.final_obs[q] for s in split])
+                )
+    # the offset matters: a second env without it repeats copies 0..2
+    shifted = BatchedEnv(task, 3, 11, max_cycles=7, **kwargs).reset(23)[0]
+    assert not np.array_equal(shifted, parts[1].reset(23)[0])
+    with pytest.raises(ValueError, match="first_copy"):
+        BatchedEnv(task, 3, 11, first_copy=-1, **kwargs)

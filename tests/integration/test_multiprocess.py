@@ -32,10 +32,13 @@ def inprocess_params(run_dir):
     return [a.theta for a in agents]
 
 
-@pytest.mark.parametrize("kind", ["cyclic", "matching"])
-def test_multiprocess_run_equals_inprocess_run(tmp_path, kind):
-    run_dir = tmp_path / kind
-    code, out = run_to_end(launch(run_dir, *SMALL, "--schedule", kind))
+@pytest.mark.parametrize(("kind", "chunks"), [("cyclic", 1), ("matching", 1), ("cyclic", 2)])
+def test_multiprocess_run_equals_inprocess_run(tmp_path, kind, chunks):
+    """Also with the pipelined rollout: the in-process reference steps one batch."""
+    run_dir = tmp_path / f"{kind}-{chunks}"
+    code, out = run_to_end(
+        launch(run_dir, *SMALL, "--schedule", kind, "--rollout-chunks", str(chunks))
+    )
     assert code == 0, out
     assert "(authenticated, access control)" in out  # the default: README, "Security"
     reference = inprocess_params(run_dir)
@@ -65,10 +68,12 @@ def test_multiprocess_run_equals_inprocess_run(tmp_path, kind):
     assert processes_mentioning(str(run_dir)) == []
 
 
-@pytest.mark.parametrize("mode", ["independent", "centralized"])
-def test_baseline_modes_over_processes_equal_inprocess(tmp_path, mode):
-    run_dir = tmp_path / mode
-    code, out = run_to_end(launch(run_dir, *SMALL, "--mode", mode))
+@pytest.mark.parametrize(
+    ("mode", "chunks"), [("independent", 1), ("centralized", 1), ("centralized", 4)]
+)
+def test_baseline_modes_over_processes_equal_inprocess(tmp_path, mode, chunks):
+    run_dir = tmp_path / f"{mode}-{chunks}"
+    code, out = run_to_end(launch(run_dir, *SMALL, "--mode", mode, "--rollout-chunks", str(chunks)))
     assert code == 0, out
     torch.set_num_threads(1)
     agents = train_inprocess(RunConfig.load(run_dir / "config.json"))
