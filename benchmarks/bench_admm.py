@@ -83,13 +83,19 @@ def activation_ratios(episodes: int, rounds: int) -> None:
     b = a0._batch
     _, jt = make_weighted_jacobian_transpose(a0.policy, a0.theta, b["obs"], b["actions"])
     w = torch.randn(3, b["obs"].shape[0])
-    vjp_s = timed(lambda: jt(w), 5)
-    print(f"   one VJP: {vjp_s * 1e3:.1f} ms")
+
+    def vjp_ms() -> float:
+        """One VJP, the median of 7, timed right before each configuration (the machine's
+        speed drifts: a ratio is only fair against a VJP measured at the same time)."""
+        jt(w)
+        return 1e3 * statistics.median(timed(lambda: jt(w), 1) for _ in range(7))
+
     print(
-        f"   {'configuration':36s} {'ms/activation':>13s} {'÷ VJP':>7s} {'CG its':>7s} "
-        f"{'residual_last':>13s} {'KL/(δ/N)':>9s}"
+        f"   {'configuration':36s} {'ms/activation':>13s} {'VJP ms':>7s} {'÷ VJP':>7s} "
+        f"{'CG its':>7s} {'residual_last':>13s} {'KL/(δ/N)':>9s}"
     )
     for name, change in FAST_PATHS.items():
+        vjp = vjp_ms()
         upd = dataclasses.replace(base.update, **change)
         learners = {a.q: a.learner(incident_edges(graph, a.q), upd) for a in agents}
         start = time.perf_counter()
@@ -99,7 +105,7 @@ def activation_ratios(episodes: int, rounds: int) -> None:
         cg = statistics.mean(s.cg_iterations for r in stats for s in r)
         kl = max(lr.kl(lr.theta) for lr in learners.values()) / upd.max_kl
         print(
-            f"   {name:36s} {per * 1e3:13.1f} {per / vjp_s:7.2f} {cg:7.2f} "
+            f"   {name:36s} {per * 1e3:13.1f} {vjp:7.1f} {per * 1e3 / vjp:7.2f} {cg:7.2f} "
             f"{statistics.mean(s.residual for s in last):13.3f} {kl:9.2f}"
         )
 
@@ -125,31 +131,40 @@ def read_metrics(run_dir: Path, n: int) -> list[list[dict]]:
     ]
 
 
-def rollout_ratio(episodes: int, tmp: Path) -> None:
-    print(f"\n2. rollout throughput over the bus ÷ in-process (nav N=3, B={episodes}, T=100)")
-    iterations = 3
-    run_dir = tmp / "rollout"
-    run_launcher(
-        run_dir,
-        [
-            "--episodes",
-            str(episodes),
-            "--steps",
-            "100",
-            "--iterations",
-            str(iterations),
-            "--admm-activations",
-            "3",
-            "--seed",
-            "1",
-        ],
+def rollout_ratio(episodes: int, tmp: Path, chunks: tuple[int, ...] = (1, 2, 4)) -> None:
+    print(
+        f"\n2. rollout throughput over the bus ÷ in-process (nav N=3, B={episodes}, T=100; "
+        "C = rollout chunks pipelined over the bus)"
     )
-    metrics = read_metrics(run_dir, 3)
-    # iteration 0 includes start-up; per iteration, the slowest agent's rollout
-    bus_s = statistics.median(
-        max(m[k]["time/rollout_s"] for m in metrics) for k in range(1, iterations)
-    )
-    cfg = RunConfig.load(run_dir / "config.json")
+    iterations = 4
+    bus_s: dict[int, float] = {}
+    for c in chunks:
+        run_dir = tmp / f"rollout-{c}"
+        run_launcher(
+            run_dir,
+            [
+                "--episodes",
+                str(episodes),
+                "--steps",
+                "100",
+                "--iterations",
+                str(iterations),
+                "--admm-activations",
+                "3",
+                "--seed",
+                "1",
+                "--rollout-chunks",
+                str(c),
+            ],
+        )
+        metrics = read_metrics(run_dir, 3)
+        # iteration 0 includes start-up. Per iteration the agent that finished its update
+        # last has the shortest rollout time: the others' includes waiting for it to act at
+        # step 0, which is update skew, not rollout.
+        bus_s[c] = statistics.median(
+            min(m[k]["time/rollout_s"] for m in metrics) for k in range(1, iterations)
+        )
+    cfg = RunConfig.load(tmp / f"rollout-{chunks[0]}" / "config.json")
     env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
     agents = inprocess.make_agents(cfg, env.obs_dims)
     inproc = []
@@ -161,10 +176,12 @@ def rollout_ratio(episodes: int, tmp: Path) -> None:
             a.end_iteration()
     in_s = statistics.median(inproc[1:])
     steps = cfg.episodes * cfg.steps
-    print(
-        f"   in-process {steps / in_s:,.0f} env steps/s, over the bus {steps / bus_s:,.0f} "
-        f"env steps/s: ratio {in_s / bus_s:.2f} (target ≥ 0.9)"
-    )
+    print(f"   in-process (one batch): {steps / in_s:,.0f} env steps/s")
+    for c, s in bus_s.items():
+        print(
+            f"   over the bus, C = {c}: {steps / s:,.0f} env steps/s, ratio {in_s / s:.2f} "
+            "(target ≥ 0.9)"
+        )
 
 
 def wire_ratio() -> None:

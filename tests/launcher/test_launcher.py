@@ -27,7 +27,8 @@ from matrpo.config import RunConfig
 FLAGS = [
     "--task", "--agents", "--hunters", "--banks", "--iterations", "--episodes", "--steps",
     "--seed", "--run-dir", "--mode", "--schedule", "--topology", "--admm-activations", "--beta",
-    "--max-kl", "--cg-recycle", "--env-backend", "--listen", "--connect", "--run-id", "--config",
+    "--max-kl", "--cg-recycle", "--rollout-chunks", "--env-backend", "--listen", "--connect",
+    "--run-id", "--config",
     "--log-level",
     "--no-progress", "--timeout-s", "--grace-s",
 ]  # fmt: skip
@@ -89,12 +90,13 @@ def test_config_file_then_flags(tmp_path):
     args = launcher.build_parser().parse_args(
         ["--run-dir", str(tmp_path / "my run:#1"), "--config", str(tmp_path / "base.json"),
          "--iterations", "2", "--beta", "5", "--max-kl", "0.001", "--admm-activations", "7",
-         "--task", "treasure", "--hunters", "2", "--banks", "1", "--cg-recycle", "13"]
+         "--task", "treasure", "--hunters", "2", "--banks", "1", "--cg-recycle", "13",
+         "--rollout-chunks", "3"]
     )  # fmt: skip
     cfg = launcher.build_config(args)
     assert (cfg.iterations, cfg.episodes, cfg.seed, cfg.mode) == (2, 9, 4, "independent")
     assert (cfg.update.beta, cfg.update.max_kl, cfg.update.admm_activations) == (5.0, 0.001, 7)
-    assert cfg.update.cg_recycle == 13
+    assert cfg.update.cg_recycle == 13 and cfg.rollout_chunks == 3
     assert (cfg.task, cfg.agents) == ("treasure", 3)
     assert cfg.run_id == "my-run-1"
     args = launcher.build_parser().parse_args(["--run-dir", str(tmp_path), "--run-id", "x.y"])
@@ -106,6 +108,10 @@ def test_bad_flags_exit_2(tmp_path, capsys):
         launcher.main(["--run-dir", str(tmp_path), "--iterations", "0"])
     assert exc.value.code == 2
     assert "iterations" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        launcher.main(["--run-dir", str(tmp_path), "--episodes", "10", "--rollout-chunks", "4"])
+    assert exc.value.code == 2
+    assert "multiple of rollout_chunks" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------- processes
