@@ -1,11 +1,14 @@
 """Shared helpers for tests that run real processes on 127.0.0.1: free ports, bounded waits,
-and finding processes left behind. Imported as `tests.procs` (pytest puts the repository root
-on sys.path, see `pythonpath` in pyproject.toml)."""
+stopping a process group, and finding processes left behind. Imported as `tests.procs`
+(pytest puts the repository root on sys.path, see `pythonpath` in pyproject.toml)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import socket
+import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -71,3 +74,21 @@ def deliver(tx, key: str, rx, sub: str | None = None, n: int = 5, first_s: float
         tx.put(key, b"msg%d" % i)
     assert wait_until(lambda: rx.pending(sub) >= n, 5), rx.pending(sub)
     time.sleep(0.3)
+
+
+def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """SIGTERM the process group of ``proc`` (started with ``start_new_session=True``), SIGKILL
+    after ``grace_s``; reap it, then SIGKILL anything the leader left behind in its group."""
+    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
+        if proc.poll() is not None:
+            break
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(timeout=wait_s)
+        except subprocess.TimeoutExpired:
+            continue
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)

@@ -28,11 +28,9 @@ Strict on purpose: a typo in the compose file (a flag, a port, a path, a variabl
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -46,6 +44,7 @@ import yaml
 
 from agent_node.inprocess import train_inprocess
 from matrpo.config import RunConfig
+from tests.procs import stop
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE_FILE = ROOT / "docker-compose.yml"
@@ -330,23 +329,6 @@ def plan(
 
 
 # ---------------------------------------------------------------------- running
-
-
-def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-    """SIGTERM the process group, SIGKILL after ``grace_s``; reap it."""
-    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
-        if proc.poll() is not None:
-            break
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            break
-        try:
-            proc.wait(timeout=wait_s)
-        except subprocess.TimeoutExpired:
-            continue
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(proc.pid, signal.SIGKILL)  # anything the leader left behind in its group
 
 
 def start(

@@ -4,33 +4,15 @@ in `finally`."""
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
 from contextlib import contextmanager
 from pathlib import Path
 
-from tests.procs import leftovers, port_open, wait_until
+from tests.procs import leftovers, port_open, stop, wait_until
 
 PY = sys.executable
 RUN_TIMEOUT_S = 240.0
-
-
-def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-    """SIGTERM the process group, then SIGKILL after `grace_s`."""
-    if proc.poll() is not None:
-        return
-    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            proc.wait(timeout=wait_s)
-            return
-        except subprocess.TimeoutExpired:
-            continue
 
 
 @contextmanager
