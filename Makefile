@@ -9,13 +9,36 @@ TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-all lint bench bench-admm clean
+.PHONY: demo test test-all test-oldest lock lint bench bench-admm clean
 
-$(STAMP): pyproject.toml
+# Exact versions of every package but torch come from the lock (requirements/dev.lock), so a fresh
+# clone installs the tested set on any day; torch comes from TORCH_SPEC.
+$(STAMP): pyproject.toml requirements/dev.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(if $(TORCH_SPEC),$(PY) -m pip install '$(TORCH_SPEC)')
-	$(PY) -m pip install -e '.[dev]'
+	$(PY) -m pip install -r requirements/dev.lock -e '.[dev]'
 	touch $(STAMP)
+
+# Re-resolve the locks to the newest releases the ranges of pyproject.toml allow (then run
+# `make test` and commit requirements/ if it passes). LOCK_UPGRADE= keeps current pins where
+# they still fit, e.g. after adding a dependency.
+LOCK_UPGRADE ?= --upgrade
+PIP_COMPILE = CUSTOM_COMPILE_COMMAND='make lock' $(PY) -m piptools compile --quiet \
+	--strip-extras --unsafe-package torch --no-emit-index-url \
+	--no-emit-find-links $(LOCK_UPGRADE)
+lock: $(STAMP)
+	$(PIP_COMPILE) -o requirements/base.lock pyproject.toml requirements/torch.in
+	$(PIP_COMPILE) --extra dev -c requirements/base.lock -o requirements/dev.lock \
+		pyproject.toml requirements/torch.in
+	$(PIP_COMPILE) --extra dev -o requirements/oldest.txt pyproject.toml requirements/oldest.in
+
+# The suite on the oldest releases the ranges allow (requirements/oldest.txt), in its own venv.
+OLDEST_VENV ?= .venv-oldest
+test-oldest:
+	test -x $(OLDEST_VENV)/bin/python || $(PYTHON) -m venv $(OLDEST_VENV)
+	$(if $(TORCH_SPEC),$(OLDEST_VENV)/bin/python -m pip install '$(TORCH_SPEC)')
+	$(OLDEST_VENV)/bin/python -m pip install -r requirements/oldest.txt -e '.[dev]'
+	MATRPO_LOCK=requirements/oldest.txt $(OLDEST_VENV)/bin/python -m pytest
 
 # A short MATRPO training of Cooperative Navigation (N = 3) over Zenoh with an embedded router:
 # separate processes for the router, the env server and each agent; leaves runs/demo/.
@@ -40,4 +63,4 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) $(OLDEST_VENV) runs .pytest_cache

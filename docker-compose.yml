@@ -6,8 +6,12 @@
 # `access`, of which each container mounts only its own directory (README, "docker-compose and
 # many hosts"; needs Docker Compose >= 2.26 for `volume: subpath`).
 #
-#   docker compose up --build --exit-code-from env_server     # train; stops when it is done
-#   docker compose down -v                                    # remove containers and volumes
+#   docker compose up --build --detach    # build, then start the stack in the background
+#   docker compose wait env_server        # block until training ends; exits with its code
+#   docker compose logs env_server        # its log (add -f to follow; any service by name)
+#   docker compose down -v                # remove containers and volumes
+# (Compose >= 2.26.) Not `up --exit-code-from env_server` without naming services: it implies
+# --abort-on-container-exit, so the one-shot `config` exiting 0 tears the stack down.
 #
 # Variables (shell or .env): MATRPO_ITERATIONS, MATRPO_EPISODES, MATRPO_STEPS,
 # MATRPO_ADMM_ACTIVATIONS, MATRPO_SEED, MATRPO_AGENTS (must equal the number of agent_<q>

@@ -1,7 +1,7 @@
 """Environment steps per second: mpe2's own parallel_env loop vs env_server.BatchedEnv.
 
 One "env step" is one step of one copy (all N agents act). The mpe2 baseline steps B
-unmodified mpe2 ``parallel_env``s one by one (``simple_spread_v3`` / ``collect_treasure_v1``),
+unmodified mpe2 ``parallel_env``s one by one (mpe2's ``simple_spread`` / ``collect_treasure``),
 resetting each at the end of its episode: the per-env Python loop a trainer would otherwise
 run. ``BatchedEnv`` is measured with both backends. Actions are uniform random, drawn
 before timing.
@@ -22,9 +22,8 @@ import numpy as np
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
-from mpe2 import collect_treasure_v1, simple_spread_v3  # noqa: E402
-
 from env_server import BatchedEnv  # noqa: E402
+from env_server.factory import make_mpe2_original  # noqa: E402
 
 N_ACTIONS = 5
 PAPER_STEPS_PER_ITER = 100 * 100  # 100 paths x 100 steps (Table I)
@@ -35,21 +34,19 @@ CONFIGS: list[tuple[str, str, dict, Callable]] = [
         "navigation N=3",
         "navigation",
         {"n_agents": 3},
-        lambda mc: simple_spread_v3.parallel_env(N=3, max_cycles=mc),
+        lambda mc: make_mpe2_original("navigation", mc, n_agents=3),
     ),
     (
         "navigation N=6",
         "navigation",
         {"n_agents": 6},
-        lambda mc: simple_spread_v3.parallel_env(N=6, max_cycles=mc),
+        lambda mc: make_mpe2_original("navigation", mc, n_agents=6),
     ),
     (
         "treasure 6+2",
         "treasure",
         {"hunters": 6, "banks": 2},
-        lambda mc: collect_treasure_v1.parallel_env(
-            num_collectors=6, num_deposits=2, num_treasures=6, max_cycles=mc
-        ),
+        lambda mc: make_mpe2_original("treasure", mc, hunters=6, banks=2),
     ),
 ]
 

@@ -52,6 +52,7 @@ from bus.schemas import Message
 from env_server import BatchedEnv
 from matrpo import resume
 from matrpo.config import RunConfig
+from run_contract.cli import DefaultsHelpFormatter
 from topology import activations_of, build, incident_edges, other_end, schedule
 
 POLL_S = 0.05
@@ -394,20 +395,22 @@ class AgentProcess:
 
 
 def parse_args(argv: list[str] | None, with_id: bool) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter
+    )
     if with_id:
         p.add_argument("--id", type=int, required=True, help="agent id q (0-based)")
     p.add_argument("--config", type=Path, required=True, help="the run's config.json")
     p.add_argument("--run-dir", type=Path, required=True, help="the run directory")
     p.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    p.add_argument("--log-level", default="INFO", help="python log level")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true",
                    help="continue from this learner's newest checkpoint")  # fmt: skip
     g.add_argument("--resume-from", type=int, default=0, metavar="K",
                    help="start at iteration K from checkpoints/iteration_K.pt (0: from scratch); "
                    "later checkpoints and metrics lines of iterations >= K are removed first "
-                   "(matrpo-run --resume picks K for every process)")  # fmt: skip
+                   "(matrpo-run --resume picks K for every process) (default: 0)")  # fmt: skip
     return p.parse_args(argv)
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 import zenoh
 
 from bus.config import DEFAULT_ENDPOINT, router_config
+from run_contract.cli import DefaultsHelpFormatter
 
 log = logging.getLogger("bus.router")
 
@@ -59,7 +60,11 @@ def run_router(
 
 
 def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="bus.router", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="bus.router",
+        description=__doc__.splitlines()[0],
+        formatter_class=DefaultsHelpFormatter,
+    )
     p.add_argument(
         "-l",
         "--listen",
@@ -67,7 +72,11 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         help=f"zenoh endpoint to listen on (default: the --config file's, else {DEFAULT_ENDPOINT})",
     )
     p.add_argument(
-        "-c", "--config", type=Path, default=None, help="a zenohd JSON5 config file to start from"
+        "-c",
+        "--config",
+        type=Path,
+        default=None,
+        help="a zenohd JSON5 config file to start from (default: none)",
     )
     p.add_argument(
         "--no-multicast-scouting",
@@ -80,7 +89,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         help="zenoh JSON5 config whose transport/auth/usrpwd and access_control sections "
         "this router enforces (default: none, open router)",
     )
-    p.add_argument("--log-level", default="INFO", help="python log level (default INFO)")
+    p.add_argument("--log-level", default="INFO", help="python log level")
     return p.parse_args(argv)
 
 

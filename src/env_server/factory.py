@@ -6,6 +6,8 @@ from typing import Any
 
 from mpe2._mpe_utils.simple_env import SimpleEnv
 from mpe2._mpe_utils.simple_env import make_env as mpe2_wrap
+from mpe2.collect_treasure import collect_treasure
+from mpe2.simple_spread import simple_spread
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import aec_to_parallel
 
@@ -49,3 +51,26 @@ def make_env(task: str, **kwargs: Any) -> ParallelEnv:
     ``world`` holds the state.
     """
     return aec_to_parallel(make_aec_env(task, **kwargs))
+
+
+def make_mpe2_original(task: str, max_cycles: int, **kwargs: Any) -> ParallelEnv:
+    """mpe2's own, unmodified ``ParallelEnv`` of the world that ``task`` is built on.
+
+    The reference that our tasks' dynamics are tested against and benchmarked beside:
+    ``simple_spread`` for ``navigation`` (``n_agents``), ``collect_treasure`` for ``treasure``
+    (``hunters``, ``banks``; as many treasures as hunters). Taken from mpe2's unversioned
+    modules (``mpe2.simple_spread.simple_spread``), which every supported mpe2 release has:
+    the version-suffixed aliases change between releases (``simple_spread_v3`` in 1.0-1.1,
+    ``simple_spread_v4`` in 1.2).
+    """
+    if task == "navigation":
+        return simple_spread.parallel_env(N=kwargs["n_agents"], max_cycles=max_cycles)
+    if task == "treasure":
+        hunters = kwargs["hunters"]
+        return collect_treasure.parallel_env(
+            num_collectors=hunters,
+            num_deposits=kwargs["banks"],
+            num_treasures=hunters,
+            max_cycles=max_cycles,
+        )
+    raise ValueError(f"task must be one of {TASKS}, got {task!r}")

@@ -45,6 +45,7 @@ from bus.schemas import SENDER, STALE, VALUE
 from env_server.batched import BatchedEnv, StepResult
 from matrpo.config import RunConfig
 from matrpo.resume import truncate_jsonl
+from run_contract.cli import DefaultsHelpFormatter
 
 log = logging.getLogger("env_server")
 
@@ -451,16 +452,18 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         prog="env_server.server",
         description="MATRPO env server: steps B episodes in lockstep for the agents over Zenoh "
         "(docs/protocol.md).",
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--config", required=True, type=Path, help="the run's config.json (RunConfig)")
     p.add_argument("--run-dir", required=True, type=Path, help="run directory for outputs")
     p.add_argument(
         "--connect", required=True, help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447"
     )
-    p.add_argument("--log-level", default="INFO", help="python log level (default INFO)")
+    p.add_argument("--log-level", default="INFO", help="python log level")
     p.add_argument("--resume-from", type=int, default=0, metavar="K",
                    help="start at iteration K (lines of iterations >= K are removed from "
-                   "returns.jsonl first); matrpo-run --resume picks K")  # fmt: skip
+                   "returns.jsonl first); matrpo-run --resume picks K "
+                   "(default: 0, from the start)")  # fmt: skip
     return p.parse_args(argv)
 
 

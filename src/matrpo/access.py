@@ -40,6 +40,7 @@ from bus.access import (
     write_user_credentials,
 )
 from matrpo.config import RunConfig
+from run_contract.cli import DefaultsHelpFormatter
 from topology import Graph, build
 
 log = logging.getLogger("matrpo.access")
@@ -80,14 +81,37 @@ def build_parser() -> argparse.ArgumentParser:
         prog="matrpo-access",
         description="Write per-process credentials and a zenohd.json5 (user/password "
         "authentication + access policy from the topology) for one run.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--out", type=Path, required=True, help="output directory (made 0700)")
-    p.add_argument("--config", type=Path, default=None, help="the run's RunConfig JSON")
-    p.add_argument("--agents", type=int, default=None, help="navigation: number of agents N")
-    p.add_argument("--topology", default=None, help="ring, line, star or complete")
-    p.add_argument("--mode", default=None, help="matrpo, independent or centralized")
-    p.add_argument("--run-id", default=None, help="the run id (key space matrpo/<run_id>/)")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="the run's RunConfig JSON (default: none: RunConfig's defaults and the flags below)",
+    )
+    p.add_argument(
+        "--agents",
+        type=int,
+        default=None,
+        help="navigation: number of agents N (default: --config's, else 3)",
+    )
+    p.add_argument(
+        "--topology",
+        default=None,
+        help="ring, line, star or complete (default: --config's, else ring)",
+    )
+    p.add_argument(
+        "--mode",
+        default=None,
+        help="matrpo, independent or centralized (default: --config's, else matrpo)",
+    )
+    p.add_argument(
+        "--run-id",
+        default=None,
+        help="the run id, key space matrpo/<run_id>/ (default: --config's; "
+        "required without --config)",
+    )
     p.add_argument("--listen", default="tcp/0.0.0.0:7447", help="the router's endpoint")
     p.add_argument(
         "--dictionary-path",

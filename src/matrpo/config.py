@@ -16,6 +16,13 @@ from typing import Any
 from agent_node.config import CriticConfig, NetworkConfig, UpdateConfig
 
 TASKS = ("navigation", "treasure")
+PAPER_TABLE: dict[tuple[str, int], tuple[float, int, float]] = {
+    # (task, N): (δ/N, ADMM activations K, β) -- the paper's Table I
+    ("navigation", 3): (0.003, 100, 1.0),
+    ("navigation", 6): (0.003, 150, 1.0),
+    ("treasure", 8): (0.001, 200, 5.0),
+    ("treasure", 12): (0.001, 500, 5.0),
+}
 MODES = ("matrpo", "independent", "centralized")
 RUN_ID = re.compile(r"[A-Za-z0-9_.-]+")
 
@@ -175,3 +182,20 @@ class RunConfig:
     @classmethod
     def load(cls, path: Path) -> RunConfig:
         return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def paper_update(cfg: RunConfig) -> RunConfig:
+    """`cfg` with δ/N, K and β from the paper's Table I where it lists the task and size."""
+    entry = PAPER_TABLE.get((cfg.task, cfg.agents))
+    if entry is None:
+        return cfg
+    max_kl, activations, beta = entry
+    update = dataclasses.replace(cfg.update, max_kl=max_kl, admm_activations=activations, beta=beta)
+    return dataclasses.replace(cfg, update=update)
+
+
+def paper_table_help(column: int, fallback: float) -> str:
+    """``(default: ...)`` help text of a flag whose default is column ``column`` of Table I
+    (0: δ/N, 1: K, 2: β) where it lists the task and N, else ``fallback``."""
+    rows = ", ".join(f"{task} N={n}: {v[column]:g}" for (task, n), v in PAPER_TABLE.items())
+    return f"(default: Table I for the task and N -- {rows}; otherwise {fallback:g})"

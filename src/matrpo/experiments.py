@@ -38,7 +38,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from matrpo.config import MODES, TASKS, RunConfig
+from agent_node.config import NetworkConfig, UpdateConfig
+from matrpo.config import MODES, TASKS, RunConfig, paper_table_help, paper_update
+from run_contract.cli import DefaultsHelpFormatter
 
 if TYPE_CHECKING:
     from agent_node.inprocess import IterationResult
@@ -57,29 +59,12 @@ FIELDS = [
     "admm_residual",
     "kl",
 ]
-PAPER_TABLE = {
-    # (task, N): (δ/N, ADMM iterations, β) — the paper's Table I
-    ("navigation", 3): (0.003, 100, 1.0),
-    ("navigation", 6): (0.003, 150, 1.0),
-    ("treasure", 8): (0.001, 200, 5.0),
-    ("treasure", 12): (0.001, 500, 5.0),
-}
 CONFIDENCE = 0.95
 #: diagnostic references, trained like a method but not decentralized: method -> RunConfig mode
 #: ('team_advantage': independent-TRPO agents all stepping on Σ_q Â^q, what MATRPO's consensus
 #: converges to; `agent_node.inprocess.update_with_team_advantage`)
 REFERENCES = {"team_advantage": "independent"}
 METHODS = (*MODES, *REFERENCES)
-
-
-def paper_update(cfg: RunConfig) -> RunConfig:
-    """`cfg` with δ/N, K and β from the paper's Table I where it lists the task and size."""
-    entry = PAPER_TABLE.get((cfg.task, cfg.agents))
-    if entry is None:
-        return cfg
-    max_kl, activations, beta = entry
-    update = dataclasses.replace(cfg.update, max_kl=max_kl, admm_activations=activations, beta=beta)
-    return dataclasses.replace(cfg, update=update)
 
 
 def mean_metric(metrics: Sequence[dict[str, float]], name: str) -> float | str:
@@ -277,13 +262,15 @@ def plot(rows: Sequence[dict], out_png: Path, title: str) -> None:
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter
+    )
     p.add_argument(
         "--methods",
         nargs="+",
         choices=METHODS,
         default=list(MODES),
-        help="methods to train (default the three of the paper; team_advantage is a "
+        help="methods to train (default: the three of the paper; team_advantage is a "
         "diagnostic reference that pools the agents' advantages)",
     )
     p.add_argument("--task", choices=TASKS, default="navigation", help="which task")
@@ -298,16 +285,36 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--admm-activations",
         type=int,
         default=None,
-        help="ADMM rounds (default: the paper's Table I for the task and N)",
-    )
-    p.add_argument("--beta", type=float, default=None, help="ADMM penalty (default: Table I)")
-    p.add_argument(
-        "--max-kl", type=float, default=None, help="per-agent KL bound δ/N (default: Table I)"
+        metavar="K",
+        help="K: ADMM activations per policy iteration "
+        + paper_table_help(1, UpdateConfig().admm_activations),
     )
     p.add_argument(
-        "--cg-recycle", type=int, default=None, help="CG Krylov recycling size (0 = off)"
+        "--beta",
+        type=float,
+        default=None,
+        help="ADMM penalty β " + paper_table_help(2, UpdateConfig().beta),
     )
-    p.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden layer widths")
+    p.add_argument(
+        "--max-kl",
+        type=float,
+        default=None,
+        help="δ/N: each agent's KL bound " + paper_table_help(0, UpdateConfig().max_kl),
+    )
+    p.add_argument(
+        "--cg-recycle",
+        type=int,
+        default=None,
+        help="CG Krylov recycling: directions kept per iteration, 0 = off "
+        f"(default: {UpdateConfig().cg_recycle})",
+    )
+    p.add_argument(
+        "--hidden",
+        type=int,
+        nargs="+",
+        default=None,
+        help="hidden layer widths (default: " + " ".join(map(str, NetworkConfig().hidden)) + ")",
+    )
     p.add_argument(
         "--checkpoints",
         action="store_true",
@@ -326,8 +333,6 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 def configs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
     """(method, RunConfig) of every run the arguments ask for."""
-    from agent_node.config import NetworkConfig
-
     base = RunConfig(
         task=args.task,
         n_agents=args.agents,

@@ -49,10 +49,11 @@ from pathlib import Path
 from typing import IO, Any
 
 from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from bus.access import CREDENTIALS_ENV, credentials_file
 from matrpo.access import write_run_access
-from matrpo.config import MODES, TASKS, RunConfig
+from matrpo.config import MODES, TASKS, RunConfig, paper_table_help, paper_update
 from matrpo.plots import plot_learning_curve, read_returns
 from matrpo.resume import resume_point, truncate_jsonl
 
@@ -98,63 +99,91 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Flags left out keep the value of --config (or the RunConfig default). Outputs: "
         "<run-dir>/config.json, env_server/returns.jsonl, agent_<q>/..., logs/<process>.log, "
         "learning_curve.png.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
+    d = RunConfig()
+    u = d.update
     g = p.add_argument_group("task")
-    g.add_argument("--task", choices=TASKS, default=None, help="which task (default navigation)")
-    g.add_argument("--agents", type=int, default=None, help="navigation: number of agents N")
-    g.add_argument("--hunters", type=int, default=None, help="treasure: number of hunters")
-    g.add_argument("--banks", type=int, default=None, help="treasure: number of banks")
-    g.add_argument(
-        "--env-backend", choices=BACKENDS, default=None, help="env stepper: vector or mpe2"
-    )
+    g.add_argument("--task", choices=TASKS, default=None, help=f"which task (default: {d.task})")
+    g.add_argument("--agents", type=int, default=None,
+                   help=f"navigation: number of agents N (default: {d.n_agents})")  # fmt: skip
+    g.add_argument("--hunters", type=int, default=None,
+                   help=f"treasure: number of hunters (default: {d.hunters})")  # fmt: skip
+    g.add_argument("--banks", type=int, default=None,
+                   help=f"treasure: number of banks (default: {d.banks})")  # fmt: skip
+    g.add_argument("--env-backend", choices=BACKENDS, default=None,
+                   help=f"env stepper (default: {d.env_backend})")  # fmt: skip
     g = p.add_argument_group("training")
-    g.add_argument("--iterations", type=int, default=None, help="policy iterations K")
-    g.add_argument("--episodes", type=int, default=None, help="B episodes in lockstep per iter")
-    g.add_argument("--steps", type=int, default=None, help="T steps per episode per iteration")
-    g.add_argument("--seed", type=int, default=None, help="run seed (envs, nets, schedules)")
+    g.add_argument("--iterations", type=int, default=None,
+                   help=f"policy iterations (default: {d.iterations})")  # fmt: skip
+    g.add_argument("--episodes", type=int, default=None,
+                   help=f"B: episodes in lockstep per iteration "
+                   f"(default: {d.episodes})")  # fmt: skip
+    g.add_argument("--steps", type=int, default=None,
+                   help=f"T: steps per episode per iteration (default: {d.steps})")  # fmt: skip
+    g.add_argument("--seed", type=int, default=None,
+                   help=f"run seed: envs, nets, schedules (default: {d.seed})")  # fmt: skip
     g.add_argument("--rollout-chunks", type=int, default=None, help="C: pipeline the B "
-                   "episodes in C chunks over the bus (same samples; C must divide B)")  # fmt: skip
+                   "episodes in C chunks over the bus (same samples; C must divide B) "
+                   f"(default: {d.rollout_chunks})")  # fmt: skip
     g.add_argument("--mode", choices=MODES, default=None, help="matrpo, independent TRPO, or "
-                   "centralized TRPO (one learner process)")  # fmt: skip
-    g.add_argument("--schedule", choices=SCHEDULES, default=None, help="ADMM link schedule")
-    g.add_argument("--topology", choices=TOPOLOGIES, default=None, help="communication graph")
-    g.add_argument("--admm-activations", type=int, default=None, help="ADMM rounds per iteration")
-    g.add_argument("--beta", type=float, default=None, help="ADMM penalty beta")
-    g.add_argument("--max-kl", type=float, default=None, help="per-agent KL bound delta/N")
+                   f"centralized TRPO (one learner process) (default: {d.mode})")  # fmt: skip
+    g.add_argument("--schedule", choices=SCHEDULES, default=None,
+                   help=f"ADMM link schedule (default: {d.schedule})")  # fmt: skip
+    g.add_argument("--topology", choices=TOPOLOGIES, default=None,
+                   help=f"communication graph (default: {d.topology})")  # fmt: skip
+    g.add_argument("--admm-activations", type=int, default=None, metavar="K",
+                   help="K: ADMM activations per policy iteration "
+                   + paper_table_help(1, u.admm_activations))  # fmt: skip
+    g.add_argument("--beta", type=float, default=None,
+                   help=f"ADMM penalty β {paper_table_help(2, u.beta)}")  # fmt: skip
+    g.add_argument("--max-kl", type=float, default=None,
+                   help=f"δ/N: each agent's KL bound {paper_table_help(0, u.max_kl)}")  # fmt: skip
     g.add_argument("--cg-recycle", type=int, default=None, help="CG Krylov recycling: "
-                   "directions kept per iteration (0 = off)")  # fmt: skip
+                   f"directions kept per iteration, 0 = off (default: {u.cg_recycle})")  # fmt: skip
     g = p.add_argument_group("faults")
     g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from "
                    "the last iteration every process completed (its config.json is the base; "
                    "only --iterations and timeouts may change)")  # fmt: skip
     g.add_argument("--step-timeout-s", type=float, default=None, help="env server: wait for "
-                   "one step's actions; agents: for an observation")  # fmt: skip
+                   "one step's actions; agents: for an observation "
+                   f"(default: {d.step_timeout_s:g})")  # fmt: skip
     g.add_argument("--link-timeout-s", type=float, default=None,
-                   help="agents: wait for a neighbour's link or scale message")  # fmt: skip
+                   help="agents: wait for a neighbour's link or scale message "
+                   f"(default: {d.link_timeout_s:g})")  # fmt: skip
     g.add_argument("--start-timeout-s", type=float, default=None,
-                   help="every process: wait for its peers' tokens at start")  # fmt: skip
+                   help="every process: wait for its peers' tokens at start "
+                   f"(default: {d.start_timeout_s:g})")  # fmt: skip
     g = p.add_argument_group("run")
     g.add_argument("--run-dir", type=Path, required=True, help="directory for every output")
     g.add_argument("--run-id", default=None, help="names the key space matrpo/<run_id>/ "
                    "(default: the run dir's name, sanitised)")  # fmt: skip
-    g.add_argument("--config", type=Path, default=None, help="a RunConfig JSON to start from")
+    g.add_argument("--config", type=Path, default=None, help="a RunConfig JSON to start from "
+                   "(default: none: RunConfig's defaults, with Table I's "
+                   "where it applies)")  # fmt: skip
     g.add_argument("--listen", default=None, help="endpoint of the embedded router, e.g. "
                    "tcp/127.0.0.1:7447 (default: a free port on 127.0.0.1)")  # fmt: skip
     g.add_argument("--connect", default=None, help="use the external Zenoh router at this "
-                   "endpoint instead of starting one")  # fmt: skip
+                   "endpoint instead of starting one (default: none: start "
+                   "an embedded router)")  # fmt: skip
     g.add_argument("--no-auth", action="store_true", help="embedded router without "
                    "authentication and access control (e.g. for a debugging listener)")  # fmt: skip
     g.add_argument("--credentials", type=Path, default=None, help="with --connect: directory "
-                   "of per-process credentials written by matrpo-access")  # fmt: skip
+                   "of per-process credentials written by matrpo-access "
+                   "(default: none)")  # fmt: skip
     g.add_argument("--timeout-s", type=float, default=24 * 3600.0,
-                   help="stop everything and fail after this many seconds")  # fmt: skip
+                   help="stop everything and fail after this many seconds "
+                   "(default: %(default)g)")  # fmt: skip
     g.add_argument("--grace-s", type=float, default=10.0,
-                   help="on stop, wait this long after SIGTERM before SIGKILL")  # fmt: skip
-    g.add_argument("--log-level", default="INFO", help="python log level of every process")
+                   help="on stop, wait this long after SIGTERM before SIGKILL "
+                   "(default: %(default)g)")  # fmt: skip
+    g.add_argument("--log-level", default="INFO", help="python log level of every process's "
+                   "log file "
+                   "(default: %(default)s)")  # fmt: skip
     g.add_argument("--write-config", action="store_true", help="only write <run-dir>/config.json "
                    "and exit (start the processes yourself, e.g. docker-compose)")  # fmt: skip
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("-v", "--verbose", action="store_true", help="print every log line of the "
+                   "launcher on the terminal too, not only warnings and errors")  # fmt: skip
     return p
 
 
@@ -205,7 +234,10 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     }
     upd = {f: getattr(args, a) for a, f in UPDATE_FLAGS.items() if getattr(args, a) is not None}
     top["run_id"] = args.run_id or sanitise_run_id(Path(args.run_dir).resolve().name)
-    cfg = dataclasses.replace(base, **top, update=dataclasses.replace(base.update, **upd))
+    cfg = dataclasses.replace(base, **top)
+    if not args.config:  # a fresh run takes δ/N, K and β of Table I where it lists the task
+        cfg = paper_update(cfg)
+    cfg = dataclasses.replace(cfg, update=dataclasses.replace(cfg.update, **upd))
     if args.resume and saved.exists():
         before, after = RunConfig.load(saved).to_dict(), cfg.to_dict()
         changed = sorted(
@@ -553,14 +585,28 @@ def _raise_interrupted(signum: int, _frame: object) -> None:
     raise Interrupted(signum)
 
 
-def _setup_logging(level: str, run_dir: Path) -> None:
-    logging.basicConfig(
-        level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
+CONSOLE_FORMAT = "matrpo-run: %(levelname)s %(message)s"
+
+
+def _setup_logging(level: str, run_dir: Path, verbose: bool) -> None:
+    """``--log-level`` to <run-dir>/logs/launcher.log; to the terminal only warnings and errors
+    (all of ``level`` with ``--verbose``), which :func:`main` routes through the progress bar."""
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(run_dir / "logs" / "launcher.log")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    handler.setFormatter(logging.Formatter(LOG_FORMAT))
     logging.getLogger("matrpo").addHandler(handler)
+    console = logging.StreamHandler()
+    console.setFormatter(logging.Formatter(LOG_FORMAT if verbose else CONSOLE_FORMAT))
+    logging.root.addHandler(console)
+    logging.root.setLevel(level.upper())
+    _console_level(verbose)
+
+
+def _console_level(verbose: bool) -> None:
+    """The level of the root logger's console handler(s), also after tqdm replaced them."""
+    for handler in logging.root.handlers:
+        handler.setLevel(logging.NOTSET if verbose else logging.WARNING)
 
 
 def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
@@ -633,6 +679,8 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
     rows = read_returns(returns)
     last = rows[-1]["team_return"] if rows else float("nan")
     log.info("run complete: %d iterations, last team return %.4f, %s", len(rows), last, out)
+    tqdm.write(f"matrpo-run: done: {len(rows)} iterations, last team return {last:.4f} | "
+               f"learning curve {out} | logs {run_dir / 'logs'}", file=sys.stdout)  # fmt: skip
     return 0
 
 
@@ -655,10 +703,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         tqdm.write(f"matrpo-run: wrote {path} (key prefix matrpo/{cfg.run_id}/, "
                    f"{cfg.agents} agents, mode {cfg.mode})", file=sys.stdout)  # fmt: skip
         return 0
-    _setup_logging(args.log_level, args.run_dir)
+    _setup_logging(args.log_level, args.run_dir, args.verbose)
     previous = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        return launch(cfg, args)
+        # log lines are printed above the progress bar instead of through it
+        with logging_redirect_tqdm():
+            _console_level(args.verbose)
+            return launch(cfg, args)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -24,6 +24,7 @@ from agent_node.inprocess import make_agents
 from agent_node.policy import head_logits
 from env_server import BatchedEnv, save_gif
 from matrpo.config import RunConfig
+from run_contract.cli import DefaultsHelpFormatter
 
 log = logging.getLogger("matrpo.render")
 
@@ -122,13 +123,18 @@ def play(
 def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, RenderConfig]:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     d = RenderConfig()
     p.add_argument("run_dir", type=Path, help="a run directory (config.json + checkpoints)")
-    p.add_argument("--out", type=Path, default=None, help="GIF path (default <run-dir>/team.gif)")
+    p.add_argument("--out", type=Path, default=None, help="GIF path (default: <run-dir>/team.gif)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="episodes to play")
-    p.add_argument("--steps", type=int, default=None, help="steps per episode (task's length)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="steps per episode (default: the task's episode length)",
+    )
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the played episodes")
     p.add_argument("--greedy", action="store_true", help="most likely action, not sampled")
     p.add_argument("--fps", type=float, default=d.fps, help="GIF frames per second")

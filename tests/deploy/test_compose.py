@@ -328,12 +328,14 @@ def test_wrong_flag_fails_its_process(tmp_path):
     assert leftovers(str(tmp_path)) == []
 
 
-def test_dockerfile_installs_cpu_torch_then_the_project():
+def test_dockerfile_installs_cpu_torch_then_the_lock_then_the_project():
     text = (compose.ROOT / "Dockerfile").read_text()
     steps = [line.split()[0] for line in text.splitlines() if line and line[0].isupper()]
     assert steps[0] == "FROM" and "FROM python:3.11-slim" in text
-    torch_at = text.index("--index-url https://download.pytorch.org/whl/cpu")
-    assert torch_at < text.index("RUN pip install .")
+    assert "ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu" in text
+    torch_at = text.index('RUN pip install "${TORCH_SPEC}" ${TORCH_INDEX_URL:+--index-url')
+    lock_at = text.index("RUN pip install -r requirements/base.lock")
+    assert torch_at < lock_at < text.index("RUN pip install --no-deps .")
     for line in text.splitlines():
         if line.startswith("COPY "):
             for src in line.split()[1:-1]:
@@ -368,3 +370,97 @@ def test_python_router_takes_its_endpoints_from_the_config_file(tmp_path):
         for proc in procs.values():
             compose.stop(proc)
     assert procs["good"].returncode == 0  # a clean stop on SIGTERM
+
+
+# ---------------------------------------------------------------- the documented commands
+
+DOCUMENTED_IN = ("docker-compose.yml", "README.md", "docs/deployment.md")
+COMPOSE_LINE = re.compile(r"docker compose ([^`#\n]*)")
+ABORTING = ("--exit-code-from", "--abort-on-container-exit")
+
+
+def documented_compose_commands() -> list[tuple[str, list[str]]]:
+    """(file, argv after `docker compose`) of every compose command in the docs and the
+    compose file's header; options that take a value are kept with it."""
+    found = []
+    for name in DOCUMENTED_IN:
+        path = compose.ROOT / name
+        if path.exists():
+            for match in COMPOSE_LINE.finditer(path.read_text()):
+                found.append((name, match.group(1).split()))
+    return found
+
+
+def one_shot_services(data: dict) -> set[str]:
+    """Services that others wait for to *complete*: they exit by design."""
+    return {
+        dep
+        for svc in data["services"].values()
+        for dep, condition in compose.dependencies(svc).items()
+        if condition == "service_completed_successfully"
+    }
+
+
+def named_services(args: list[str], valued: tuple[str, ...]) -> list[str]:
+    """The positional service names of a compose sub-command's arguments."""
+    names, skip = [], False
+    for arg in args[1:]:
+        if skip:
+            skip = False
+        elif arg.startswith("-"):
+            skip = arg in valued and "=" not in arg
+        else:
+            names.append(arg)
+    return names
+
+
+def compose_command_problems(commands: list[tuple[str, list[str]]], data: dict) -> list[str]:
+    """Why a documented command would not train to the end with env_server's exit code."""
+    services, one_shot = set(data["services"]), one_shot_services(data)
+    problems, waits_for = [], set()
+    for where, args in commands:
+        if not args:
+            continue
+        verb = args[0]
+        if verb == "up" and any(a.startswith(ABORTING) for a in args):
+            names = named_services(args, ("--exit-code-from",))
+            if not names:
+                problems.append(f"{where}: `up {' '.join(args[1:])}` aborts when a one-shot "
+                                "service exits; name the long-lived services")  # fmt: skip
+            problems += [f"{where}: `up` names one-shot {n}" for n in names if n in one_shot]
+        if verb == "wait":
+            names = named_services(args, ("--wait-timeout",))
+            problems += [f"{where}: `wait` names unknown {n}" for n in names if n not in services]
+            problems += [f"{where}: `wait` names one-shot {n}" for n in names if n in one_shot]
+            waits_for.update(names)
+    detached = [w for w, a in commands if a and a[0] == "up" and {"-d", "--detach"} & set(a)]
+    if detached and "env_server" not in waits_for:
+        problems.append(f"{detached[0]}: `up --detach` but no `wait env_server` for the result")
+    return problems
+
+
+def test_documented_compose_commands_cannot_be_torn_down_by_one_shot_services():
+    """The commands of README/docs and of docker-compose.yml's header: `up --detach` then
+    `wait env_server` (exits with its code), never an aborting `up` that names no services."""
+    data = compose.load(variables={})
+    commands = documented_compose_commands()
+    assert any(a[:1] == ["wait"] for _w, a in commands), commands
+    assert one_shot_services(data) == {"config", "access"}
+    assert compose_command_problems(commands, data) == []
+
+
+@pytest.mark.parametrize(
+    ("line", "problem"),
+    [
+        ("up --build --exit-code-from env_server", "aborts when a one-shot"),
+        ("up --abort-on-container-exit config env_server", "names one-shot config"),
+        ("wait config", "names one-shot config"),
+        ("wait env_servr", "names unknown env_servr"),
+    ],
+)
+def test_a_compose_command_that_can_be_torn_down_is_refused(line, problem):
+    data = compose.load(variables={})
+    problems = compose_command_problems([("doc", line.split())], data)
+    assert any(problem in p for p in problems), problems
+    detached = compose_command_problems([("doc", ["up", "--detach"])], data)
+    assert any("no `wait env_server`" in p for p in detached), detached

@@ -5,20 +5,47 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from env_helpers import greedy_nav_actions, greedy_treasure_actions, world_state
-from mpe2 import collect_treasure_v1, simple_spread_v3
 
 from env_server import BatchedEnv, copy_seed, make_env
+from env_server.factory import make_mpe2_original
 
 TOL = 1e-6
 
 
 def _mpe2_env(task: str, kwargs: dict, max_cycles: int):
+    return make_mpe2_original(task, max_cycles, **kwargs)
+
+
+def _sorted_blocks(obs: np.ndarray, start: int, count: int, size: int) -> tuple:
+    """The ``count`` blocks of ``size`` values from ``start``: their nearest-first distances
+    (the first two values are a relative position) and the blocks in lexicographic order."""
+    blocks = obs[start : start + count * size].reshape(count, size)
+    dists = np.sqrt(np.sum(np.square(blocks[:, :2]), axis=1))
+    return dists, blocks[np.lexsort(blocks.T[::-1])]
+
+
+def _assert_same_observation(ours, theirs, task: str, kwargs: dict, q: int) -> None:
+    """Equal observations; for treasure, entities at exactly the same distance may come in
+    either order: mpe2 1.2 sorts them with ``np.argsort`` (not stable, its order of ties is
+    unspecified), mpe2 1.0-1.1 with Python's stable ``sorted``. Everything else is exact."""
     if task == "navigation":
-        return simple_spread_v3.parallel_env(N=kwargs["n_agents"], max_cycles=max_cycles)
-    h, k = kwargs["hunters"], kwargs["banks"]
-    return collect_treasure_v1.parallel_env(
-        num_collectors=h, num_deposits=k, num_treasures=h, max_cycles=max_cycles
-    )
+        np.testing.assert_array_equal(ours, theirs)
+        return
+    hunters, banks = kwargs["hunters"], kwargs["banks"]
+    n_others, n_treasures = hunters + banks - 1, hunters
+    own = 4 + (banks if q < hunters else 0)
+    np.testing.assert_array_equal(ours[:own], theirs[:own])
+    treasures_at = own + n_others * (4 + 2 * banks)
+    for start, count, size in (
+        (own, n_others, 4 + 2 * banks),
+        (treasures_at, n_treasures, 2 + banks),
+    ):
+        (d_ours, b_ours), (d_theirs, b_theirs) = (
+            _sorted_blocks(o, start, count, size) for o in (ours, theirs)
+        )
+        np.testing.assert_array_equal(d_ours, d_theirs)
+        np.testing.assert_array_equal(b_ours, b_theirs)
+    assert ours.shape == theirs.shape == (treasures_at + n_treasures * (2 + banks),)
 
 
 def _greedy(task: str):
@@ -174,4 +201,4 @@ def test_vector_observations_on_odd_states(task: str, kwargs: dict) -> None:
         env.reset(seed=0)
         _load(env.unwrapped.world, snap, b)
         for q, name in enumerate(env.possible_agents):
-            np.testing.assert_array_equal(obs[q][b], env.unwrapped.observe(name))
+            _assert_same_observation(obs[q][b], env.unwrapped.observe(name), task, kwargs, q)

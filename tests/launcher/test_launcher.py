@@ -103,6 +103,26 @@ def test_config_file_then_flags(tmp_path):
     assert launcher.build_config(args).run_id == "x.y"
 
 
+def test_a_fresh_run_takes_table_i_for_its_task_and_flags_win(tmp_path):
+    """Without --config, δ/N, K and β are Table I's for the task and N (treasure 6 + 2 is the
+    paper's N = 8), RunConfig's where Table I does not list it; flags override both."""
+
+    def config(*flags: str) -> RunConfig:
+        args = launcher.build_parser().parse_args(["--run-dir", str(tmp_path), *flags])
+        return launcher.build_config(args)
+
+    def update(cfg: RunConfig) -> tuple:
+        return (cfg.update.max_kl, cfg.update.admm_activations, cfg.update.beta)
+
+    assert update(config("--task", "treasure")) == (0.001, 200, 5.0)
+    assert update(config("--agents", "6")) == (0.003, 150, 1.0)
+    d = RunConfig().update
+    assert update(config("--agents", "4")) == (d.max_kl, d.admm_activations, d.beta)
+    assert update(config("--task", "treasure", "--beta", "2")) == (0.001, 200, 2.0)
+    RunConfig(task="treasure").save(tmp_path / "base.json")  # a config file is taken as it is
+    assert update(config("--config", str(tmp_path / "base.json"))) == update(RunConfig())
+
+
 def test_bad_flags_exit_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         launcher.main(["--run-dir", str(tmp_path), "--iterations", "0"])
@@ -134,7 +154,22 @@ def test_run_completes_and_leaves_the_run_directory(tmp_path):
     for name in ("router", "env_server", "agent_0", "agent_1", "agent_2"):
         assert (run_dir / "logs" / f"{name}.log").exists(), name
     assert "iterations" in err  # the progress bar
+    # a clean terminal: the bar and the lines that matter; the INFO lines are in the log file
+    terminal = out + err
+    assert " INFO " not in terminal and "started agent_0" not in terminal, terminal
+    assert "started agent_0" in (run_dir / "logs" / "launcher.log").read_text()
+    assert f"done: 2 iterations, last team return {rows[-1]['team_return']:.4f}" in out
+    assert str(run_dir / "learning_curve.png") in out
     _assert_nothing_left(run_dir, port)
+
+
+def test_verbose_prints_the_launcher_log_on_the_terminal(tmp_path):
+    run_dir = tmp_path / "run"
+    code, out, err = _finish(_launch(run_dir, "--no-progress", "--verbose"))
+    assert code == 0, err
+    assert "matrpo.launcher INFO started agent_0" in err
+    assert "done: 2 iterations" in out
+    _assert_nothing_left(run_dir)
 
 
 def test_killed_agent_fails_the_run_naming_it(tmp_path):

@@ -1,0 +1,1 @@
+"""The run contract: what every process of a run loads, and nothing above it."""
