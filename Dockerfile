@@ -21,7 +21,12 @@ WORKDIR /app
 COPY requirements/base.lock ./requirements/
 RUN pip install -r requirements/base.lock
 COPY pyproject.toml README.md ./
-COPY src ./src
+COPY agent_node ./agent_node
+COPY bus ./bus
+COPY env_server ./env_server
+COPY matrpo ./matrpo
+COPY run_contract ./run_contract
+COPY topology ./topology
 RUN pip install --no-deps .
 
 # The run directory: docker-compose.yml mounts the `run` volume here.

@@ -13,7 +13,7 @@ from pathlib import Path
 from tests.procs import free_port, port_open, wait_until
 
 HERE = Path(__file__).resolve().parent
-SRC = HERE.parents[1] / "src"
+SRC = HERE.parents[1]  # the repository root: the packages live there
 
 
 def _env() -> dict[str, str]:

@@ -13,7 +13,6 @@ import time
 import pytest
 import zenoh
 from bus_procs import kill, start_router
-from tests.procs import deliver, free_port, wait_until
 
 from bus import Bus, action_key, alive_key, all_action_keys, all_alive_keys, obs_key
 from bus.access import (
@@ -29,6 +28,7 @@ from bus.access import (
     users,
     write_credentials,
 )
+from tests.procs import deliver, free_port, wait_until
 from topology import from_edges, ring
 
 RUN = "acl"

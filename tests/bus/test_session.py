@@ -12,7 +12,6 @@ import pytest
 import zenoh
 from bus_factories import all_samples, make_link
 from bus_procs import HERE, kill, router_process, spawn, start_router
-from tests.procs import free_port, port_open, wait_until
 
 from bus import (
     ActionMsg,
@@ -33,6 +32,7 @@ from bus import (
     obs_key,
     scale_key,
 )
+from tests.procs import free_port, port_open, wait_until
 
 log = logging.getLogger("test.bus")
 RUN = "t1"

@@ -29,9 +29,9 @@ from launcher_procs import (  # noqa: E402
     start_router,
     start_server,
 )
-from tests.procs import free_port, leftovers, port_open, wait_until  # noqa: E402
 
 from bus import ActionMsg, Bus, CtlMsg, ObsMsg, action_key, ctl_key, obs_key  # noqa: E402
+from tests.procs import free_port, leftovers, port_open, wait_until  # noqa: E402
 
 FIELDS = {"iteration", "team_return", "agent_returns", "env_steps", "wall_s", "drops"}
 

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 from fake_agent import fake_actions
-from tests.procs import port_open, wait_until
 
 from env_server import BatchedEnv
 from matrpo.config import RunConfig
+from tests.procs import port_open, wait_until
 
 HERE = Path(__file__).resolve().parent
 FAKE_AGENT = HERE / "fake_agent.py"

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import pytest
 from launcher_procs import FAKE_AGENT, session_members
-from tests.procs import free_port, leftovers, port_open, wait_until
 
 from matrpo import launcher
 from matrpo.config import RunConfig
+from tests.procs import free_port, leftovers, port_open, wait_until
 
 FLAGS = [
     "--task", "--agents", "--hunters", "--banks", "--iterations", "--episodes", "--steps",
