@@ -14,7 +14,6 @@ Three roles share the class:
 from __future__ import annotations
 
 import logging
-import os
 import random
 import time
 from collections.abc import Iterator, Sequence
@@ -26,7 +25,6 @@ import torch
 from torch import Tensor
 
 from agent_node.advantages import centre, flatten_time_major, gae
-from agent_node.config import CriticConfig, NetworkConfig, UpdateConfig
 from agent_node.fisher import make_fisher_vector_product, mean_kl
 from agent_node.learner import MatrpoLearner
 from agent_node.log_ratio import log_ratios, make_weighted_jacobian_transpose
@@ -39,6 +37,9 @@ from agent_node.policy import (
     set_flat_params,
 )
 from agent_node.trpo import trpo_step
+from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
+from run_contract.roles import Mode
+from run_contract.rundir import atomic_write
 from topology import Edge
 
 log = logging.getLogger("agent_node")
@@ -101,7 +102,7 @@ class Agent:
 
     def __init__(
         self,
-        role: str,
+        role: Mode | str,
         agent_id: int,
         obs_dim: int,
         n_agents: int,
@@ -110,18 +111,13 @@ class Agent:
         critic: CriticConfig,
         network: NetworkConfig,
     ) -> None:
-        if role not in ("matrpo", "independent", "centralized"):
-            raise ValueError(f"unknown role {role!r}")
+        role = Mode(role)  # a ValueError names an unknown role
         self.role, self.q, self.n_agents = role, agent_id, n_agents
         self.update_cfg, self.critic_cfg = update, critic
-        n_heads = 1 if role == "independent" else n_agents
+        n_heads = role.n_heads(n_agents)
         # which columns of the joint action the policy models, and which heads it acts with
-        self.action_columns = [agent_id] if role == "independent" else list(range(n_agents))
-        self.act_heads = (
-            list(range(n_agents))
-            if role == "centralized"
-            else ([0] if role == "independent" else [agent_id])
-        )
+        self.action_columns = role.action_columns(agent_id, n_agents)
+        self.act_heads = role.act_heads(agent_id, n_agents)
         torch.manual_seed(derive_seed(seed, agent_id, SEED_INIT))
         self.policy = FactoredPolicy(obs_dim, n_heads, N_ACTIONS, network.hidden)
         self.critic = Critic(obs_dim, network.hidden)
@@ -338,17 +334,8 @@ class Agent:
         """Write the agent's state atomically: to a temporary file in the same directory,
         fsynced, then renamed over ``path``, so ``path`` is never half-written (a kill
         mid-write leaves only the temporary, which resuming removes)."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-        try:
-            with open(tmp, "wb") as f:
-                torch.save(self.state_dict(), f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        state = self.state_dict()
+        atomic_write(path, lambda f: torch.save(state, f))
 
 
 @contextmanager

@@ -6,10 +6,11 @@ from __future__ import annotations
 import sys
 
 from agent_node.process import serve
+from run_contract.roles import Mode
 
 
 def main(argv: list[str] | None = None) -> int:
-    return serve(argv, role="centralized")
+    return serve(argv, role=Mode.CENTRALIZED)
 
 
 if __name__ == "__main__":

@@ -14,49 +14,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent_node.advantages import common_scale
 from agent_node.agent import Agent, timed
 from agent_node.learner import run_admm
+from agent_node.steps import (
+    advantage_scales,
+    learner_input,
+    make_learners,
+    pooled_scale,
+    record_step,
+)
 from env_server import BatchedEnv
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
+from run_contract.roles import Mode
 from topology import build, incident_edges, schedule
 
 log = logging.getLogger("agent_node.inprocess")
-
-
-def make_agents(cfg: RunConfig, obs_dims: list[int]) -> list[Agent]:
-    """The learners of a run: N agents, or one centralized learner on all observations."""
-    n = cfg.agents
-    if cfg.mode == "centralized":
-        return [
-            Agent("centralized", 0, sum(obs_dims), n, cfg.seed, cfg.update, cfg.critic, cfg.network)
-        ]
-    return [
-        Agent(cfg.mode, q, obs_dims[q], n, cfg.seed, cfg.update, cfg.critic, cfg.network)
-        for q in range(n)
-    ]
-
-
-def scale_mode(cfg: RunConfig) -> str:
-    """How advantages are scaled: MATRPO agents as configured; each baseline learner by its own
-    std (the baselines have no team statistic to share)."""
-    return cfg.critic.adv_scale if cfg.mode == "matrpo" else "own"
-
-
-def advantage_scales(cfg: RunConfig, sums: list[float], n_samples: int) -> list[float]:
-    """One scale per agent from each agent's Σ(centred Â)² (DESIGN §1 step 2)."""
-    mode = scale_mode(cfg)
-    if mode == "none":
-        return [1.0] * len(sums)
-    if mode == "own" or len(sums) == 1:
-        return [common_scale(s, n_samples) for s in sums]
-    return [pooled_scale(sums, n_samples)] * len(sums)
-
-
-def pooled_scale(sums: list[float], n_samples: int) -> float:
-    """One scale for all agents from every agent's Σ(centred Â)² over n_samples each."""
-    total = sum(sums)  # left to right: the order of the masked ring sum, agent 0 first
-    return common_scale(total, n_samples * len(sums))
 
 
 def scale_advantages(cfg: RunConfig, agents: list[Agent]) -> None:
@@ -72,7 +44,7 @@ def update_agents(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
     for agent in agents:
         with timed(agent, "time/critic_s"):
             agent.fit_critic()
-    if cfg.mode != "matrpo":
+    if not cfg.mode.runs_admm:
         for agent in agents:
             with timed(agent, "time/update_s"):
                 agent.trpo_update()
@@ -97,7 +69,7 @@ def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: i
     with the agents' private advantages pooled in one place. `cfg.mode` must be
     'independent'. Used by `matrpo-experiment --methods team_advantage` only.
     """
-    if cfg.mode != "independent":
+    if cfg.mode is not Mode.INDEPENDENT:
         raise ValueError("the team-advantage reference runs independent-TRPO agents")
     scale = pooled_scale([a.prepare() for a in agents], cfg.samples)
     for agent in agents:
@@ -128,31 +100,26 @@ def rollout(cfg: RunConfig, env: BatchedEnv, agents: list[Agent], iteration: int
     obs = env.reset(seed=cfg.reset_seed(iteration))
     totals = np.zeros((cfg.episodes, env.n_agents))
     for _ in range(cfg.steps):
-        if cfg.mode == "centralized":
-            joint = agents[0].act(np.concatenate(obs, axis=1))
-        else:
-            joint = np.stack([a.act(obs[a.q])[:, 0] for a in agents], axis=1)
+        views = [cfg.mode.views(a.q, cfg.agents) for a in agents]
+        acts = [
+            a.act(learner_input(a, [obs[v] for v in vs]))
+            for a, vs in zip(agents, views, strict=True)
+        ]
+        joint = np.zeros((cfg.episodes, cfg.agents), dtype=acts[0].dtype)
+        for vs, act in zip(views, acts, strict=True):
+            joint[:, vs] = act
         res = env.step(joint)
         totals += res.rewards
-        if cfg.mode == "centralized":
-            agents[0].rollout.add(
-                np.concatenate(obs, axis=1),
-                joint,
-                res.rewards.sum(1).astype(np.float32),
-                res.terminated,
-                res.truncated,
-                np.concatenate(res.final_obs, axis=1),
+        for a, vs in zip(agents, views, strict=True):
+            record_step(
+                a,
+                view_obs=[obs[v] for v in vs],
+                joint_actions=joint,
+                view_rewards=[res.rewards[:, v] for v in vs],
+                terminated=res.terminated,
+                truncated=res.truncated,
+                view_final_obs=[res.final_obs[v] for v in vs],
             )
-        else:
-            for a in agents:
-                a.rollout.add(
-                    obs[a.q],
-                    joint,
-                    res.rewards[:, a.q],
-                    res.terminated,
-                    res.truncated,
-                    res.final_obs[a.q],
-                )
         obs = res.obs
     return totals
 
@@ -168,7 +135,7 @@ def train_inprocess(
     `update` replaces the policy update (a diagnostic reference such as
     `update_with_team_advantage`); the default is the run's method."""
     env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs())
-    agents = agents if agents is not None else make_agents(cfg, env.obs_dims)
+    agents = agents if agents is not None else make_learners(cfg)
     start = time.perf_counter()
     first = agents[0].iteration
     for k in range(first, cfg.iterations):

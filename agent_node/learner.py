@@ -26,11 +26,11 @@ from agent_node.admm import (
     local_lagrangian,
 )
 from agent_node.cg import CGResult, KrylovRecycler, conjugate_gradient
-from agent_node.config import UpdateConfig
 from agent_node.fisher import make_fisher_vector_product
 from agent_node.linearised import LinearisedMLP
 from agent_node.log_ratio import log_ratio_jvp, make_weighted_jacobian_transpose
 from agent_node.policy import FactoredPolicy, head_logits
+from run_contract.hyperparameters import UpdateConfig
 from topology import Edge, incidence_sign
 
 log = logging.getLogger("agent_node.learner")

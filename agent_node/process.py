@@ -30,7 +30,7 @@ import torch
 
 from agent_node.advantages import common_scale
 from agent_node.agent import Agent, timed
-from agent_node.inprocess import make_agents, scale_mode
+from agent_node.steps import learner_input, make_learner, record_step, scale_mode
 from bus import (
     ActionMsg,
     Bus,
@@ -49,10 +49,10 @@ from bus import (
 )
 from bus.access import credentials_from_env
 from bus.schemas import Message
-from env_server import BatchedEnv
-from matrpo import resume
-from matrpo.config import RunConfig
+from run_contract import rundir
 from run_contract.cli import DefaultsHelpFormatter
+from run_contract.config import RunConfig
+from run_contract.roles import Mode
 from topology import activations_of, build, incident_edges, other_end, schedule
 
 POLL_S = 0.05
@@ -93,10 +93,10 @@ class PeerFailure(RuntimeError):
 class AgentProcess:
     """The bus loop around one `Agent` (or the centralized learner)."""
 
-    def __init__(self, cfg: RunConfig, run_dir: Path, bus: Bus, agent_id: int, role: str):
-        self.cfg, self.run_dir, self.bus, self.role = cfg, run_dir, bus, role
+    def __init__(self, cfg: RunConfig, run_dir: Path, bus: Bus, agent_id: int) -> None:
+        self.cfg, self.run_dir, self.bus, self.role = cfg, run_dir, bus, cfg.mode
         self.q = agent_id
-        self.name = "central" if role == "centralized" else f"agent_{agent_id}"
+        self.name = cfg.learner_name(agent_id)
         self.log = logging.getLogger(f"agent_node.{self.name}")
         self.drops = DropCounter(self.name)
         self.out_dir = run_dir / self.name
@@ -107,7 +107,7 @@ class AgentProcess:
         self._lost_lock = threading.Lock()
         self.agent: Agent | None = None
         # which agents' observations this process reads and whose actions it sends
-        self.views = list(range(cfg.agents)) if role == "centralized" else [agent_id]
+        self.views = self.role.views(agent_id, cfg.agents)
 
     # ------------------------------------------------------------------ failures
 
@@ -174,7 +174,7 @@ class AgentProcess:
         for v in self.views:
             bus.subscribe(obs_key(run, v))
         peers = [alive_key(run, "env", 0)]
-        if self.role == "matrpo":
+        if self.role.runs_admm:
             for e in incident_edges(self.graph, self.q):
                 other = other_end(e, self.q)
                 bus.subscribe(link_key(run, e[0], e[1], other))
@@ -191,8 +191,7 @@ class AgentProcess:
             # history on: a token must be seen present before its loss is reported (Bus
             # reports changes only), so a watcher that joins after the peer still sees it go
             bus.watch_tokens(key, self._on_token)
-        role_key = "central" if self.role == "centralized" else "agent"
-        bus.declare_token(alive_key(run, role_key, self.q))
+        bus.declare_token(alive_key(run, self.role.token_role, self.q))
         if not bus.wait_for_tokens(peers, cfg.start_timeout_s):
             raise PeerFailure(f"{self.name}: peers did not come up within {cfg.start_timeout_s} s")
         self.log.info("%s ready; peers %s", self.name, peers)
@@ -236,9 +235,7 @@ class AgentProcess:
                 chunks.append(msgs)
                 if t == cfg.steps:
                     continue
-                obs = [m.obs for m in msgs]
-                seen = np.concatenate(obs, axis=1) if self.role == "centralized" else obs[0]
-                actions = agent.act(seen)
+                actions = agent.act(learner_input(agent, [m.obs for m in msgs]))
                 for col, v in enumerate(self.views):
                     action = ActionMsg(k, t, v, actions[:, col], chunk=c)
                     self.bus.put(action_key(run, v), action.encode())
@@ -253,19 +250,15 @@ class AgentProcess:
 
     def _record(self, previous: list[np.ndarray], msgs: list[ObsMsg]) -> None:
         m0 = msgs[0]
-        if self.role == "centralized":
-            self.agent.rollout.add(
-                np.concatenate(previous, axis=1),
-                m0.last_action,
-                np.sum([m.reward for m in msgs], axis=0, dtype=np.float32),
-                m0.terminated,
-                m0.truncated,
-                np.concatenate([m.final_obs for m in msgs], axis=1),
-            )
-        else:
-            self.agent.rollout.add(
-                previous[0], m0.last_action, m0.reward, m0.terminated, m0.truncated, m0.final_obs
-            )
+        record_step(
+            self.agent,
+            view_obs=previous,
+            joint_actions=m0.last_action,
+            view_rewards=[m.reward for m in msgs],
+            terminated=m0.terminated,
+            truncated=m0.truncated,
+            view_final_obs=[m.final_obs for m in msgs],
+        )
 
     def scale(self, k: int, sum_squares: float) -> float:
         """The advantage scale; for 'pooled', a masked sum around the ring of agent ids."""
@@ -353,7 +346,7 @@ class AgentProcess:
         agent.set_scale(self.scale(k, sum_squares))
         with timed(agent, "time/critic_s"):
             agent.fit_critic()
-        if self.role == "matrpo":
+        if self.role.runs_admm:
             self.admm(k)
         else:
             agent.trpo_update()
@@ -379,11 +372,11 @@ class AgentProcess:
     def checkpoint(self) -> None:
         """Save the state after this iteration (atomically) as checkpoints/iteration_<k>.pt,
         point checkpoint.pt at it, keep the last KEEP_CHECKPOINTS."""
-        path = resume.checkpoint_path(self.out_dir, self.agent.iteration)
+        path = rundir.checkpoint_path(self.out_dir, self.agent.iteration)
         self.agent.save_checkpoint(path)
-        resume.fsync_dir(path.parent)
-        resume.link_latest(path, self.out_dir / resume.LATEST)
-        resume.prune(self.out_dir)
+        rundir.fsync_dir(path.parent)
+        rundir.link_latest(path, self.out_dir / rundir.LATEST)
+        rundir.prune(self.out_dir)
 
     def report_error(self, reason: str) -> None:
         try:
@@ -414,40 +407,40 @@ def parse_args(argv: list[str] | None, with_id: bool) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def serve(argv: list[str] | None, role: str | None) -> int:
+def serve(argv: list[str] | None, role: Mode | None) -> int:
     """Entry point shared by the agent process and the centralized learner."""
     args = parse_args(argv, with_id=role is None)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
     cfg = RunConfig.load(args.config)
-    role = role or cfg.mode
-    agent_id = 0 if role == "centralized" else args.id
-    if role != "centralized" and not 0 <= agent_id < cfg.agents:
+    if (role is Mode.CENTRALIZED) != cfg.mode.is_central:
+        logging.getLogger("agent_node").error(
+            "%s: the run's mode is %s", "matrpo-central" if role else "matrpo-agent", cfg.mode
+        )
+        return 2
+    agent_id = 0 if cfg.mode.is_central else args.id
+    if not 0 <= agent_id < cfg.mode.n_learners(cfg.agents):
         logging.getLogger("agent_node").error("--id %d outside 0..%d", agent_id, cfg.agents - 1)
         return 2
     torch.set_num_threads(cfg.torch_threads)
     # SIGTERM must unwind through the finally clauses so the zenoh session is closed
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
 
-    obs_dims = BatchedEnv(
-        cfg.task, 1, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs()
-    ).obs_dims
-    agents = make_agents(cfg, obs_dims)
-    agent = agents[0] if role == "centralized" else agents[agent_id]
-    name = "central" if role == "centralized" else f"agent_{agent_id}"
+    agent = make_learner(cfg, agent_id)
+    name = cfg.learner_name(agent_id)
     log = logging.getLogger(f"agent_node.{name}")
     log.info("resolved config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
     out_dir = args.run_dir / name
     start = args.resume_from
     if args.resume:
-        done = resume.completed(out_dir)
+        done = rundir.completed(out_dir)
         start = done[-1] if done else 0
     if start < 0:
         log.error("--resume-from %d: must be >= 0", start)
         return 2
     if start > 0:
-        checkpoint = resume.checkpoint_path(out_dir, start)
+        checkpoint = rundir.checkpoint_path(out_dir, start)
         try:
             agent.load_state_dict(torch.load(checkpoint, weights_only=False))
         except (OSError, RuntimeError, KeyError, ValueError) as err:
@@ -457,12 +450,12 @@ def serve(argv: list[str] | None, role: str | None) -> int:
             log.error("%s holds iteration %d, not %d", checkpoint, agent.iteration, start)
             return 1
         log.info("resumed from %s at iteration %d", checkpoint, agent.iteration)
-    resume.prepare_learner_dir(out_dir, start)
+    rundir.prepare_learner_dir(out_dir, start)
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
     auth = credentials_from_env()
     bus = Bus.client(args.connect, name=name, **auth).open(retry_s=cfg.start_timeout_s)
     with bus:
-        proc = AgentProcess(cfg, args.run_dir, bus, agent_id, role)
+        proc = AgentProcess(cfg, args.run_dir, bus, agent_id)
         try:
             proc.run(agent)
         except PeerFailure as err:

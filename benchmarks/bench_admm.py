@@ -32,13 +32,14 @@ import numpy as np
 import torch
 
 from agent_node import inprocess
-from agent_node.config import UpdateConfig
 from agent_node.learner import MatrpoLearner
 from agent_node.log_ratio import make_weighted_jacobian_transpose
 from agent_node.policy import FactoredPolicy, flat_params
+from agent_node.steps import make_learners
 from bus import LinkMsg
 from env_server import BatchedEnv
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
+from run_contract.hyperparameters import UpdateConfig
 from topology import incident_edges, ring
 
 FAST_PATHS = {
@@ -66,7 +67,7 @@ def timed(fn, repeat: int) -> float:
 def prepared_agents(cfg: RunConfig) -> list:
     """Agents after one real rollout, with scaled advantages (ready for ADMM)."""
     env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
-    agents = inprocess.make_agents(cfg, env.obs_dims)
+    agents = make_learners(cfg)
     inprocess.rollout(cfg, env, agents, 0)
     inprocess.scale_advantages(cfg, agents)
     return agents
@@ -166,7 +167,7 @@ def rollout_ratio(episodes: int, tmp: Path, chunks: tuple[int, ...] = (1, 2, 4))
         )
     cfg = RunConfig.load(tmp / f"rollout-{chunks[0]}" / "config.json")
     env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
-    agents = inprocess.make_agents(cfg, env.obs_dims)
+    agents = make_learners(cfg)
     inproc = []
     for k in range(iterations):
         start = time.perf_counter()

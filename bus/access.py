@@ -60,6 +60,7 @@ from bus.keys import (
     scale_total_key,
     validate_run,
 )
+from run_contract.roles import AGENT, CENTRAL, Mode, agent_name
 from topology import Graph, incident_edges, other_end
 
 CREDENTIALS_ENV = "MATRPO_CREDENTIALS"
@@ -69,13 +70,9 @@ PASSWORDS_FILE = "passwords.txt"
 ROUTER_ACCESS_FILE = "router_access.json5"
 """The embedded router's ``transport/auth`` + ``access_control`` sections (no secrets)."""
 ENV_USER = "env_server"
-CENTRAL_USER = "central"
-MODES = ("matrpo", "independent", "centralized")
-
-
-def agent_user(q: int) -> str:
-    """The user name (= process name) of agent q."""
-    return f"agent_{q}"
+CENTRAL_USER = CENTRAL
+agent_user = agent_name
+"""The user name (= process name) of agent q."""
 
 
 @dataclass(frozen=True)
@@ -93,30 +90,22 @@ class Grants:
     """liveliness key expressions it subscribes to."""
 
 
-def users(n_agents: int, mode: str) -> list[str]:
+def users(n_agents: int, mode: Mode | str) -> list[str]:
     """The processes of a run: the env server, then the N agents or the central learner."""
-    _check_mode(mode)
-    if mode == "centralized":
-        return [ENV_USER, CENTRAL_USER]
-    return [ENV_USER, *(agent_user(q) for q in range(n_agents))]
+    return [ENV_USER, *Mode(mode).learner_names(n_agents)]
 
 
-def _check_mode(mode: str) -> None:
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-
-
-def grants(run: str, graph: Graph, mode: str) -> dict[str, Grants]:
+def grants(run: str, graph: Graph, mode: Mode | str) -> dict[str, Grants]:
     """Per user, the keys the process of that user uses in a run of ``mode`` on ``graph``.
 
     Mirrors ``env_server.server.EnvServer.start``/``loop`` and
     ``agent_node.process.AgentProcess.setup``/``scale``/``admm``/``report_error``.
     """
     validate_run(run)
-    _check_mode(mode)
+    mode = Mode(mode)  # a ValueError names an unknown mode
     n = graph.n_nodes
     error, done = ctl_key(run, "error"), ctl_key(run, "done")
-    peer_role = "central" if mode == "centralized" else "agent"
+    peer_role = mode.token_role
     out = {
         ENV_USER: Grants(
             ENV_USER,
@@ -126,12 +115,12 @@ def grants(run: str, graph: Graph, mode: str) -> dict[str, Grants]:
             watch=frozenset({all_alive_keys(run, peer_role)}),
         )
     }
-    if mode == "centralized":
+    if mode.is_central:
         out[CENTRAL_USER] = Grants(
             CENTRAL_USER,
             publish=frozenset({*(action_key(run, q) for q in range(n)), error}),
             subscribe=frozenset({*(obs_key(run, q) for q in range(n)), error}),
-            tokens=frozenset({alive_key(run, "central", 0)}),
+            tokens=frozenset({alive_key(run, CENTRAL, 0)}),
             watch=frozenset({alive_key(run, "env", 0)}),
         )
         return out
@@ -139,22 +128,22 @@ def grants(run: str, graph: Graph, mode: str) -> dict[str, Grants]:
         pub = {action_key(run, q), error}
         sub = {obs_key(run, q), error}
         watch = {alive_key(run, "env", 0)}
-        if mode == "matrpo":
+        if mode.runs_admm:
             for i, j in incident_edges(graph, q):
                 other = other_end((i, j), q)
                 pub.add(link_key(run, i, j, q))
                 sub.add(link_key(run, i, j, other))
-                watch.add(alive_key(run, "agent", other))
+                watch.add(alive_key(run, AGENT, other))
             if n > 1:  # the masked ring sum of the pooled advantage scale
                 left = (q - 1) % n
                 pub.add(scale_key(run, q))
                 sub.add(scale_key(run, left))
-                watch.add(alive_key(run, "agent", left))
+                watch.add(alive_key(run, AGENT, left))
                 if q == 0:
                     pub.add(scale_total_key(run))
                 else:
                     sub.add(scale_total_key(run))
-                    watch.add(alive_key(run, "agent", 0))
+                    watch.add(alive_key(run, AGENT, 0))
         out[agent_user(q)] = Grants(
             agent_user(q),
             publish=frozenset(pub),

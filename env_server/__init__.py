@@ -14,9 +14,8 @@ See ``docs/environments.md`` for observation layouts, sizes and reward definitio
 
 from env_server.batched import BACKENDS, BatchedEnv, StepResult, copy_seed
 from env_server.factory import TASKS, make_aec_env, make_env, make_raw_env
-from env_server.navigation import navigation_obs_dim
 from env_server.render import save_gif, save_png
-from env_server.treasure import treasure_obs_dims
+from run_contract.sizes import navigation_obs_dim, treasure_obs_dims
 
 __all__ = [
     "BACKENDS",

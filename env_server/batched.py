@@ -8,10 +8,9 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from env_server.mpe2_backend import Mpe2Backend
+from run_contract.config import BACKENDS
 
 logger = logging.getLogger(__name__)
-
-BACKENDS = ("vector", "mpe2")
 
 
 class StepResult(NamedTuple):

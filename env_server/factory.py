@@ -13,8 +13,7 @@ from pettingzoo.utils.conversions import aec_to_parallel
 
 from env_server.navigation import NavigationEnv, navigation_kwargs
 from env_server.treasure import TreasureEnv, treasure_kwargs
-
-TASKS = ("navigation", "treasure")
+from run_contract.config import TASKS
 
 
 def make_raw_env(task: str, **kwargs: Any) -> SimpleEnv:

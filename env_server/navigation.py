@@ -31,7 +31,8 @@ from mpe2._mpe_utils.core import Agent
 from mpe2._mpe_utils.simple_env import SimpleEnv
 from mpe2.simple_spread import simple_spread
 
-REWARD_MODES = ("paper", "shared")
+from run_contract.config import REWARD_MODES
+
 #: mpe2's default weight of the local (collision) term in ``simple_spread``'s shared reward.
 MPE2_LOCAL_RATIO = 0.5
 #: Episode length of the paper (Table I, "Path len.").
@@ -45,11 +46,6 @@ def check_reward_mode(reward_mode: str) -> str:
     if reward_mode not in REWARD_MODES:
         raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
     return reward_mode
-
-
-def navigation_obs_dim(n_agents: int) -> int:
-    """Size of one agent's observation: velocity, position, N landmarks, N-1 other agents."""
-    return 4 * n_agents + 2
 
 
 class NavigationScenario(simple_spread.Scenario):

@@ -43,9 +43,10 @@ from bus import (
 from bus.access import credentials_from_env
 from bus.schemas import SENDER, STALE, VALUE
 from env_server.batched import BatchedEnv, StepResult
-from matrpo.config import RunConfig
-from matrpo.resume import truncate_jsonl
 from run_contract.cli import DefaultsHelpFormatter
+from run_contract.config import RunConfig
+from run_contract.roles import agent_name
+from run_contract.rundir import truncate_jsonl
 
 log = logging.getLogger("env_server")
 
@@ -83,11 +84,6 @@ class Stopped(RuntimeError):
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
         self.signum = signum
-
-
-def agent_name(q: int) -> str:
-    """How processes and logs name agent q (``agent_<q>``, as its run-dir folder)."""
-    return f"agent_{q}"
 
 
 class Peers:
@@ -172,12 +168,14 @@ class EnvServer:
     # ------------------------------------------------------------------ set-up
 
     def _peer_keys(self) -> dict[str, str]:
-        if self.cfg.mode == "centralized":
-            return {alive_key(self.run, "central", 0): "central"}
-        return {alive_key(self.run, "agent", q): agent_name(q) for q in range(self.n)}
+        mode = self.cfg.mode
+        return {
+            alive_key(self.run, mode.token_role, q): mode.learner_name(q)
+            for q in mode.learner_ids(self.n)
+        }
 
     def _peer_role(self) -> str:
-        return "central" if self.cfg.mode == "centralized" else "agent"
+        return self.cfg.mode.token_role
 
     def start(self) -> None:
         """Subscribe, declare ``alive/env/0``, and wait until every peer's token is present."""

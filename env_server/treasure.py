@@ -47,13 +47,6 @@ COLLISION_PENALTY = 5.0
 SHAPING_WEIGHT = 0.1
 
 
-def treasure_obs_dims(hunters: int, banks: int, treasures: int) -> list[int]:
-    """Observation sizes in agent order (hunters first, then banks)."""
-    n_agents = hunters + banks
-    common = 4 + (n_agents - 1) * (4 + 2 * banks) + treasures * (2 + banks)
-    return [common + banks] * hunters + [common] * banks
-
-
 class TreasureScenario(collect_treasure.Scenario):
     """mpe2's ``collect_treasure`` scenario with the paper's reward and agent names."""
 

@@ -39,8 +39,8 @@ from bus.access import (
     write_dictionary,
     write_user_credentials,
 )
-from matrpo.config import RunConfig
 from run_contract.cli import DefaultsHelpFormatter
+from run_contract.config import RunConfig
 from topology import Graph, build
 
 log = logging.getLogger("matrpo.access")

@@ -38,9 +38,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agent_node.config import NetworkConfig, UpdateConfig
-from matrpo.config import MODES, TASKS, RunConfig, paper_table_help, paper_update
 from run_contract.cli import DefaultsHelpFormatter
+from run_contract.config import MODES, TASKS, RunConfig, paper_table_help, paper_update
+from run_contract.hyperparameters import NetworkConfig, UpdateConfig
 
 if TYPE_CHECKING:
     from agent_node.inprocess import IterationResult

@@ -9,7 +9,8 @@ It shows a progress bar over iterations (from ``<run-dir>/env_server/returns.jso
 everything on Ctrl-C, on a failed process or after ``--timeout-s``, and on success writes
 ``<run-dir>/learning_curve.png``. All keys of the run live under ``matrpo/<run_id>/``.
 ``--resume`` restarts a stopped run in the same run dir at the last iteration every process
-completed (``matrpo.resume``); the continuation computes what the uninterrupted run would have.
+completed (``run_contract.rundir``); the continuation computes what the uninterrupted run
+would have.
 
 With ``--write-config`` it only resolves and writes ``<run-dir>/config.json`` and exits 0:
 the first step of a run whose processes are started one by one elsewhere (docker-compose.yml's
@@ -53,9 +54,18 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from bus.access import CREDENTIALS_ENV, credentials_file
 from matrpo.access import write_run_access
-from matrpo.config import MODES, TASKS, RunConfig, paper_table_help, paper_update
 from matrpo.plots import plot_learning_curve, read_returns
-from matrpo.resume import resume_point, truncate_jsonl
+from run_contract.config import (
+    BACKENDS,
+    MODES,
+    NAMED_TOPOLOGIES,
+    SCHEDULES,
+    TASKS,
+    RunConfig,
+    paper_table_help,
+    paper_update,
+)
+from run_contract.rundir import resume_point, truncate_jsonl
 
 log = logging.getLogger("matrpo.launcher")
 
@@ -69,10 +79,6 @@ ENV_MODULE = "env_server.server"
 ROUTER_MODULE = "bus.router"
 POLL_S = 0.1
 ROUTER_READY_S = 15.0
-
-TOPOLOGIES = ("ring", "line", "star", "complete")
-SCHEDULES = ("cyclic", "random", "matching")
-BACKENDS = ("vector", "mpe2")
 
 
 class LaunchError(RuntimeError):
@@ -129,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
                    f"centralized TRPO (one learner process) (default: {d.mode})")  # fmt: skip
     g.add_argument("--schedule", choices=SCHEDULES, default=None,
                    help=f"ADMM link schedule (default: {d.schedule})")  # fmt: skip
-    g.add_argument("--topology", choices=TOPOLOGIES, default=None,
+    g.add_argument("--topology", choices=NAMED_TOPOLOGIES, default=None,
                    help=f"communication graph (default: {d.topology})")  # fmt: skip
     g.add_argument("--admm-activations", type=int, default=None, metavar="K",
                    help="K: ADMM activations per policy iteration "
@@ -405,12 +411,6 @@ def module_cmd(target: str) -> list[str]:
     return [sys.executable, "-m", target]
 
 
-def learner_names(cfg: RunConfig) -> list[str]:
-    """The learner processes of a run (their run-dir folders and log names)."""
-    n = 1 if cfg.mode == "centralized" else cfg.agents
-    return [cfg.learner_name(q) for q in range(n)]
-
-
 def plan_children(
     cfg: RunConfig, run_dir: Path, endpoint: str, level: str, start: int = 0
 ) -> list[Child]:
@@ -423,14 +423,13 @@ def plan_children(
         common += ["--resume-from", str(start)]
     env_cmd = [*module_cmd(ENV_MODULE), *common, "--log-level", level]
     children = [Child("env_server", env_cmd, logs / "env_server.log")]
-    if cfg.mode == "centralized":
-        central = module_cmd(os.environ.get(CENTRAL_MODULE_ENV) or CENTRAL_MODULE)
-        children.append(Child("central", [*central, *common], logs / "central.log"))
-        return children
-    agent = module_cmd(os.environ.get(AGENT_MODULE_ENV) or AGENT_MODULE)
-    for q in range(cfg.agents):
-        cmd = [*agent, *common, "--id", str(q)]
-        children.append(Child(f"agent_{q}", cmd, logs / f"agent_{q}.log"))
+    if cfg.mode.is_central:
+        learner, ids = module_cmd(os.environ.get(CENTRAL_MODULE_ENV) or CENTRAL_MODULE), False
+    else:
+        learner, ids = module_cmd(os.environ.get(AGENT_MODULE_ENV) or AGENT_MODULE), True
+    for q, name in enumerate(cfg.learner_names()):
+        cmd = [*learner, *common, *(["--id", str(q)] if ids else [])]
+        children.append(Child(name, cmd, logs / f"{name}.log"))
     return children
 
 
@@ -615,7 +614,7 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
     returns = run_dir / "env_server" / "returns.jsonl"
     start = 0
     if args.resume:
-        start = resume_point(run_dir, learner_names(cfg))
+        start = resume_point(run_dir, cfg.learner_names())
         if start > cfg.iterations:
             log.error("--resume: the run has %d iterations, more than --iterations %d",
                       start, cfg.iterations)  # fmt: skip

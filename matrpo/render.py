@@ -20,11 +20,12 @@ import numpy as np
 import torch
 
 from agent_node.agent import Agent
-from agent_node.inprocess import make_agents
 from agent_node.policy import head_logits
+from agent_node.steps import learner_input, make_learners
 from env_server import BatchedEnv, save_gif
-from matrpo.config import RunConfig
 from run_contract.cli import DefaultsHelpFormatter
+from run_contract.config import RunConfig
+from run_contract.rundir import LATEST
 
 log = logging.getLogger("matrpo.render")
 
@@ -47,7 +48,7 @@ class RenderConfig:
 
 def checkpoint_path(run_dir: Path, cfg: RunConfig, q: int) -> Path:
     """Where learner `q` of a run keeps its checkpoint (the agent processes' layout)."""
-    return run_dir / cfg.learner_name(q) / "checkpoint.pt"
+    return run_dir / cfg.learner_name(q) / LATEST
 
 
 def load_team(run_dir: Path) -> tuple[RunConfig, list[Agent]]:
@@ -56,10 +57,7 @@ def load_team(run_dir: Path) -> tuple[RunConfig, list[Agent]]:
     if not config_file.exists():
         raise FileNotFoundError(f"{config_file} not found: is {run_dir} a run directory?")
     cfg = RunConfig.load(config_file)
-    obs_dims = BatchedEnv(
-        cfg.task, 1, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs()
-    ).obs_dims
-    agents = make_agents(cfg, obs_dims)
+    agents = make_learners(cfg)
     for agent in agents:
         path = checkpoint_path(run_dir, cfg, agent.q)
         if not path.exists():
@@ -73,8 +71,8 @@ def team_actions(
     cfg: RunConfig, agents: Sequence[Agent], obs: list[np.ndarray], greedy: bool
 ) -> np.ndarray:
     """The joint action (B, N) of the team on per-agent observations, each agent on its own."""
-    if cfg.mode == "centralized":
-        joint_obs = np.concatenate(obs, axis=1)
+    if cfg.mode.is_central:
+        joint_obs = learner_input(agents[0], obs)
         if not greedy:
             return agents[0].act(joint_obs)
         with torch.no_grad():

@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from bench_admm import prepared_agents  # noqa: E402
 
 from agent_node import inprocess  # noqa: E402
-from matrpo.config import RunConfig  # noqa: E402
+from run_contract.config import RunConfig  # noqa: E402
 from topology import incident_edges, ring  # noqa: E402
 
 ROUNDS = (0, 3, 6, 15, 30, 60, 99, 150, 297)

@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from agent_node import inprocess
-from agent_node.config import NetworkConfig, UpdateConfig
+from agent_node.steps import make_learners
 from env_server import BatchedEnv
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
+from run_contract.hyperparameters import NetworkConfig, UpdateConfig
 from topology import build, incident_edges, schedule
 
 from .conftest import default_dtype
@@ -29,7 +30,7 @@ def prepared(n_agents: int):
         n_agents=n_agents, episodes=8, steps=25, seed=5, network=NetworkConfig(hidden=(32, 32))
     )
     env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
-    agents = inprocess.make_agents(cfg, env.obs_dims)
+    agents = make_learners(cfg)
     inprocess.rollout(cfg, env, agents, 0)
     inprocess.scale_advantages(cfg, agents)
     return cfg, agents

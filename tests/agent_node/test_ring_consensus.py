@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from agent_node.config import UpdateConfig
 from agent_node.learner import MatrpoLearner, run_admm
 from agent_node.log_ratio import log_ratios
 from agent_node.policy import FactoredPolicy, flat_params
+from run_contract.hyperparameters import UpdateConfig
 from topology import incident_edges, ring, schedule
 
 N, A, M, STATE = 3, 5, 16, 4

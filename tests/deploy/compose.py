@@ -43,7 +43,7 @@ import torch
 import yaml
 
 from agent_node.inprocess import train_inprocess
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
 from tests.procs import stop
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -10,7 +10,7 @@ import pytest
 
 from bus import ActionMsg, action_key
 from env_server.server import EnvServer, RunFailure, StopFlag
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
 
 B, C, N = 4, 2, 3
 

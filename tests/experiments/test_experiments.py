@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from agent_node.inprocess import train_inprocess
-from matrpo.config import RunConfig
+from agent_node.steps import make_learners
 from matrpo.experiments import (
     FIELDS,
     confidence_band,
@@ -21,6 +21,7 @@ from matrpo.experiments import (
     parse_args,
     summary,
 )
+from run_contract.config import RunConfig
 
 ARGS = [
     "--methods",
@@ -137,7 +138,7 @@ def test_team_advantage_reference_steps_every_agent_on_the_sum_of_advantages():
 
     def rolled_out():
         env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
-        agents = inprocess.make_agents(cfg, env.obs_dims)
+        agents = make_learners(cfg)
         inprocess.rollout(cfg, env, agents, 0)
         return agents
 

@@ -9,11 +9,12 @@ import pytest
 import torch
 from PIL import Image
 
-from agent_node.inprocess import make_agents, train_inprocess
+from agent_node.inprocess import train_inprocess
 from agent_node.policy import head_logits
+from agent_node.steps import make_learners
 from env_server import BatchedEnv
-from matrpo.config import RunConfig
 from matrpo.render import RenderConfig, load_team, main, play, team_actions
+from run_contract.config import RunConfig
 
 TINY = dict(iterations=2, episodes=2, steps=10, max_cycles=12)
 
@@ -38,7 +39,7 @@ def test_render_loads_the_trained_parameters_and_writes_every_frame(tmp_path, mo
     cfg, trained = make_run(tmp_path, mode)
     loaded_cfg, loaded = load_team(tmp_path)
     assert loaded_cfg == cfg
-    fresh = make_agents(cfg, BatchedEnv(cfg.task, 1, 0, **cfg.env_kwargs()).obs_dims)
+    fresh = make_learners(cfg)
     for a, b, f in zip(trained, loaded, fresh, strict=True):
         assert torch.equal(a.theta, b.theta)
         assert not torch.equal(a.theta, f.theta)  # training moved θ, so loading is observable

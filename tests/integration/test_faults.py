@@ -2,7 +2,7 @@
 env server stops the run with an error naming it, every checkpoint on disk is complete,
 ``matrpo-run --resume`` ends with the parameters of the uninterrupted run and every iteration's
 line exactly once, and a live but silent neighbour fails the run after its timeout instead of
-hanging. Plus the file logic of ``matrpo.resume`` on its own."""
+hanging. Plus the file logic of ``run_contract.rundir`` on its own."""
 
 from __future__ import annotations
 
@@ -18,10 +18,10 @@ import pytest
 import torch
 
 from agent_node.agent import Agent
-from agent_node.config import CriticConfig, NetworkConfig, UpdateConfig
 from agent_node.inprocess import train_inprocess
-from matrpo import resume
-from matrpo.config import RunConfig
+from run_contract import rundir
+from run_contract.config import RunConfig
+from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
 from tests.procs import wait_until
 
 from .cluster import launch, processes_mentioning, run_to_end, stop
@@ -89,15 +89,15 @@ def assert_every_checkpoint_complete(
     keys = {"iteration", "policy", "critic", "optimizer", "act_gen", "critic_gen", "global_rng"}
     for name in names:
         out = run_dir / name
-        for k in resume.completed(out):
-            state = torch.load(resume.checkpoint_path(out, k), weights_only=False)
+        for k in rundir.completed(out):
+            state = torch.load(rundir.checkpoint_path(out, k), weights_only=False)
             assert keys <= set(state), (name, k, set(state))
             assert state["iteration"] == k, (name, k)
             assert state["optimizer"]["state"], "the critic's Adam moments are saved"
-        latest = out / resume.LATEST
+        latest = out / rundir.LATEST
         if latest.exists():  # relinked after each save: the newest or, if killed, the one before
             k = torch.load(latest, weights_only=False)["iteration"]
-            assert k in resume.completed(out)[-2:], (name, k)
+            assert k in rundir.completed(out)[-2:], (name, k)
         for tmp in out.rglob("*.tmp*"):
             pid = int(tmp.name.rsplit(".tmp", 1)[1])
             assert pid in killed_pids, f"stray temporary {tmp} of a process that was not killed"
@@ -114,7 +114,7 @@ def assert_same_as(run_dir: Path, expected: dict[str, dict], iterations: int) ->
     """Final checkpoints equal `expected` (name -> state dict) and every per-iteration file has
     each iteration exactly once."""
     for name in expected:
-        state = torch.load(run_dir / name / resume.LATEST, weights_only=False)
+        state = torch.load(run_dir / name / rundir.LATEST, weights_only=False)
         assert state["iteration"] == iterations, name
         for part in ("policy", "critic"):
             for key, tensor in expected[name][part].items():
@@ -145,9 +145,9 @@ def error_lines(run_dir: Path, name: str) -> list[str]:
 
 
 def make_learner_dir(out: Path, done: list[int], metrics: int) -> None:
-    (out / resume.CHECKPOINT_DIR).mkdir(parents=True)
+    (out / rundir.CHECKPOINT_DIR).mkdir(parents=True)
     for k in done:
-        resume.checkpoint_path(out, k).write_bytes(b"state %d" % k)
+        rundir.checkpoint_path(out, k).write_bytes(b"state %d" % k)
     rows = "".join(json.dumps({"iteration": k}) + "\n" for k in range(metrics))
     (out / "metrics.jsonl").write_text(rows)
 
@@ -160,29 +160,29 @@ def test_resume_point_is_the_last_iteration_every_process_completed(tmp_path):
     returns = tmp_path / "env_server" / "returns.jsonl"
     returns.parent.mkdir()
     returns.write_text("".join(json.dumps({"iteration": k}) + "\n" for k in range(5)))
-    assert resume.resume_point(tmp_path, LEARNERS) == 4
+    assert rundir.resume_point(tmp_path, LEARNERS) == 4
     # the env server's lines bound it too: with 0..2 recorded, 3 is the latest (all have it)
     returns.write_text("".join(json.dumps({"iteration": k}) + "\n" for k in range(3)))
-    assert resume.resume_point(tmp_path, ["agent_1", "agent_2"]) == 3
+    assert rundir.resume_point(tmp_path, ["agent_1", "agent_2"]) == 3
     returns.write_text('{"iteration": 0}\n{"iteration": 1}\n{"iteration": 2}\n{"iterat')
-    assert resume.resume_point(tmp_path, ["agent_1", "agent_2"]) == 3  # a torn line: not done
+    assert rundir.resume_point(tmp_path, ["agent_1", "agent_2"]) == 3  # a torn line: not done
     # no iteration every learner has a checkpoint of: from scratch
-    assert resume.resume_point(tmp_path, LEARNERS) == 0
-    assert resume.resume_point(tmp_path, [*LEARNERS, "agent_3"]) == 0
+    assert rundir.resume_point(tmp_path, LEARNERS) == 0
+    assert rundir.resume_point(tmp_path, [*LEARNERS, "agent_3"]) == 0
 
 
 def test_preparing_a_learner_dir_drops_later_state_and_temporaries(tmp_path):
     out = tmp_path / "agent_0"
     make_learner_dir(out, [4, 5], 6)
-    (out / resume.CHECKPOINT_DIR / "iteration_000006.pt.tmp123").write_bytes(b"half")
+    (out / rundir.CHECKPOINT_DIR / "iteration_000006.pt.tmp123").write_bytes(b"half")
     (out / "metrics.jsonl").write_text((out / "metrics.jsonl").read_text() + '{"iter')
-    resume.prepare_learner_dir(out, 4)
-    assert resume.completed(out) == [4]
+    rundir.prepare_learner_dir(out, 4)
+    assert rundir.completed(out) == [4]
     assert not list(out.rglob("*.tmp*"))
     assert iterations_of(out / "metrics.jsonl") == [0, 1, 2, 3]
-    assert (out / resume.LATEST).read_bytes() == b"state 4"
-    resume.prepare_learner_dir(out, 0)  # a fresh start keeps no metrics and no latest link
-    assert iterations_of(out / "metrics.jsonl") == [] and not (out / resume.LATEST).exists()
+    assert (out / rundir.LATEST).read_bytes() == b"state 4"
+    rundir.prepare_learner_dir(out, 0)  # a fresh start keeps no metrics and no latest link
+    assert iterations_of(out / "metrics.jsonl") == [] and not (out / rundir.LATEST).exists()
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
@@ -318,7 +318,7 @@ def test_killed_env_server_stops_everything_naming_it_and_resume_matches(tmp_pat
     whole = tmp_path / "whole"
     code, out = run_to_end(launch(whole, *TINY, "--iterations", str(iterations)), timeout=RUN_S)
     assert code == 0, out
-    expected = {n: torch.load(whole / n / resume.LATEST, weights_only=False) for n in LEARNERS}
+    expected = {n: torch.load(whole / n / rundir.LATEST, weights_only=False) for n in LEARNERS}
 
     run_dir = tmp_path / "envkill"
     proc = launch(run_dir, *TINY, "--iterations", str(iterations))
@@ -336,9 +336,9 @@ def test_killed_env_server_stops_everything_naming_it_and_resume_matches(tmp_pat
         assert any("lost env_server" in x for x in error_lines(run_dir, name)), name
     assert processes_mentioning(str(run_dir)) == []
     assert_every_checkpoint_complete(run_dir, killed_pids={victim})
-    newest = resume.completed(run_dir / "agent_2")[-1]
-    resume.checkpoint_path(run_dir / "agent_2", newest).unlink()
-    assert resume.resume_point(run_dir, LEARNERS) == newest - 1
+    newest = rundir.completed(run_dir / "agent_2")[-1]
+    rundir.checkpoint_path(run_dir / "agent_2", newest).unlink()
+    assert rundir.resume_point(run_dir, LEARNERS) == newest - 1
 
     code, out = run_to_end(launch(run_dir, "--resume"), timeout=RUN_S)
     assert code == 0, out

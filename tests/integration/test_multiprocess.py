@@ -13,7 +13,7 @@ import torch
 
 from agent_node.inprocess import train_inprocess
 from bus import ActionMsg, Bus, LinkMsg, ObsMsg, ScaleMsg, all_keys, decode
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
 from tests.procs import free_port
 
 from .cluster import SMALL, launch, processes_mentioning, router, run_to_end

@@ -33,7 +33,7 @@ import numpy as np
 from bus import ActionMsg, Bus, CtlMsg, DropCounter, ObsMsg, action_key, alive_key, ctl_key, obs_key
 from bus.access import credentials_from_env
 from env_server import BatchedEnv
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
 
 log = logging.getLogger("fake_agent")
 

@@ -18,7 +18,7 @@ import numpy as np
 from fake_agent import fake_actions
 
 from env_server import BatchedEnv
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
 from tests.procs import port_open, wait_until
 
 HERE = Path(__file__).resolve().parent

@@ -21,7 +21,7 @@ import pytest
 from launcher_procs import FAKE_AGENT, session_members
 
 from matrpo import launcher
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
 from tests.procs import free_port, leftovers, port_open, wait_until
 
 FLAGS = [

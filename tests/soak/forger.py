@@ -56,7 +56,7 @@ from bus import (
     scale_total_key,
 )
 from bus.access import credentials_file, load_credentials
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
 from tests.integration.test_multiprocess import forged_messages
 
 log = logging.getLogger("soak.forger")

@@ -45,7 +45,7 @@ from pathlib import Path
 import pytest
 
 from bus.access import credentials_file, load_credentials
-from matrpo.config import RunConfig
+from run_contract.config import RunConfig
 from tests.integration.cluster import launch, processes_mentioning, run_to_end, stop
 from tests.integration.test_faults import (
     assert_every_checkpoint_complete,

@@ -26,10 +26,11 @@ import json
 import logging
 import os
 import re
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import BinaryIO
 
-log = logging.getLogger("matrpo.resume")
+log = logging.getLogger("run_contract.rundir")
 
 KEEP_CHECKPOINTS = 2
 """checkpoints kept per learner (see the module docstring for why two suffice)."""
@@ -47,6 +48,28 @@ def checkpoint_path(out_dir: Path, iteration: int) -> Path:
 def temp_path(path: Path) -> Path:
     """The temporary name a file is written under before its atomic rename."""
     return path.with_name(f"{path.name}{_TMP}{os.getpid()}")
+
+
+def atomic_write(path: Path, data: bytes | Callable[[BinaryIO], object]) -> None:
+    """Write ``data`` (bytes, or a function that writes to the open file) to ``path`` so that
+    ``path`` is never half-written: to :func:`temp_path` in the same directory, fsynced, then
+    renamed over ``path``. A failure removes the temporary and re-raises; a kill mid-write
+    leaves at most the temporary, which :func:`prepare_learner_dir` removes."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            if isinstance(data, bytes):
+                f.write(data)
+            else:
+                data(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def fsync_dir(path: Path) -> None:
@@ -117,9 +140,7 @@ def truncate_jsonl(path: Path, iteration: int) -> int:
             kept.append(line)
     if len(kept) == len(lines):
         return len(kept)
-    tmp = temp_path(path)
-    tmp.write_text("".join(kept), encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write(path, "".join(kept).encode("utf-8"))
     log.info("%s: kept %d of %d lines (iterations < %d)", path, len(kept), len(lines), iteration)
     return len(kept)
 

@@ -13,9 +13,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agent_node.config import CriticConfig, NetworkConfig, UpdateConfig
+from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
+from run_contract.roles import Mode
+from run_contract.rundir import atomic_write
 
 TASKS = ("navigation", "treasure")
+"""the paper's two tasks (env_server builds them)."""
+BACKENDS = ("vector", "mpe2")
+"""env steppers: numpy-vectorised copies, or mpe2's own environments one by one."""
+NAMED_TOPOLOGIES = ("ring", "line", "star", "complete")
+"""communication graphs built from N alone (topology.build)."""
+TOPOLOGIES = (*NAMED_TOPOLOGIES, "edges")
+"""every graph kind: the named ones, or an explicit edge list (RunConfig.edges)."""
+SCHEDULES = ("cyclic", "random", "matching")
+"""ADMM activation schedules (topology.schedule)."""
+REWARD_MODES = ("paper", "shared")
+"""the paper's private rewards, or mpe2's own shared reward."""
 PAPER_TABLE: dict[tuple[str, int], tuple[float, int, float]] = {
     # (task, N): (δ/N, ADMM activations K, β) -- the paper's Table I
     ("navigation", 3): (0.003, 100, 1.0),
@@ -23,7 +36,7 @@ PAPER_TABLE: dict[tuple[str, int], tuple[float, int, float]] = {
     ("treasure", 8): (0.001, 200, 5.0),
     ("treasure", 12): (0.001, 500, 5.0),
 }
-MODES = ("matrpo", "independent", "centralized")
+MODES = tuple(Mode)
 RUN_ID = re.compile(r"[A-Za-z0-9_.-]+")
 
 
@@ -47,8 +60,9 @@ class RunConfig:
     """episode length of the environment."""
     env_backend: str = "vector"
     """'vector' (numpy, batched) or 'mpe2' (mpe2's own per-env loop)."""
-    mode: str = "matrpo"
-    """'matrpo', 'independent' (independent TRPO) or 'centralized' (one TRPO learner)."""
+    mode: Mode = Mode.MATRPO
+    """the learner roles: matrpo, independent (independent TRPO) or centralized (one TRPO
+    learner); given as a string, it becomes a :class:`~run_contract.roles.Mode`."""
     iterations: int = 10
     """policy iterations."""
     episodes: int = 20
@@ -89,8 +103,18 @@ class RunConfig:
             problems.append(f"run_id {self.run_id!r} may only use letters, digits, '_', '.', '-'")
         if self.task not in TASKS:
             problems.append(f"task must be one of {TASKS}, got {self.task!r}")
-        if self.mode not in MODES:
-            problems.append(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.mode in MODES:
+            object.__setattr__(self, "mode", Mode(self.mode))  # "matrpo" -> Mode.MATRPO
+        else:
+            problems.append(f"mode must be one of {[str(m) for m in MODES]}, got {self.mode!r}")
+        for name, allowed in (
+            ("env_backend", BACKENDS),
+            ("topology", TOPOLOGIES),
+            ("schedule", SCHEDULES),
+            ("reward_mode", REWARD_MODES),
+        ):
+            if getattr(self, name) not in allowed:
+                problems.append(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name in (
             "iterations",
             "episodes",
@@ -144,7 +168,11 @@ class RunConfig:
     def learner_name(self, q: int) -> str:
         """Process name (and run-dir folder) of learner q: 'central' for the centralized
         learner, else 'agent_<q>'."""
-        return "central" if self.mode == "centralized" else f"agent_{q}"
+        return self.mode.learner_name(q)
+
+    def learner_names(self) -> list[str]:
+        """Every learner's process name, in id order."""
+        return self.mode.learner_names(self.agents)
 
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for env_server.make_env / BatchedEnv beyond the task name."""
@@ -175,9 +203,7 @@ class RunConfig:
 
     def save(self, path: Path) -> None:
         """Write atomically as JSON."""
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True))
-        tmp.replace(path)
+        atomic_write(path, json.dumps(self.to_dict(), indent=2, sort_keys=True).encode())
 
     @classmethod
     def load(cls, path: Path) -> RunConfig:

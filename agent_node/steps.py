@@ -1,0 +1,101 @@
+"""The steps of a policy iteration that the in-process reference and the agent process share.
+
+The multi-process run is proven equal to the in-process one (tests/integration), so whatever
+both do with the same data is written once, here: building a learner, what it sees and acts
+on, how a step's samples are recorded, and how advantages are scaled.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from agent_node.advantages import common_scale
+from agent_node.agent import Agent
+from run_contract.config import RunConfig
+from run_contract.sizes import obs_dims
+
+
+def run_obs_dims(cfg: RunConfig) -> list[int]:
+    """Every agent's observation size in the run's task (no world is built)."""
+    return obs_dims(cfg.task, cfg.n_agents, cfg.hunters, cfg.banks)
+
+
+def make_learner(cfg: RunConfig, q: int) -> Agent:
+    """Learner q of the run: agent q's own, or the centralized learner on all observations."""
+    dims = run_obs_dims(cfg)
+    obs_dim = sum(dims) if cfg.mode.is_central else dims[q]
+    return Agent(
+        role=cfg.mode,
+        agent_id=q,
+        obs_dim=obs_dim,
+        n_agents=cfg.agents,
+        seed=cfg.seed,
+        update=cfg.update,
+        critic=cfg.critic,
+        network=cfg.network,
+    )
+
+
+def make_learners(cfg: RunConfig) -> list[Agent]:
+    """Every learner of the run, in id order."""
+    return [make_learner(cfg, q) for q in cfg.mode.learner_ids(cfg.agents)]
+
+
+def learner_input(agent: Agent, view_obs: Sequence[np.ndarray]) -> np.ndarray:
+    """What the learner's networks take: its one view, or every view side by side.
+
+    view_obs: per view of :meth:`Mode.views`, a (B, obs_dim_v) array."""
+    return np.concatenate(view_obs, axis=1) if agent.role.is_central else view_obs[0]
+
+
+def record_step(
+    agent: Agent,
+    view_obs: Sequence[np.ndarray],
+    joint_actions: np.ndarray,
+    view_rewards: Sequence[np.ndarray],
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    view_final_obs: Sequence[np.ndarray],
+) -> None:
+    """Record one step of B episodes in the learner's rollout.
+
+    view_obs, view_final_obs: per view a (B, obs_dim_v) array (the observation acted on, and
+    the one after the step before any reset); joint_actions: (B, N); view_rewards: per view a
+    (B,) float32 array; terminated, truncated: (B,) bool. The centralized learner is trained
+    on the team reward, the sum over agents (in agent order)."""
+    if agent.role.is_central:
+        reward = np.stack(view_rewards, axis=1).sum(1).astype(np.float32)
+    else:
+        reward = view_rewards[0]
+    agent.rollout.add(
+        learner_input(agent, view_obs),
+        joint_actions,
+        reward,
+        terminated,
+        truncated,
+        learner_input(agent, view_final_obs),
+    )
+
+
+def scale_mode(cfg: RunConfig) -> str:
+    """How advantages are scaled: MATRPO agents as configured; each baseline learner by its own
+    std (the baselines have no team statistic to share)."""
+    return cfg.critic.adv_scale if cfg.mode.runs_admm else "own"
+
+
+def pooled_scale(sums: Sequence[float], n_samples: int) -> float:
+    """One scale for all agents from every agent's Σ(centred Â)² over n_samples each."""
+    total = sum(sums)  # left to right: the order of the masked ring sum, agent 0 first
+    return common_scale(total, n_samples * len(sums))
+
+
+def advantage_scales(cfg: RunConfig, sums: Sequence[float], n_samples: int) -> list[float]:
+    """One scale per learner from each learner's Σ(centred Â)² (the pooled one over all)."""
+    mode = scale_mode(cfg)
+    if mode == "none":
+        return [1.0] * len(sums)
+    if mode == "own" or len(sums) == 1:
+        return [common_scale(s, n_samples) for s in sums]
+    return [pooled_scale(sums, n_samples)] * len(sums)
