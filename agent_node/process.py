@@ -17,7 +17,6 @@ import argparse
 import json
 import logging
 import secrets
-import signal
 import sys
 import threading
 import time
@@ -52,6 +51,7 @@ from bus.schemas import Message
 from run_contract import rundir
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import RunConfig
+from run_contract.plumbing import ExitCode, exit_on_stop_signal, on_stop_signals, setup_logging
 from run_contract.roles import Mode
 from topology import activations_of, build, incident_edges, other_end, schedule
 
@@ -132,9 +132,10 @@ class AgentProcess:
         counted drops. Raises PeerFailure naming `peer` if its liveliness token disappears (and
         nothing arrives within LOST_GRACE_S) or after `timeout` seconds of silence."""
         begun = time.monotonic()
-        deadline = begun + timeout
         lost_at: float | None = None
-        while True:
+
+        def check() -> None:
+            nonlocal lost_at
             try:
                 self.check()
             except PeerFailure as err:
@@ -152,18 +153,18 @@ class AgentProcess:
                     f"{self.name}: lost {peer} (liveliness token disappeared) while waiting for "
                     f"{what}"
                 )
-            left = deadline - now
-            if left <= 0:
-                raise PeerFailure(
-                    f"{self.name}: no {what} from {peer} within {timeout:g} s (timeout; {peer} "
-                    f"{'lost' if peer in self.lost else 'still alive'})"
-                )
-            got = self.bus.recv(key, timeout=min(POLL_S, left))
-            if got is None:
-                continue
+
+        def timed_out() -> PeerFailure:
+            return PeerFailure(
+                f"{self.name}: no {what} from {peer} within {timeout:g} s (timeout; {peer} "
+                f"{'lost' if peer in self.lost else 'still alive'})"
+            )
+
+        for got in self.bus.messages(key, timeout, check=check, timed_out=timed_out, poll_s=POLL_S):
             msg = self.drops.decode(got[1], expect, key=got[0], **validate)
             if msg is not None:
                 return msg
+        raise AssertionError("unreachable: Bus.messages ends only by raising")
 
     # ------------------------------------------------------------------ setup
 
@@ -410,22 +411,20 @@ def parse_args(argv: list[str] | None, with_id: bool) -> argparse.Namespace:
 def serve(argv: list[str] | None, role: Mode | None) -> int:
     """Entry point shared by the agent process and the centralized learner."""
     args = parse_args(argv, with_id=role is None)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
+    setup_logging(args.log_level)
     cfg = RunConfig.load(args.config)
     if (role is Mode.CENTRALIZED) != cfg.mode.is_central:
         logging.getLogger("agent_node").error(
             "%s: the run's mode is %s", "matrpo-central" if role else "matrpo-agent", cfg.mode
         )
-        return 2
+        return ExitCode.USAGE
     agent_id = 0 if cfg.mode.is_central else args.id
     if not 0 <= agent_id < cfg.mode.n_learners(cfg.agents):
         logging.getLogger("agent_node").error("--id %d outside 0..%d", agent_id, cfg.agents - 1)
-        return 2
+        return ExitCode.USAGE
     torch.set_num_threads(cfg.torch_threads)
-    # SIGTERM must unwind through the finally clauses so the zenoh session is closed
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    # a stop signal must unwind through the finally clauses so the zenoh session is closed
+    on_stop_signals(exit_on_stop_signal)
 
     agent = make_learner(cfg, agent_id)
     name = cfg.learner_name(agent_id)
@@ -438,17 +437,17 @@ def serve(argv: list[str] | None, role: Mode | None) -> int:
         start = done[-1] if done else 0
     if start < 0:
         log.error("--resume-from %d: must be >= 0", start)
-        return 2
+        return ExitCode.USAGE
     if start > 0:
         checkpoint = rundir.checkpoint_path(out_dir, start)
         try:
             agent.load_state_dict(torch.load(checkpoint, weights_only=False))
         except (OSError, RuntimeError, KeyError, ValueError) as err:
             log.error("cannot resume at iteration %d from %s: %s", start, checkpoint, err)
-            return 1
+            return ExitCode.FAILURE
         if agent.iteration != start:
             log.error("%s holds iteration %d, not %d", checkpoint, agent.iteration, start)
-            return 1
+            return ExitCode.FAILURE
         log.info("resumed from %s at iteration %d", checkpoint, agent.iteration)
     rundir.prepare_learner_dir(out_dir, start)
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
@@ -461,13 +460,13 @@ def serve(argv: list[str] | None, role: Mode | None) -> int:
         except PeerFailure as err:
             log.error("%s", err)
             proc.report_error(str(err))
-            return 3
+            return ExitCode.PEER_FAILURE
         except Exception as err:
             log.exception("%s failed", name)
             proc.report_error(f"{type(err).__name__}: {err}")
-            return 1
+            return ExitCode.FAILURE
     log.info("%s finished %d iterations", name, cfg.iterations)
-    return 0
+    return ExitCode.OK
 
 
 def main(argv: list[str] | None = None) -> int:

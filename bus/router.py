@@ -29,6 +29,7 @@ import zenoh
 
 from bus.config import DEFAULT_ENDPOINT, router_config
 from run_contract.cli import DefaultsHelpFormatter
+from run_contract.plumbing import ExitCode, StopFlag, on_stop_signals, setup_logging
 
 log = logging.getLogger("bus.router")
 
@@ -111,43 +112,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parse(argv)
     if args.listen is None and args.config is None:
         args.listen = DEFAULT_ENDPOINT
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
+    setup_logging(args.log_level)
     zenoh.try_init_log_from_env()
     try:
         extra = access_extra(args.access) if args.access else None
     except (zenoh.ZError, OSError, ValueError) as exc:
         log.error("cannot load access config %s: %s", args.access, exc)
-        return 1
+        return ExitCode.FAILURE
     # what the router will enforce: --access on top of the --config file (as zenohd reads
     # transport/auth/usrpwd and access_control from its config file)
     try:
         enforced = extra or (access_extra(str(args.config)) if args.config else None)
     except (zenoh.ZError, OSError, ValueError) as exc:
         log.error("cannot load config %s: %s", args.config, exc)
-        return 1
+        return ExitCode.FAILURE
     if enforced:
         acl = enforced["access_control"]
         auth = "on" if "transport" in enforced else "off"
         log.info("access control %s (default %s, %d rules); authentication %s",
                  "on" if acl.get("enabled") else "off", acl.get("default_permission"),
                  len(acl.get("rules") or []), auth)  # fmt: skip
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("received %s", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop = StopFlag()
+    on_stop_signals(stop)
     # stop.wait() in the main thread would block signal delivery in a C call on some
     # platforms; run the router in a thread and wake up periodically instead.
     errors: list[BaseException] = []
 
     def serve() -> None:
         try:
-            run_router(args.listen, stop, extra=extra, file=args.config)
+            run_router(args.listen, stop.event, extra=extra, file=args.config)
         except BaseException as exc:  # reported below, the thread must not die silently
             errors.append(exc)
             stop.set()
@@ -156,14 +149,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     worker.start()
     while not stop.wait(0.2):
         pass
+    if stop.signum:
+        log.info("received %s", signal.Signals(stop.signum).name)
     worker.join(timeout=10)
     if errors:
         log.error("router on %s failed: %s", args.listen or args.config, errors[0])
-        return 1
+        return ExitCode.FAILURE
     if worker.is_alive():
         log.error("router on %s did not stop within 10 s", args.listen or args.config)
-        return 1
-    return 0
+        return ExitCode.FAILURE
+    return ExitCode.OK
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 
 import zenoh
 
@@ -176,6 +176,31 @@ class Bus:
             return q.get(timeout=timeout)
         except queue.Empty:
             return None
+
+    def messages(
+        self,
+        key_expr: str,
+        timeout: float,
+        *,
+        check: Callable[[], None],
+        timed_out: Callable[[], Exception],
+        poll_s: float,
+    ) -> Iterator[tuple[str, bytes]]:
+        """Every ``(key, payload)`` arriving on subscription ``key_expr`` for ``timeout``
+        seconds, for a caller that stops iterating once it has what it waited for.
+
+        Before each wait of at most ``poll_s`` it calls ``check``, which raises to abandon the
+        wait (a peer failed, a stop signal); at the deadline it raises ``timed_out()``.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            check()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise timed_out()
+            item = self.recv(key_expr, timeout=min(poll_s, remaining))
+            if item is not None:
+                yield item
 
     def pending(self, key_expr: str) -> int:
         """Number of samples queued on subscription ``key_expr``."""

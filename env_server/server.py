@@ -7,8 +7,9 @@ seed ``seed * 1_000_003 + k``, publishes to agent q only q's own observation sli
 appends one line to ``<run-dir>/env_server/returns.jsonl``. ``--resume-from K`` starts at
 iteration K (the reset seed depends only on the run seed and k, so k is the whole state).
 
-Exit codes: 0 after the last iteration; 1 on a run failure (an agent lost, a step timeout, an
-error reported by a peer, bad configuration); 128 + signal number on SIGTERM / SIGINT.
+Exit codes (run_contract.plumbing.ExitCode): 0 after the last iteration; 3 when a peer fails
+the run (an agent lost, a step timeout, an error reported by a peer); 1 on its own failure (a
+config it cannot load or use, no router); 128 + signal number on SIGTERM / SIGINT.
 """
 
 from __future__ import annotations
@@ -45,6 +46,13 @@ from bus.schemas import SENDER, STALE, VALUE
 from env_server.batched import BatchedEnv, StepResult
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import RunConfig
+from run_contract.plumbing import (
+    ExitCode,
+    StopFlag,
+    on_stop_signals,
+    setup_logging,
+    signal_exit_code,
+)
 from run_contract.roles import agent_name
 from run_contract.rundir import truncate_jsonl
 
@@ -61,21 +69,6 @@ messages drain before the session closes)."""
 
 class RunFailure(RuntimeError):
     """The run cannot go on (agent lost, timeout, peer error); the message names the cause."""
-
-
-class StopFlag:
-    """Set by the SIGTERM / SIGINT handler; remembers which signal."""
-
-    def __init__(self) -> None:
-        self.event = threading.Event()
-        self.signum = 0
-
-    def set(self, signum: int) -> None:
-        self.signum = signum
-        self.event.set()
-
-    def is_set(self) -> bool:
-        return self.event.is_set()
 
 
 class Stopped(RuntimeError):
@@ -271,21 +264,24 @@ class EnvServer:
             actions[:, sender] = action
         got: set[int] = set(early)
         here = t * self.chunks + c
-        deadline = time.monotonic() + timeout
-        while len(got) < self.n:
+
+        def check() -> None:
             self._check_stop()
             self._check_peer_errors()
             self._check_alive(k, t)
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                missing = ", ".join(agent_name(q) for q in range(self.n) if q not in got)
-                raise RunFailure(
-                    f"step timeout: no action from {missing} at iteration {k} step {t}"
-                    f"{f' chunk {c}' if self.chunks > 1 else ''} within {timeout:g} s"
-                )
-            item = self.bus.recv(self.action_sub, timeout=min(POLL_S, remaining))
-            if item is None:
-                continue
+
+        def timed_out() -> RunFailure:
+            missing = ", ".join(agent_name(q) for q in range(self.n) if q not in got)
+            return RunFailure(
+                f"step timeout: no action from {missing} at iteration {k} step {t}"
+                f"{f' chunk {c}' if self.chunks > 1 else ''} within {timeout:g} s"
+            )
+
+        arriving = self.bus.messages(
+            self.action_sub, timeout, check=check, timed_out=timed_out, poll_s=POLL_S
+        )
+        while len(got) < self.n:
+            item = next(arriving)
             msg = self._decode_action(*item, k)
             if msg is None:
                 continue
@@ -428,14 +424,14 @@ class EnvServer:
             self.loop()
         except Stopped as stop:
             log.warning("stopping on %s", stop)
-            return 128 + stop.signum
+            return signal_exit_code(stop.signum)
         except RunFailure as exc:
             self.fail(str(exc))
-            return 1
+            return ExitCode.PEER_FAILURE
         self.linger()
         log.info("done: %d iterations, %d dropped messages %s", self.cfg.iterations,
                  self.drops.total, self.drops.counts)  # fmt: skip
-        return 0
+        return ExitCode.OK
 
     def close(self) -> None:
         for env in self.envs:
@@ -465,27 +461,17 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def _install_signals(stop: StopFlag) -> None:
-    def on_signal(signum: int, _frame: object) -> None:
-        stop.set(signum)
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point (see the module docstring for exit codes)."""
     args = parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
+    setup_logging(args.log_level)
     stop = StopFlag()
-    _install_signals(stop)
+    on_stop_signals(stop)
     try:
         cfg = RunConfig.load(args.config)
     except (OSError, ValueError, TypeError) as exc:
         log.error("cannot load config %s: %s", args.config, exc)
-        return 1
+        return ExitCode.FAILURE
     log.info("resolved config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
     bus = Bus.client(args.connect, name="env_server", **credentials_from_env())
@@ -493,21 +479,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         bus.open(retry_s=min(10.0, cfg.start_timeout_s))
     except Exception as exc:
         log.error("cannot connect to %s: %s", args.connect, exc)
-        return 1
+        return ExitCode.FAILURE
     server = None
     try:
         server = EnvServer(cfg, args.run_dir, bus, stop, start=max(0, args.resume_from))
         code = server.run_all()
     except ValueError as exc:
         log.error("bad configuration: %s", exc)
-        code = 1
+        code = ExitCode.FAILURE
     finally:
         if server is not None:
             server.close()
         bus.close()
     if stop.is_set():
         log.warning("exited on %s", signal.Signals(stop.signum).name)
-        return 128 + stop.signum
+        return signal_exit_code(stop.signum)
     return code
 
 

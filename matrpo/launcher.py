@@ -65,6 +65,7 @@ from run_contract.config import (
     paper_table_help,
     paper_update,
 )
+from run_contract.plumbing import LOG_FORMAT, ExitCode, on_stop_signals, signal_exit_code
 from run_contract.rundir import resume_point, truncate_jsonl
 
 log = logging.getLogger("matrpo.launcher")
@@ -584,7 +585,6 @@ def _raise_interrupted(signum: int, _frame: object) -> None:
     raise Interrupted(signum)
 
 
-LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
 CONSOLE_FORMAT = "matrpo-run: %(levelname)s %(message)s"
 
 
@@ -618,7 +618,7 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
         if start > cfg.iterations:
             log.error("--resume: the run has %d iterations, more than --iterations %d",
                       start, cfg.iterations)  # fmt: skip
-            return 2
+            return ExitCode.USAGE
         truncate_jsonl(returns, start)
         tqdm.write(f"matrpo-run: resuming {run_dir} at iteration {start} of {cfg.iterations}",
                    file=sys.stdout)  # fmt: skip
@@ -660,14 +660,14 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
         supervise(children, progress, args.timeout_s, router)
     except LaunchError as exc:
         log.error("run failed: %s", exc)
-        return 1
+        return ExitCode.FAILURE
     except OSError as exc:  # e.g. a log file or the interpreter could not be opened
         log.error("run failed: %s", exc)
-        return 1
+        return ExitCode.FAILURE
     except (Interrupted, KeyboardInterrupt) as exc:
         signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
         log.error("interrupted (%s): stopping every process", signal.Signals(signum).name)
-        return 128 + signum
+        return signal_exit_code(signum)
     finally:
         _STOPPING.set()
         progress.close()
@@ -680,7 +680,7 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
     log.info("run complete: %d iterations, last team return %.4f, %s", len(rows), last, out)
     tqdm.write(f"matrpo-run: done: {len(rows)} iterations, last team return {last:.4f} | "
                f"learning curve {out} | logs {run_dir / 'logs'}", file=sys.stdout)  # fmt: skip
-    return 0
+    return ExitCode.OK
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -701,9 +701,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg.save(path)
         tqdm.write(f"matrpo-run: wrote {path} (key prefix matrpo/{cfg.run_id}/, "
                    f"{cfg.agents} agents, mode {cfg.mode})", file=sys.stdout)  # fmt: skip
-        return 0
+        return ExitCode.OK
     _setup_logging(args.log_level, args.run_dir, args.verbose)
-    previous = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
+    previous = on_stop_signals(_raise_interrupted)
     try:
         # log lines are printed above the progress bar instead of through it
         with logging_redirect_tqdm():

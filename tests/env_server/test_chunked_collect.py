@@ -8,9 +8,10 @@ from collections import deque
 import numpy as np
 import pytest
 
-from bus import ActionMsg, action_key
-from env_server.server import EnvServer, RunFailure, StopFlag
+from bus import ActionMsg, Bus, action_key
+from env_server.server import EnvServer, RunFailure
 from run_contract.config import RunConfig
+from run_contract.plumbing import StopFlag
 
 B, C, N = 4, 2, 3
 
@@ -33,6 +34,8 @@ class ScriptedBus:
         if key == self.action_sub and self.script:
             return self.script.popleft()
         return None
+
+    messages = Bus.messages  # the real wait loop, over the scripted recv
 
 
 @pytest.fixture

@@ -31,6 +31,7 @@ from launcher_procs import (  # noqa: E402
 )
 
 from bus import ActionMsg, Bus, CtlMsg, ObsMsg, action_key, ctl_key, obs_key  # noqa: E402
+from run_contract.plumbing import ExitCode  # noqa: E402
 from tests.procs import free_port, leftovers, port_open, wait_until  # noqa: E402
 
 FIELDS = {"iteration", "team_return", "agent_returns", "env_steps", "wall_s", "drops"}
@@ -184,12 +185,12 @@ def test_killed_agent_makes_the_server_fail_naming_it(tmp_path, router):
 
     env = {"FAKE_AGENT_DIE": "1:1:3"}  # agent 1 SIGKILLs itself at iteration 1, step 3
     cfg, run_dir, codes, log = _run(tmp_path, endpoint, agent_env=env, during=listen_error)
-    assert codes[0] == 1, log
+    assert codes[0] == ExitCode.PEER_FAILURE, log  # the same code as the agents below
     assert codes[2] == -signal.SIGKILL
     assert "lost agent_1" in log
     assert errors and errors[0].op == "error" and errors[0].source == "env"
     assert "agent_1" in errors[0].body["reason"]
-    assert codes[1] == codes[3] == 3  # the others stopped on ctl/error
+    assert codes[1] == codes[3] == ExitCode.PEER_FAILURE  # the others stopped on ctl/error
     assert len(read_returns(run_dir)) == 1  # iteration 0 completed, iteration 1 did not
 
 

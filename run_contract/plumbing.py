@@ -1,0 +1,85 @@
+"""Process plumbing that every process of a run shares: logging set-up, stop signals and the
+exit codes the launcher, docker-compose and a user's scripts read.
+
+Exit codes (every process; docs/protocol.md):
+
+* 0 (:attr:`ExitCode.OK`): the work is done;
+* 1 (:attr:`ExitCode.FAILURE`): this process failed (a config it cannot load, an error);
+* 2 (:attr:`ExitCode.USAGE`): bad command-line arguments (argparse's own code);
+* 3 (:attr:`ExitCode.PEER_FAILURE`): a peer died, reported an error, or stayed silent past
+  its timeout, so the run cannot go on (the same cause gives the same code in the env server
+  and in a learner);
+* 128 + N: stopped by signal N (SIGTERM, SIGINT), after closing the bus session.
+
+The router is the exception, as zenohd is: it serves until a stop signal and then exits 0.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from collections.abc import Callable
+from enum import IntEnum
+from types import FrameType
+from typing import Any
+
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
+"""the format of every process's log lines (and of <run-dir>/logs/<process>.log)."""
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+"""the signals that ask a process to stop cleanly."""
+
+SignalHandler = Callable[[int, FrameType | None], Any]
+
+
+class ExitCode(IntEnum):
+    """The exit codes of every process of a run (see the module docstring)."""
+
+    OK = 0
+    FAILURE = 1
+    USAGE = 2
+    PEER_FAILURE = 3
+
+
+def signal_exit_code(signum: int) -> int:
+    """The exit code of a process stopped by signal ``signum``: 128 + signum."""
+    return 128 + signum
+
+
+def setup_logging(level: str) -> None:
+    """Log lines of ``level`` and above to stderr in :data:`LOG_FORMAT` (the launcher sends each
+    child's stderr to <run-dir>/logs/<process>.log)."""
+    logging.basicConfig(level=level.upper(), format=LOG_FORMAT)
+
+
+def on_stop_signals(handler: SignalHandler) -> dict[int, Any]:
+    """Install ``handler`` for every stop signal; the handlers it replaced, by signal."""
+    return {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+
+
+def exit_on_stop_signal(signum: int, _frame: FrameType | None) -> None:
+    """A stop-signal handler that unwinds the main thread with SystemExit(128 + signum), so
+    ``finally`` clauses and ``with`` blocks (the bus session) still run."""
+    raise SystemExit(signal_exit_code(signum))
+
+
+class StopFlag:
+    """A stop-signal handler for loops that poll: remembers that, and which, signal came."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum = 0
+
+    def set(self, signum: int = 0) -> None:
+        """Raise the flag (``signum`` 0: not for a signal, e.g. a worker thread failed)."""
+        self.signum = signum
+        self.event.set()
+
+    def __call__(self, signum: int, _frame: FrameType | None) -> None:
+        self.set(signum)
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self.event.wait(timeout)
