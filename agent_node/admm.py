@@ -74,26 +74,25 @@ def admm_primal_step(v: Tensor, s: Tensor, n_links: int, beta: float, max_kl: fl
     )
 
 
-def link_update(
-    y_own: Tensor, y_other: Tensor, r_own: Tensor, r_other: Tensor, beta: float
-) -> tuple[Tensor, Tensor]:
+def link_update(y: Tensor, r_own: Tensor, r_other: Tensor, beta: float) -> tuple[Tensor, Tensor]:
     """The estimator and dual updates of link e at one endpoint (eq. 19).
 
-    ν = ½(y_own + y_other) + ½β(r_own + r_other);  z_own = (y_own − ν)/β + r_own;  y_own ← ν,
+    ν = ½(y^i + y^j) + ½β(r_own + r_other);  z_own = (y_own − ν)/β + r_own;  y ← ν,
     where r = C_e^q log Υ(θ^q) (N, M) is the endpoint's signed log-ratio after its primal step.
-    z_own is computed in the algebraically equal antisymmetric form
-    ½((y_own − y_other)/β + (r_own − r_other)), so z^i + z^j = 0 holds exactly in floating
-    point, and ν is symmetric in the two endpoints, so both ends hold the same y bit for bit.
+    Both endpoints start from the same y and apply the same update, so they always hold the
+    same y and it never travels: with y^i = y^j = y this is ν = y + ½β(r_own + r_other) and
+    z_own = ½(r_own − r_other), which is antisymmetric (z^i + z^j = 0) and symmetric in ν in
+    floating point too, so both ends keep the same y bit for bit.
 
     Args:
-        y_own, y_other: (N, M) the link's dual as held by each endpoint (equal in practice).
+        y: (N, M) the link's dual, as both endpoints hold it.
         r_own, r_other: (N, M) signed log-ratios of the two endpoints.
         beta: penalty β.
     Returns:
         (z_own, y_new), each (N, M).
     """
-    nu = 0.5 * (y_own + y_other) + (0.5 * beta) * (r_own + r_other)
-    z_own = 0.5 * ((y_own - y_other) / beta + (r_own - r_other))
+    nu = y + (0.5 * beta) * (r_own + r_other)
+    z_own = 0.5 * (r_own - r_other)
     return z_own, nu
 
 

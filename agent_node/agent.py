@@ -254,9 +254,9 @@ class Agent:
             self.policy,
             self.theta,
             obs,
-            cfg.cg_damping,
-            cfg.fisher_stride,
-            cfg.closed_form_jacobians,
+            damping=cfg.cg_damping,
+            stride=cfg.fisher_stride,
+            closed_form=cfg.closed_form_jacobians,
         )
         with torch.no_grad():
             logits_old = head_logits(self.policy, self.theta, obs)
@@ -270,16 +270,16 @@ class Agent:
                 return float(mean_kl(self.policy, theta, obs, logits_old))
 
         step = trpo_step(
-            self.theta,
-            grad,
-            fvp,
-            surrogate,
-            kl,
-            cfg.max_kl,
-            cfg.cg_iters,
-            cfg.cg_tol,
-            cfg.line_search_shrink,
-            cfg.line_search_backtracks,
+            theta_old=self.theta,
+            grad=grad,
+            fvp=fvp,
+            surrogate=surrogate,
+            kl=kl,
+            max_kl=cfg.max_kl,
+            cg_iters=cfg.cg_iters,
+            cg_tol=cfg.cg_tol,
+            shrink=cfg.line_search_shrink,
+            max_backtracks=cfg.line_search_backtracks,
         )
         self.stats["trpo/kl"] = step.kl
         self.stats["trpo/improvement"] = step.improvement

@@ -171,15 +171,15 @@ class MatrpoLearner:
         step = admm_primal_step(v, solve.x, len(self.links), cfg.beta, cfg.max_kl)
         if cfg.guard:
             guarded = backtracking_guard(
-                self.theta_old,
-                step.x,
-                self.theta,
-                self._merit if cfg.guard_merit else None,
-                self.kl,
-                cfg.max_kl,
-                cfg.guard_kl_factor,
-                cfg.line_search_shrink,
-                cfg.guard_backtracks,
+                theta_old=self.theta_old,
+                x=step.x,
+                theta_prev=self.theta,
+                merit=self._merit if cfg.guard_merit else None,
+                kl=self.kl,
+                max_kl=cfg.max_kl,
+                kl_factor=cfg.guard_kl_factor,
+                shrink=cfg.line_search_shrink,
+                max_backtracks=cfg.guard_backtracks,
             )
             self.theta, fraction, kl = guarded.theta, guarded.fraction, guarded.kl
         else:
@@ -211,7 +211,7 @@ class MatrpoLearner:
             )
         k = self._index[edge]
         r_other = r_other.to(r_own.dtype)
-        self.z[k], self.y[k] = link_update(self.y[k], self.y[k], r_own, r_other, self.cfg.beta)
+        self.z[k], self.y[k] = link_update(self.y[k], r_own, r_other, self.cfg.beta)
         stats.residual = consensus_residual(r_own, r_other)
         self.history.append(stats)
         return stats

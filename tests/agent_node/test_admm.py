@@ -118,19 +118,17 @@ def test_link_update_keeps_z_antisymmetric_and_y_identical_exactly():
     beta = 1.3
     y = torch.randn(N, M, generator=gen)
     r_i, r_j = torch.randn(N, M, generator=gen), torch.randn(N, M, generator=gen)
-    z_i, y_i = link_update(y, y.clone(), r_i, r_j, beta)
-    z_j, y_j = link_update(y.clone(), y, r_j, r_i, beta)
+    z_i, y_i = link_update(y, r_i, r_j, beta)
+    z_j, y_j = link_update(y.clone(), r_j, r_i, beta)
     assert torch.equal(z_i, -z_j)
     assert torch.equal(y_i, y_j)
-    # the paper's form: ν = ½Σ(y + βr), z = (y − ν)/β + r
+    # the paper's form with both endpoints' duals: ν = ½Σ(y + βr), z = (y − ν)/β + r
     nu = 0.5 * (y + beta * r_i + y + beta * r_j)
     assert torch.allclose(y_i, nu, atol=1e-12)
     assert torch.allclose(z_i, (y - nu) / beta + r_i, atol=1e-12)
-    # even with unequal duals z stays exactly antisymmetric and ν symmetric
-    y_other = torch.randn(N, M, generator=gen)
-    za, ya = link_update(y, y_other, r_i, r_j, beta)
-    zb, yb = link_update(y_other, y, r_j, r_i, beta)
-    assert torch.equal(za, -zb) and torch.equal(ya, yb)
+    # and bit for bit what the two-dual form gave with y_own = y_other (the earlier code)
+    assert torch.equal(y_i, 0.5 * (y + y) + (0.5 * beta) * (r_i + r_j))
+    assert torch.equal(z_i, 0.5 * ((y - y) / beta + (r_i - r_j)))
 
 
 def test_consensus_residual():

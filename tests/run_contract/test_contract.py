@@ -1,0 +1,90 @@
+"""The run contract on its own: sizes equal the built worlds', modes stay plain strings on
+disk, roles agree with what the processes do, atomic writes never leave half a file."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from env_server import BatchedEnv
+from run_contract.config import RunConfig
+from run_contract.plumbing import ExitCode, StopFlag, signal_exit_code
+from run_contract.roles import Mode
+from run_contract.rundir import atomic_write
+from run_contract.sizes import obs_dims
+
+
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {"task": "navigation", "n_agents": 2},
+        {"task": "navigation", "n_agents": 3},
+        {"task": "navigation", "n_agents": 6},
+        {"task": "treasure", "hunters": 2, "banks": 1},
+        {"task": "treasure", "hunters": 6, "banks": 2},
+        {"task": "treasure", "hunters": 9, "banks": 3},
+    ],
+)
+def test_observation_sizes_are_those_of_the_built_world(fields):
+    cfg = RunConfig(**fields)
+    env = BatchedEnv(cfg.task, 1, 0, **cfg.env_kwargs())
+    assert obs_dims(cfg.task, cfg.n_agents, cfg.hunters, cfg.banks) == env.obs_dims
+
+
+def test_mode_is_a_type_in_memory_and_a_plain_string_on_disk(tmp_path):
+    cfg = RunConfig(mode="independent")
+    assert cfg.mode is Mode.INDEPENDENT
+    cfg.save(tmp_path / "config.json")
+    assert json.loads((tmp_path / "config.json").read_text())["mode"] == "independent"
+    assert RunConfig.load(tmp_path / "config.json") == cfg
+    with pytest.raises(ValueError, match="mode must be one of"):
+        RunConfig(mode="central")
+    with pytest.raises(ValueError, match="topology must be one of"):
+        RunConfig(topology="torus")
+
+
+@pytest.mark.parametrize(
+    ("mode", "names", "views_of_0", "heads", "columns_of_1", "act_heads_of_1", "admm"),
+    [
+        (Mode.MATRPO, ["agent_0", "agent_1", "agent_2"], [0], 3, [0, 1, 2], [1], True),
+        (Mode.INDEPENDENT, ["agent_0", "agent_1", "agent_2"], [0], 1, [1], [0], False),
+        (Mode.CENTRALIZED, ["central"], [0, 1, 2], 3, [0, 1, 2], [0, 1, 2], False),
+    ],
+)
+def test_each_role_knows_its_learners(
+    mode, names, views_of_0, heads, columns_of_1, act_heads_of_1, admm
+):
+    n = 3
+    assert mode.learner_names(n) == names
+    assert mode.views(0, n) == views_of_0
+    assert mode.n_heads(n) == heads
+    assert mode.action_columns(1, n) == columns_of_1
+    assert mode.act_heads(1, n) == act_heads_of_1
+    assert mode.runs_admm is admm
+    assert RunConfig(mode=mode).learner_names() == names
+
+
+def test_an_atomic_write_that_fails_leaves_the_old_file_and_no_temporary(tmp_path):
+    path = tmp_path / "state.bin"
+    atomic_write(path, b"old")
+
+    def half_then_fail(f):
+        f.write(b"half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(path, half_then_fail)
+    assert path.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["state.bin"]
+    atomic_write(path, lambda f: f.write(b"new"))
+    assert path.read_bytes() == b"new"
+
+
+def test_exit_codes_and_the_stop_flag():
+    assert [int(c) for c in ExitCode] == [0, 1, 2, 3]
+    assert signal_exit_code(15) == 143
+    stop = StopFlag()
+    assert not stop.is_set()
+    stop(15, None)  # as the signal handler is called
+    assert stop.is_set() and stop.signum == 15
