@@ -52,7 +52,7 @@ from run_contract import rundir
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import RunConfig
 from run_contract.plumbing import ExitCode, exit_on_stop_signal, on_stop_signals, setup_logging
-from run_contract.roles import Mode
+from run_contract.roles import CENTRAL, Mode
 from topology import activations_of, build, incident_edges, other_end, schedule
 
 POLL_S = 0.05
@@ -200,7 +200,7 @@ class AgentProcess:
     def _on_token(self, key: str, alive: bool) -> None:
         if not alive:
             role, ident = key.rsplit("/", 2)[-2:]
-            name = {"env": "env_server", "central": "central"}.get(role, f"{role}_{ident}")
+            name = {"env": "env_server", CENTRAL: CENTRAL}.get(role, f"{role}_{ident}")
             self.log.warning("%s left (liveliness token disappeared)", name)
             with self._lost_lock:
                 self.lost.add(name)
