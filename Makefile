@@ -33,19 +33,13 @@ lock: $(STAMP)
 	$(PIP_COMPILE) --extra dev -o requirements/oldest.txt pyproject.toml requirements/oldest.in
 
 # The suite on the oldest releases the ranges allow (requirements/oldest.txt), in its own venv.
-# Two tests check the newest releases rather than our code's needs, so they are left out here:
-# test_compose_services_... wants docker-compose.yml's eclipse/zenoh image tag to equal the
-# installed eclipse-zenoh (1.10.2 in dev.lock), and test_matrpo_access_writes_a_zenohd_config
-# wants zenoh to echo each policy's "id", a field zenoh < 1.3 drops (it has no policy ids).
+# After a change of requirements/oldest.txt: rm -rf .venv-oldest (pip does not remove packages).
 OLDEST_VENV ?= .venv-oldest
-OLDEST_DESELECT ?= \
-	--deselect tests/deploy/test_compose.py::test_compose_services_run_as_local_processes_and_train \
-	--deselect tests/bus/test_access_control.py::test_matrpo_access_writes_a_zenohd_config
 test-oldest:
 	test -x $(OLDEST_VENV)/bin/python || $(PYTHON) -m venv $(OLDEST_VENV)
 	$(if $(TORCH_SPEC),$(OLDEST_VENV)/bin/python -m pip install '$(TORCH_SPEC)')
 	$(OLDEST_VENV)/bin/python -m pip install -r requirements/oldest.txt -e '.[dev]'
-	MATRPO_LOCK=requirements/oldest.txt $(OLDEST_VENV)/bin/python -m pytest $(OLDEST_DESELECT)
+	MATRPO_LOCK=requirements/oldest.txt $(OLDEST_VENV)/bin/python -m pytest
 
 # A short MATRPO training of Cooperative Navigation (N = 3) over Zenoh with an embedded router:
 # separate processes for the router, the env server and each agent; leaves runs/demo/.

@@ -9,10 +9,12 @@ import stat
 import subprocess
 import sys
 import time
+from importlib.metadata import version
 
 import pytest
 import zenoh
 from bus_procs import kill, start_router
+from packaging.version import Version
 
 from bus import Bus, action_key, alive_key, all_action_keys, all_alive_keys, obs_key
 from bus.access import (
@@ -161,8 +163,13 @@ def test_matrpo_access_writes_a_zenohd_config(tmp_path):
     assert usrpwd["dictionary_file"] == "/etc/zenoh/passwords.txt"
     acl = json.loads(cfg.get_json("access_control"))
     assert acl["default_permission"] == "deny"
-    # zenoh fills every unset field with null
-    assert _no_nulls(acl) == access_control("compose", ring(4), "matrpo")
+    # zenoh fills every unset field with null; before 1.3 it has no policy `id` and drops it
+    expected = access_control("compose", ring(4), "matrpo")
+    if Version(version("eclipse-zenoh")) < Version("1.3"):
+        expected["policies"] = [
+            {k: v for k, v in p.items() if k != "id"} for p in expected["policies"]
+        ]
+    assert _no_nulls(acl) == expected
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted([*(f"{u}.json" for u in users(4, "matrpo")), PASSWORDS_FILE,
                             "zenohd.json5"])  # fmt: skip

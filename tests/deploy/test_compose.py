@@ -11,7 +11,6 @@ import re
 import subprocess
 import sys
 import time
-from importlib.metadata import version
 from pathlib import Path
 
 import pytest
@@ -23,6 +22,8 @@ from tests.procs import deliver, free_port, leftovers, port_open, wait_until
 
 from . import compose
 from .compose import SHORT, ComposeError, agent_services, check_short_training
+from .test_lock import DEV as DEV_LOCK
+from .test_lock import pins
 
 RUN_TIMEOUT_S = 180.0
 RUN_MOUNT = "/matrpo/run"
@@ -49,9 +50,9 @@ def test_compose_services_run_as_local_processes_and_train(tmp_path):
     processes, volume_dirs = local_plan(data, tmp_path)
     by_name = {p.name: p for p in processes}
     assert set(by_name) == {"zenohd", "config", "access", *CLIENTS}
-    # the router is the official image at the installed Python package's release
+    # the router is the official image at the release of the locked Python package
     image = data["services"]["zenohd"]["image"]
-    assert image == f"eclipse/zenoh:{version('eclipse-zenoh')}", image
+    assert image == f"eclipse/zenoh:{pins(DEV_LOCK)['eclipse-zenoh']}", image
     router = by_name["zenohd"]
     assert router.daemon and by_name["config"].one_shot and by_name["access"].one_shot
     # the router's only config file is the one the access step generates in its volume
