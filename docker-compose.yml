@@ -4,7 +4,10 @@
 # router authenticates every process (user/password) and enforces the run's default-deny
 # access policy; the `access` step generates both, with fresh passwords, into the volume
 # `access`, of which each container mounts only its own directory (README, "docker-compose and
-# many hosts"; needs Docker Compose >= 2.26 for `volume: subpath`).
+# many hosts"; needs Docker Compose >= 2.26 for `volume: subpath`). The same holds for the run
+# volume `run`: the `config` step writes public/config.json and one private folder (0700) per
+# process; the env server and each agent mount only their own folder (read-write) and public/
+# (read-only), so no container can read another's policy, critic, rewards or returns.
 #
 #   docker compose up --build --detach    # build, then start the stack in the background
 #   docker compose wait env_server        # block until training ends; exits with its code
@@ -15,8 +18,8 @@
 #
 # Variables (shell or .env): MATRPO_ITERATIONS, MATRPO_EPISODES, MATRPO_STEPS,
 # MATRPO_ADMM_ACTIVATIONS, MATRPO_SEED, MATRPO_AGENTS (must equal the number of agent_<q>
-# services), MATRPO_TOPOLOGY, MATRPO_RUN_ID, MATRPO_RUN_VOLUME (a named volume, default `run`,
-# or a host directory), ZENOH_PUBLISH (host address:port the router is published on).
+# services), MATRPO_TOPOLOGY, MATRPO_RUN_ID, ZENOH_PUBLISH (host address:port the router is
+# published on). Outputs on the host: docs/deployment.md (a bind-backed `run` volume).
 # Adding an agent: see README, "docker-compose and many hosts".
 # tests/deploy/test_compose.py runs each service's command below as a local process.
 
@@ -25,8 +28,6 @@ x-matrpo: &matrpo
   build:
     context: .
     dockerfile: Dockerfile
-  volumes:
-    - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
   environment: &environment
     PYTHONUNBUFFERED: "1"
     # one torch thread per process: N + 1 processes share the host's cores
@@ -71,14 +72,18 @@ services:
       # only for processes outside this compose project (other hosts, a monitor)
       - ${ZENOH_PUBLISH:-127.0.0.1:7447}:7447
 
-  # Resolves the run configuration once and writes /matrpo/run/config.json for every process.
+  # Resolves the run configuration once and writes it to public/config.json of the run volume
+  # for every process, and creates each process's private folder (env_server/, agent_<q>/).
   config:
     <<: *matrpo
+    volumes:
+      - run:/matrpo/run
     command:
       - python
       - -m
       - matrpo.launcher
       - --write-config
+      - /matrpo/run/public/config.json
       - --run-dir
       - /matrpo/run
       - --run-id
@@ -108,19 +113,29 @@ services:
     depends_on:
       config:
         condition: service_completed_successfully
-    command: [python, -m, matrpo.access, --config, /matrpo/run/config.json,
+    command: [python, -m, matrpo.access, --config, /matrpo/public/config.json,
               --out, /matrpo/access, --per-process-dirs,
               --dictionary-path, /matrpo/access/router/passwords.txt]
     volumes:
-      - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+      - &public # the run's config.json, read-only (it holds no private data)
+        type: volume
+        source: run
+        target: /matrpo/public
+        read_only: true
+        volume: { subpath: public }
       - access:/matrpo/access
 
   env_server:
     <<: *client
-    command: [python, -m, env_server.server, --config, /matrpo/run/config.json,
+    command: [python, -m, env_server.server, --config, /matrpo/public/config.json,
               --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
     volumes:
-      - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+      - *public
+      # its own folder only: returns.jsonl (every agent's return) stays in this container
+      - type: volume
+        source: run
+        target: /matrpo/run/env_server
+        volume: { subpath: env_server }
       - type: volume
         source: access
         target: /matrpo/access/env_server
@@ -132,10 +147,14 @@ services:
 
   agent_0:
     <<: *client
-    command: [python, -m, agent_node.process, --id, "0", --config, /matrpo/run/config.json,
+    command: [python, -m, agent_node.process, --id, "0", --config, /matrpo/public/config.json,
               --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
     volumes:
-      - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+      - *public
+      - type: volume # its own folder only: checkpoints and metrics
+        source: run
+        target: /matrpo/run/agent_0
+        volume: { subpath: agent_0 }
       - type: volume
         source: access
         target: /matrpo/access/agent_0
@@ -147,10 +166,14 @@ services:
 
   agent_1:
     <<: *client
-    command: [python, -m, agent_node.process, --id, "1", --config, /matrpo/run/config.json,
+    command: [python, -m, agent_node.process, --id, "1", --config, /matrpo/public/config.json,
               --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
     volumes:
-      - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+      - *public
+      - type: volume # its own folder only: checkpoints and metrics
+        source: run
+        target: /matrpo/run/agent_1
+        volume: { subpath: agent_1 }
       - type: volume
         source: access
         target: /matrpo/access/agent_1
@@ -162,10 +185,14 @@ services:
 
   agent_2:
     <<: *client
-    command: [python, -m, agent_node.process, --id, "2", --config, /matrpo/run/config.json,
+    command: [python, -m, agent_node.process, --id, "2", --config, /matrpo/public/config.json,
               --run-dir, /matrpo/run, --connect, tcp/zenohd:7447]
     volumes:
-      - ${MATRPO_RUN_VOLUME:-run}:/matrpo/run
+      - *public
+      - type: volume # its own folder only: checkpoints and metrics
+        source: run
+        target: /matrpo/run/agent_2
+        volume: { subpath: agent_2 }
       - type: volume
         source: access
         target: /matrpo/access/agent_2
@@ -176,5 +203,5 @@ services:
       MATRPO_CREDENTIALS: /matrpo/access/agent_2/agent_2.json
 
 volumes:
-  run: {}
+  run: {} # config: public/config.json; env_server/, agent_<q>/: one private folder per process
   access: {} # credentials: `docker compose down -v` removes them with the run

@@ -14,6 +14,7 @@ Three roles share the class:
 from __future__ import annotations
 
 import logging
+import pickle
 import random
 import time
 from collections.abc import Iterator, Sequence
@@ -311,8 +312,8 @@ class Agent:
             # so that a resumed process continues exactly even if some library draws from them
             "global_rng": {
                 "torch": torch.get_rng_state(),
-                "numpy": np.random.get_state(),
-                "python": random.getstate(),
+                "numpy": _numpy_state(),
+                "python": random.getstate(),  # (3, 625 ints, None): plain data already
             },
         }
 
@@ -325,17 +326,75 @@ class Agent:
         rng = state.get("global_rng")  # absent in checkpoints of older versions
         if rng is not None:
             torch.set_rng_state(rng["torch"])
-            np.random.set_state(rng["numpy"])
-            random.setstate(rng["python"])
+            _set_numpy_state(rng["numpy"])
+            version, internal, gauss = rng["python"]
+            random.setstate((version, tuple(internal), gauss))
         self.iteration = int(state["iteration"])
         self.theta = flat_params(self.policy)
 
     def save_checkpoint(self, path: Path) -> None:
         """Write the agent's state atomically: to a temporary file in the same directory,
         fsynced, then renamed over ``path``, so ``path`` is never half-written (a kill
-        mid-write leaves only the temporary, which resuming removes)."""
+        mid-write leaves only the temporary, which resuming removes). The file is 0600 and
+        holds data only (see :func:`load_checkpoint`)."""
         state = self.state_dict()
         atomic_write(path, lambda f: torch.save(state, f))
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be loaded as data (unreadable, or asks to run code)."""
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A learner's state from checkpoint ``path``, read with ``torch.load(weights_only=True)``:
+    only tensors, numbers, strings, None and containers of them, so a planted pickle that would
+    import or call anything is refused before any of its code runs. Raises
+    :class:`CheckpointError` naming the file (FileNotFoundError if there is none)."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except (pickle.UnpicklingError, RuntimeError, OSError, EOFError, ValueError) as err:
+        raise CheckpointError(
+            f"refusing checkpoint {path}: not loadable as a data-only checkpoint "
+            f"(torch.load weights_only=True: {_reason(err)})"
+        ) from err
+    if not isinstance(state, dict):
+        raise CheckpointError(
+            f"refusing checkpoint {path}: holds {type(state).__name__}, not a dict"
+        )
+    return state
+
+
+def _reason(err: BaseException) -> str:
+    """The specific line of a torch.load error (e.g. "unsupported GLOBAL posix.system"), not
+    torch's general advice around it (which suggests weights_only=False)."""
+    lines = [x.strip() for x in str(err).splitlines() if x.strip()]
+    specific = [
+        x for x in lines[1:] if not x.startswith(("Check the documentation", "Please file"))
+    ]
+    line = (specific or lines or [type(err).__name__])[-1]
+    return line.split(" Please use ")[0]  # not its advice to allow-list the global
+
+
+def _numpy_state() -> dict:
+    """numpy's global MT19937 state as plain data (its key as an int64 tensor, no ndarray)."""
+    name, key, pos, has_gauss, cached = np.random.get_state()
+    return {
+        "bit_generator": str(name),
+        "key": torch.from_numpy(np.asarray(key, dtype=np.int64)),
+        "pos": int(pos),
+        "has_gauss": int(has_gauss),
+        "cached_gaussian": float(cached),
+    }
+
+
+def _set_numpy_state(state: dict) -> None:
+    """Restore exactly what :func:`_numpy_state` saved."""
+    key = state["key"].numpy().astype(np.uint32)
+    np.random.set_state(
+        (state["bit_generator"], key, state["pos"], state["has_gauss"], state["cached_gaussian"])
+    )
 
 
 @contextmanager

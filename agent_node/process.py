@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from agent_node.advantages import common_scale
-from agent_node.agent import Agent, timed
+from agent_node.agent import Agent, load_checkpoint, timed
 from agent_node.steps import learner_input, make_learner, record_step, scale_mode
 from bus import (
     ActionMsg,
@@ -40,18 +40,27 @@ from bus import (
     ScaleMsg,
     action_key,
     alive_key,
-    ctl_key,
+    all_error_keys,
+    error_key,
+    error_source,
     link_key,
     obs_key,
     scale_key,
     scale_total_key,
 )
 from bus.access import credentials_from_env
+from bus.control import read_error
 from bus.schemas import Message
 from run_contract import rundir
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import RunConfig
-from run_contract.plumbing import ExitCode, exit_on_stop_signal, on_stop_signals, setup_logging
+from run_contract.plumbing import (
+    ExitCode,
+    exit_on_stop_signal,
+    log_safe,
+    on_stop_signals,
+    setup_logging,
+)
 from run_contract.roles import CENTRAL, Mode
 from topology import activations_of, build, incident_edges, other_end, schedule
 
@@ -93,14 +102,21 @@ class PeerFailure(RuntimeError):
 class AgentProcess:
     """The bus loop around one `Agent` (or the centralized learner)."""
 
-    def __init__(self, cfg: RunConfig, run_dir: Path, bus: Bus, agent_id: int) -> None:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        run_dir: Path,
+        bus: Bus,
+        agent_id: int,
+        drops: DropCounter | None = None,
+    ) -> None:
         self.cfg, self.run_dir, self.bus, self.role = cfg, run_dir, bus, cfg.mode
         self.q = agent_id
         self.name = cfg.learner_name(agent_id)
         self.log = logging.getLogger(f"agent_node.{self.name}")
-        self.drops = DropCounter(self.name)
-        self.out_dir = run_dir / self.name
-        self.out_dir.mkdir(parents=True, exist_ok=True)
+        # one counter with the bus's own (queue overflows), so the drops metric has them all
+        self.drops = DropCounter(self.name) if drops is None else drops
+        self.out_dir = rundir.private_dir(run_dir / self.name)  # 0700, its files 0600
         self.graph = build(cfg.topology, cfg.agents, cfg.edges or None)
         self.lost: set[str] = set()
         """peers (process names: "agent_1", "env_server") whose liveliness token disappeared."""
@@ -112,12 +128,13 @@ class AgentProcess:
     # ------------------------------------------------------------------ failures
 
     def check(self) -> None:
-        """Raise if a peer reported a fatal error on ctl/error."""
-        got = self.bus.recv(self._ctl_error, timeout=0)
-        if got is not None:
-            msg = self.drops.decode(got[1], CtlMsg, key=got[0])
-            if msg is not None and msg.op == "error":
-                raise PeerFailure(f"{msg.source or 'a peer'} failed: {msg.body.get('reason')}")
+        """Raise if a peer reported a fatal error on its ctl/error/<source> key."""
+        while (got := self.bus.recv(self._ctl_error, timeout=0)) is not None:
+            if error_source(got[0]) == self.name:
+                continue  # our own report, echoed back
+            msg = read_error(self.drops, *got)
+            if msg is not None:
+                raise PeerFailure(f"{msg.source} failed: {log_safe(msg.body['reason'])}")
 
     def wait(
         self,
@@ -170,7 +187,7 @@ class AgentProcess:
 
     def setup(self) -> None:
         cfg, bus, run = self.cfg, self.bus, self.cfg.run_id
-        self._ctl_error = ctl_key(run, "error")
+        self._ctl_error = all_error_keys(run)
         bus.subscribe(self._ctl_error)
         for v in self.views:
             bus.subscribe(obs_key(run, v))
@@ -360,7 +377,7 @@ class AgentProcess:
         self.agent = agent
         self.setup()
         metrics_path = self.out_dir / "metrics.jsonl"
-        with metrics_path.open("a") as out:
+        with rundir.open_private(metrics_path, "a") as out:
             for k in range(agent.iteration, self.cfg.iterations):
                 metrics = self.iteration(k)
                 # the line first, then the checkpoint: a kill in between leaves a line that a
@@ -382,7 +399,8 @@ class AgentProcess:
     def report_error(self, reason: str) -> None:
         try:
             self.bus.put(
-                ctl_key(self.cfg.run_id, "error"), CtlMsg.error(reason, source=self.name).encode()
+                error_key(self.cfg.run_id, self.name),
+                CtlMsg.error(reason, source=self.name).encode(),
             )
         except Exception:  # the bus may already be gone; the exit code still tells
             self.log.debug("could not publish the error", exc_info=True)
@@ -441,7 +459,7 @@ def serve(argv: list[str] | None, role: Mode | None) -> int:
     if start > 0:
         checkpoint = rundir.checkpoint_path(out_dir, start)
         try:
-            agent.load_state_dict(torch.load(checkpoint, weights_only=False))
+            agent.load_state_dict(load_checkpoint(checkpoint))  # data only: no pickled code
         except (OSError, RuntimeError, KeyError, ValueError) as err:
             log.error("cannot resume at iteration %d from %s: %s", start, checkpoint, err)
             return ExitCode.FAILURE
@@ -452,9 +470,10 @@ def serve(argv: list[str] | None, role: Mode | None) -> int:
     rundir.prepare_learner_dir(out_dir, start)
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
     auth = credentials_from_env()
-    bus = Bus.client(args.connect, name=name, **auth).open(retry_s=cfg.start_timeout_s)
-    with bus:
-        proc = AgentProcess(cfg, args.run_dir, bus, agent_id)
+    drops = DropCounter(name)
+    bus = Bus.client(args.connect, name=name, drops=drops, **auth)
+    with bus.open(retry_s=cfg.start_timeout_s):
+        proc = AgentProcess(cfg, args.run_dir, bus, agent_id, drops=drops)
         try:
             proc.run(agent)
         except PeerFailure as err:

@@ -8,18 +8,22 @@ policy generated from the run's key space, its communication graph and its mode:
 ================  =============================================================================
 process (user)    may put / declare a token          may subscribe / watch
 ================  =============================================================================
-``env_server``    ``env/obs/<q>`` for every q,       ``agent/*/action``, ``ctl/error``;
-                  ``ctl/done``, ``ctl/error``;        tokens ``alive/agent/*`` (centralized:
+``env_server``    ``env/obs/<q>`` for every q,       ``agent/*/action``, ``ctl/error/*``;
+                  ``ctl/done``, ``ctl/error/env``;    tokens ``alive/agent/*`` (centralized:
                   token ``alive/env/0``               ``alive/central/*``)
 ``agent_<q>``     ``agent/<q>/action``,              ``env/obs/<q>``, ``link/<i>-<j>/<other>``
                   ``link/<i>-<j>/<q>`` on its links,  on its links, ``scale/<q-1>``,
-                  ``scale/<q>`` (q = 0: also          ``scale/total`` (q > 0), ``ctl/error``;
-                  ``scale/total``), ``ctl/error``;    tokens of ``env/0``, its neighbours,
-                  token ``alive/agent/<q>``           ``agent/<q-1>`` and ``agent/0``
-``central``       ``agent/<q>/action`` for every q,  ``env/obs/<q>`` for every q, ``ctl/error``;
-                  ``ctl/error``; token                token ``alive/env/0``
+                  ``scale/<q>`` (q = 0: also          ``scale/total`` (q > 0), ``ctl/error/*``;
+                  ``scale/total``),                   tokens of ``env/0``, its neighbours,
+                  ``ctl/error/agent_<q>``;            ``agent/<q-1>`` and ``agent/0``
+                  token ``alive/agent/<q>``
+``central``       ``agent/<q>/action`` for every q,  ``env/obs/<q>`` for every q,
+                  ``ctl/error/central``; token        ``ctl/error/*``; token ``alive/env/0``
                   ``alive/central/0``
 ================  =============================================================================
+
+Each process reports a fatal error only on its own ``ctl/error/<source>`` key, so the router,
+not the message, vouches for who reported it.
 
 (``scale/*`` and link keys only in ``matrpo`` mode; the independent baseline has no links.)
 
@@ -53,7 +57,9 @@ from bus.keys import (
     alive_key,
     all_action_keys,
     all_alive_keys,
+    all_error_keys,
     ctl_key,
+    error_key,
     link_key,
     obs_key,
     scale_key,
@@ -104,13 +110,13 @@ def grants(run: str, graph: Graph, mode: Mode | str) -> dict[str, Grants]:
     validate_run(run)
     mode = Mode(mode)  # a ValueError names an unknown mode
     n = graph.n_nodes
-    error, done = ctl_key(run, "error"), ctl_key(run, "done")
+    errors, done = all_error_keys(run), ctl_key(run, "done")
     peer_role = mode.token_role
     out = {
         ENV_USER: Grants(
             ENV_USER,
-            publish=frozenset({*(obs_key(run, q) for q in range(n)), done, error}),
-            subscribe=frozenset({all_action_keys(run), error}),
+            publish=frozenset({*(obs_key(run, q) for q in range(n)), done, error_key(run, "env")}),
+            subscribe=frozenset({all_action_keys(run), errors}),
             tokens=frozenset({alive_key(run, "env", 0)}),
             watch=frozenset({all_alive_keys(run, peer_role)}),
         )
@@ -118,15 +124,15 @@ def grants(run: str, graph: Graph, mode: Mode | str) -> dict[str, Grants]:
     if mode.is_central:
         out[CENTRAL_USER] = Grants(
             CENTRAL_USER,
-            publish=frozenset({*(action_key(run, q) for q in range(n)), error}),
-            subscribe=frozenset({*(obs_key(run, q) for q in range(n)), error}),
+            publish=frozenset({*(action_key(run, q) for q in range(n)), error_key(run, CENTRAL)}),
+            subscribe=frozenset({*(obs_key(run, q) for q in range(n)), errors}),
             tokens=frozenset({alive_key(run, CENTRAL, 0)}),
             watch=frozenset({alive_key(run, "env", 0)}),
         )
         return out
     for q in range(n):
-        pub = {action_key(run, q), error}
-        sub = {obs_key(run, q), error}
+        pub = {action_key(run, q), error_key(run, agent_user(q))}
+        sub = {obs_key(run, q), errors}
         watch = {alive_key(run, "env", 0)}
         if mode.runs_admm:
             for i, j in incident_edges(graph, q):

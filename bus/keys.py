@@ -100,6 +100,23 @@ def ctl_key(run: str, name: str) -> str:
     return f"{prefix(run)}/ctl/{_check_chunk('control name', name)}"
 
 
+def error_key(run: str, source: str) -> str:
+    """``matrpo/<run>/ctl/error/<source>``: a fatal error reported by process ``source`` (``env``,
+    ``agent_<q>``, ``central``). Each process may put only its own (the access policy), so the
+    key, not the payload, says who reported it."""
+    return f"{prefix(run)}/ctl/error/{_check_chunk('error source', source)}"
+
+
+def all_error_keys(run: str) -> str:
+    """``matrpo/<run>/ctl/error/*``: every process's error key (every process subscribes)."""
+    return f"{prefix(run)}/ctl/error/*"
+
+
+def error_source(key: str) -> str:
+    """The reporting process of an :func:`error_key` (its last chunk)."""
+    return key.rsplit("/", 1)[-1]
+
+
 def alive_key(run: str, role: str, id: int | str) -> str:
     """``matrpo/<run>/alive/<role>/<id>``: liveliness token of one process."""
     return f"{prefix(run)}/alive/{_check_chunk('role', role)}/{_check_chunk('id', id)}"

@@ -12,6 +12,10 @@ zenoh JSON5 config (e.g. the launcher's ``router_access.json5`` or a ``zenohd.js
 by ``matrpo-access``): clients must then authenticate and only reach the keys granted to them.
 A ``--config FILE`` with those sections (``matrpo-access``'s ``zenohd.json5``, as
 docker-compose.yml gives zenohd) enforces them just the same.
+
+Whatever the config file says, the router drops any message larger than
+``bus.config.ZENOH_MAX_MESSAGE_SIZE`` (as every client of ``bus.config`` does), and zenoh's own
+log (``RUST_LOG``) never prints a config (``bus.config.init_zenoh_log``).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from pathlib import Path
 
 import zenoh
 
-from bus.config import DEFAULT_ENDPOINT, router_config
+from bus.config import DEFAULT_ENDPOINT, ZENOH_MAX_MESSAGE_SIZE, init_zenoh_log, router_config
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.plumbing import ExitCode, StopFlag, on_stop_signals, setup_logging
 
@@ -51,7 +55,8 @@ def run_router(
     session = zenoh.open(router_config(listen, extra=extra, file=file))
     listen = listen or f"the endpoints of {file}"
     try:
-        log.info("zenoh router %s listening on %s", session.zid(), listen)
+        log.info("zenoh router %s listening on %s (messages up to %d B)", session.zid(), listen,
+                 ZENOH_MAX_MESSAGE_SIZE)  # fmt: skip
         if ready is not None:
             ready.set()
         stop_event.wait()
@@ -113,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.listen is None and args.config is None:
         args.listen = DEFAULT_ENDPOINT
     setup_logging(args.log_level)
-    zenoh.try_init_log_from_env()
+    init_zenoh_log()  # RUST_LOG, with the targets that print configs held at info
     try:
         extra = access_extra(args.access) if args.access else None
     except (zenoh.ZError, OSError, ValueError) as exc:

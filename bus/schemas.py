@@ -14,8 +14,9 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections import Counter
-from collections.abc import Collection, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field, fields
 from numbers import Integral, Real
 from typing import Any, ClassVar, TypeVar
@@ -41,6 +42,7 @@ NON_FINITE = "non_finite"
 SENDER = "sender"  # sender not allowed (or not an endpoint of the link)
 STALE = "stale"  # iteration/activation/step not the one expected
 VALUE = "value"  # a value out of range (negative index, unknown control op, ...)
+OVERFLOW = "overflow"  # not decoded: the subscriber's queue was full (bus.session)
 
 REASONS = (
     GARBAGE,
@@ -55,6 +57,7 @@ REASONS = (
     SENDER,
     STALE,
     VALUE,
+    OVERFLOW,
 )
 
 
@@ -516,23 +519,86 @@ def decode(
     return msg  # type: ignore[return-value]
 
 
-class DropCounter:
-    """Counts malformed messages per reason and logs each at WARNING on logger ``bus``.
+DROP_LOG_INTERVAL_S = 10.0
+"""After the first WARNING for a (reason, key), at most one summary line per this many seconds."""
+MAX_LOGGED_KEYS = 256
+"""Distinct (reason, key) pairs a DropCounter tracks by name; any further keys are tracked
+together as key ``"*"`` (so a flood of made-up keys can neither grow memory nor the log)."""
 
-    Thread-safe. Use :meth:`decode` to turn any bad payload into ``None`` plus a counted drop.
+
+class DropCounter:
+    """Counts malformed messages per reason, and logs them on logger ``bus``, rate-limited:
+    the first drop of each (reason, key) at WARNING, then at most one summary line per
+    ``interval_s`` for it (``N more drops of reason R on key K ...``, also at WARNING).
+
+    Counts are always exact (:attr:`counts`, :attr:`total`, :attr:`by_key`); only the log is
+    limited. Drops still unreported when traffic stops are summarised by the next drop after
+    the interval, or by :meth:`flush`. Thread-safe. Use :meth:`decode` to turn any bad payload
+    into ``None`` plus a counted drop.
     """
 
-    def __init__(self, name: str = "") -> None:
+    def __init__(
+        self,
+        name: str = "",
+        interval_s: float = DROP_LOG_INTERVAL_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.name = name
+        self.interval_s = interval_s
+        self._clock = clock
         self._counts: Counter[str] = Counter()
+        self._by_key: Counter[tuple[str, str]] = Counter()
+        # (reason, key) -> [time of the last line, drops since it, latest detail]
+        self._pending: dict[tuple[str, str], list] = {}
         self._lock = threading.Lock()
 
     def drop(self, err: DecodeError, key: str = "") -> None:
-        """Count and log one dropped message."""
+        """Count and (rate-limited) log one dropped message."""
+        self.count(err.reason, key, str(err))
+
+    def count(self, reason: str, key: str = "", detail: str = "") -> None:
+        """Count one drop of ``reason`` on ``key`` (``detail`` for the log)."""
+        now = self._clock()
         with self._lock:
-            self._counts[err.reason] += 1
+            self._counts[reason] += 1
+            slot = (reason, key)
+            if slot not in self._by_key and len(self._by_key) >= MAX_LOGGED_KEYS:
+                slot = (reason, "*")
+            self._by_key[slot] += 1
+            state = self._pending.get(slot)
+            first = state is None
+            if first:
+                self._pending[slot] = [now, 0, detail]
+            else:
+                state[1] += 1
+                state[2] = detail
+            due = self._due(now)
         who = f"{self.name}: " if self.name else ""
-        log.warning("%sdropped message on %r: %s", who, key, err)
+        if first:
+            log.warning("%sdropped message on %r: %s", who, key, detail or reason)
+        self._report(due)
+
+    def _due(self, now: float, force: bool = False) -> list[tuple[str, str, int, float, str]]:
+        """Pop the summaries whose interval has passed (all with ``force``); lock held."""
+        due = []
+        for (reason, key), state in self._pending.items():
+            since, n, detail = state
+            if n and (force or now - since >= self.interval_s):
+                due.append((reason, key, n, now - since, detail))
+                state[0], state[1] = now, 0
+        return due
+
+    def _report(self, due: list[tuple[str, str, int, float, str]]) -> None:
+        who = f"{self.name}: " if self.name else ""
+        for reason, key, n, span, detail in due:
+            log.warning("%s%d more drops of reason %r on key %r in the last %.0f s (latest: %s)",
+                        who, n, reason, key, span, detail or reason)  # fmt: skip
+
+    def flush(self) -> None:
+        """Log the summaries of every drop not reported yet (e.g. at exit)."""
+        with self._lock:
+            due = self._due(self._clock(), force=True)
+        self._report(due)
 
     def decode(self, payload: bytes, expect: type[M], key: str = "", **kwargs: Any) -> M | None:
         """:func:`decode`, but a malformed message is counted, logged and returned as None."""
@@ -553,3 +619,9 @@ class DropCounter:
         """Total number of dropped messages."""
         with self._lock:
             return sum(self._counts.values())
+
+    @property
+    def by_key(self) -> dict[tuple[str, str], int]:
+        """A copy of the drop counts by (reason, key) (keys past MAX_LOGGED_KEYS as ``"*"``)."""
+        with self._lock:
+            return dict(self._by_key)

@@ -11,24 +11,85 @@ Pitfalls handled here (DESIGN §2):
   here is declared with ``CongestionControl.BLOCK`` and ``Reliability.RELIABLE``;
 - a put before the subscriber is declared is lost: declare subscriptions first, then wait for
   the peers' liveliness tokens (:meth:`Bus.wait_for_tokens`) before the first put.
+
+Limits on what a peer can make this process hold (docs/security.md): zenoh drops a message
+larger than ``bus.config.ZENOH_MAX_MESSAGE_SIZE`` (and :meth:`Bus.put` refuses to send a payload
+above ``MAX_MESSAGE_BYTES``); each subscription queues at most :data:`MAX_QUEUED_SAMPLES`
+samples and :data:`MAX_QUEUED_BYTES` bytes, and drops (counted as ``overflow`` in
+:attr:`Bus.drops`, with the key) what arrives beyond, without blocking zenoh's callback thread.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 
 import zenoh
 
-from bus.config import client_config
+from bus.config import MAX_MESSAGE_BYTES, client_config, init_zenoh_log
+from bus.schemas import OVERFLOW, DropCounter
 
 log = logging.getLogger("bus")
 
 TokenCallback = Callable[[str, bool], None]
+
+MAX_QUEUED_SAMPLES = 4096
+"""Samples one subscription queues before it drops: over 3x the largest legitimate burst, the
+env server's N * C actions of one step on ``agent/*/action`` (N = 12 agents, C <= B = 100
+chunks: 1,200); an agent's subscriptions hold at most C observations of one step, one link
+message per activation and neighbour, and a few scale / control messages."""
+MAX_QUEUED_BYTES = 64 * 1024 * 1024
+"""Bytes one subscription queues before it drops: 16 messages of the largest size
+(MAX_MESSAGE_BYTES); legitimately a queue holds one step's observations (B rows) or a few
+LinkMsgs (480 KB at the paper's largest size)."""
+
+
+class _SampleQueue:
+    """A FIFO of ``(key, payload)`` bounded in samples and bytes; :meth:`offer` never blocks."""
+
+    def __init__(self, max_samples: int, max_bytes: int) -> None:
+        self.max_samples = max_samples
+        self.max_bytes = max_bytes
+        self._items: deque[tuple[str, bytes]] = deque()
+        self._bytes = 0
+        self._cond = threading.Condition()
+
+    def room(self, size: int) -> bool:
+        """Whether an item of ``size`` bytes would fit now."""
+        with self._cond:
+            return len(self._items) < self.max_samples and self._bytes + size <= self.max_bytes
+
+    def offer(self, item: tuple[str, bytes]) -> bool:
+        """Append ``item``; False (nothing kept) if it would exceed a bound."""
+        size = len(item[1])
+        with self._cond:
+            if len(self._items) >= self.max_samples or self._bytes + size > self.max_bytes:
+                return False
+            self._items.append(item)
+            self._bytes += size
+            self._cond.notify()
+        return True
+
+    def get(self, timeout: float | None) -> tuple[str, bytes] | None:
+        """The oldest item, waiting up to ``timeout`` s (None: forever, <= 0: poll)."""
+        with self._cond:
+            if timeout is not None and timeout <= 0:
+                ok = bool(self._items)
+            else:
+                ok = self._cond.wait_for(lambda: bool(self._items), timeout=timeout)
+            if not ok:
+                return None
+            item = self._items.popleft()
+            self._bytes -= len(item[1])
+            return item
+
+    def qsize(self) -> int:
+        with self._cond:
+            return len(self._items)
 
 
 class Bus:
@@ -40,14 +101,27 @@ class Bus:
     ...     got = bus.recv("matrpo/run/env/obs/0", timeout=1.0)
     """
 
-    def __init__(self, config: zenoh.Config, name: str = "bus") -> None:
+    def __init__(
+        self,
+        config: zenoh.Config,
+        name: str = "bus",
+        *,
+        drops: DropCounter | None = None,
+        max_queued: int = MAX_QUEUED_SAMPLES,
+        max_queued_bytes: int = MAX_QUEUED_BYTES,
+    ) -> None:
         self.name = name
+        self.drops = drops if drops is not None else DropCounter(name)
+        """Where samples a full subscription queue drops are counted (reason ``overflow``);
+        pass the process's own DropCounter to have them in its ``drops`` metric."""
+        self.max_queued = max_queued
+        self.max_queued_bytes = max_queued_bytes
         self._config = config
         self._session: zenoh.Session | None = None
         self._pid: int | None = None
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._queues: dict[str, queue.Queue[tuple[str, bytes]]] = {}
+        self._queues: dict[str, _SampleQueue] = {}
         self._subscribers: list[zenoh.Subscriber] = []
         self._tokens: dict[str, zenoh.LivelinessToken] = {}
         self._tracked: set[str] = set()
@@ -55,9 +129,11 @@ class Bus:
         self._live_cond = threading.Condition()
 
     @classmethod
-    def client(cls, connect: str, name: str = "bus", **auth: str) -> Bus:
+    def client(
+        cls, connect: str, name: str = "bus", *, drops: DropCounter | None = None, **auth: str
+    ) -> Bus:
         """A (not yet open) client bus connecting to the router at ``connect``."""
-        return cls(client_config(connect, **auth), name=name)
+        return cls(client_config(connect, **auth), name=name, drops=drops)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -70,6 +146,7 @@ class Bus:
         """
         if self._session is not None:
             raise RuntimeError(f"{self.name}: session already open")
+        init_zenoh_log()  # RUST_LOG, never at a level that prints this config's password
         deadline = time.monotonic() + retry_s
         while True:
             try:
@@ -103,6 +180,7 @@ class Bus:
         self._tracked.clear()
         self._live.clear()
         _quietly(session.close)
+        self.drops.flush()
         log.debug("%s: session closed", self.name)
 
     def __enter__(self) -> Bus:
@@ -143,20 +221,37 @@ class Bus:
             return pub
 
     def put(self, key: str, payload: bytes) -> None:
-        """Publish ``payload`` on ``key`` (blocks rather than drops under congestion)."""
+        """Publish ``payload`` on ``key`` (blocks rather than drops under congestion).
+
+        Raises ValueError for a payload above ``bus.config.MAX_MESSAGE_BYTES``, which every
+        receiver would drop silently.
+        """
+        if len(payload) > MAX_MESSAGE_BYTES:
+            raise ValueError(
+                f"{self.name}: {len(payload)} B on {key!r} is more than the bus carries "
+                f"(MAX_MESSAGE_BYTES = {MAX_MESSAGE_BYTES})"
+            )
         self.publisher(key).put(payload)
 
     # ------------------------------------------------------------------ subscribe
 
     def subscribe(self, key_expr: str) -> None:
-        """Subscribe to ``key_expr``; samples queue up for :meth:`recv` with the same string."""
+        """Subscribe to ``key_expr``; samples queue up for :meth:`recv` with the same string.
+
+        The queue is bounded (``max_queued`` samples, ``max_queued_bytes`` bytes): a sample
+        arriving at a full queue is dropped and counted in :attr:`drops` (``overflow``).
+        """
         with self._lock:
             if key_expr in self._queues:
                 return
-            q: queue.Queue[tuple[str, bytes]] = queue.Queue()
+            q = _SampleQueue(self.max_queued, self.max_queued_bytes)
+            drops, limit = self.drops, f"{self.max_queued} samples / {self.max_queued_bytes} B"
 
-            def on_sample(sample: zenoh.Sample) -> None:
-                q.put((str(sample.key_expr), sample.payload.to_bytes()))
+            def on_sample(sample: zenoh.Sample) -> None:  # on zenoh's thread: never block
+                key = str(sample.key_expr)
+                # no copy of a sample that cannot fit (room is re-checked by offer)
+                if not (q.room(len(sample.payload)) and q.offer((key, sample.payload.to_bytes()))):
+                    drops.count(OVERFLOW, key, f"{OVERFLOW}: queue of {key_expr!r} full ({limit})")
 
             sub = self.session.declare_subscriber(key_expr, on_sample)
             self._queues[key_expr] = q
@@ -170,12 +265,7 @@ class Bus:
         q = self._queues.get(key_expr)
         if q is None:
             raise KeyError(f"{self.name}: not subscribed to {key_expr!r}")
-        try:
-            if timeout is not None and timeout <= 0:
-                return q.get_nowait()
-            return q.get(timeout=timeout)
-        except queue.Empty:
-            return None
+        return q.get(timeout)
 
     def messages(
         self,

@@ -38,10 +38,14 @@ from bus import (
     alive_key,
     all_action_keys,
     all_alive_keys,
+    all_error_keys,
     ctl_key,
+    error_key,
+    error_source,
     obs_key,
 )
 from bus.access import credentials_from_env
+from bus.control import read_error
 from bus.schemas import SENDER, STALE, VALUE
 from env_server.batched import BatchedEnv, StepResult
 from run_contract.cli import DefaultsHelpFormatter
@@ -49,12 +53,13 @@ from run_contract.config import RunConfig
 from run_contract.plumbing import (
     ExitCode,
     StopFlag,
+    log_safe,
     on_stop_signals,
     setup_logging,
     signal_exit_code,
 )
 from run_contract.roles import agent_name
-from run_contract.rundir import truncate_jsonl
+from run_contract.rundir import open_private, private_dir, truncate_jsonl
 
 log = logging.getLogger("env_server")
 
@@ -120,7 +125,13 @@ class EnvServer:
     """The server loop over an open :class:`bus.Bus` (see the module docstring)."""
 
     def __init__(
-        self, cfg: RunConfig, run_dir: Path, bus: Bus, stop: StopFlag, start: int = 0
+        self,
+        cfg: RunConfig,
+        run_dir: Path,
+        bus: Bus,
+        stop: StopFlag,
+        start: int = 0,
+        drops: DropCounter | None = None,
     ) -> None:
         self.cfg = cfg
         self.first = start
@@ -133,7 +144,8 @@ class EnvServer:
         self.bc = cfg.chunk_episodes
         self.bus = bus
         self.stop = stop
-        self.drops = DropCounter("env_server")
+        # one counter with the bus's own (queue overflows), so the drop counts have them all
+        self.drops = DropCounter("env_server") if drops is None else drops
         self.out_dir = run_dir / "env_server"
         # chunk c holds copies c·B/C .. (c+1)·B/C − 1 of the one batch, with their own seeds
         self.envs = [
@@ -153,7 +165,7 @@ class EnvServer:
         if self.env.n_agents != self.n:
             raise ValueError(f"env has {self.env.n_agents} agents, config says {self.n}")
         self.action_sub = all_action_keys(self.run)
-        self.error_sub = ctl_key(self.run, "error")
+        self.error_sub = all_error_keys(self.run)
         self.peers = Peers(self._peer_keys())
         self.t0 = 0.0
         self.last_line: dict[str, Any] = {}
@@ -197,16 +209,14 @@ class EnvServer:
             raise Stopped(self.stop.signum or signal.SIGTERM)
 
     def _check_peer_errors(self) -> None:
-        """Raise RunFailure if a peer published ``ctl/error`` (malformed ones are drops)."""
+        """Raise RunFailure if a peer reported an error on its ``ctl/error/<source>`` key
+        (malformed ones, and ones naming another source, are drops)."""
         while (item := self.bus.recv(self.error_sub, timeout=0)) is not None:
-            key, payload = item
-            msg = self.drops.decode(payload, CtlMsg, key)
-            if msg is None or msg.source == SOURCE:
-                continue
-            if msg.op != "error":
-                self.drops.drop(DecodeError(VALUE, f"op {msg.op!r} on ctl/error"), key)
-                continue
-            raise RunFailure(f"{msg.source or 'a peer'} reported an error: {msg.body['reason']}")
+            if error_source(item[0]) == SOURCE:
+                continue  # our own report, echoed back
+            msg = read_error(self.drops, *item)
+            if msg is not None:
+                raise RunFailure(f"{msg.source} reported an error: {log_safe(msg.body['reason'])}")
 
     def _check_alive(self, k: int, t: int) -> None:
         lost = self.peers.lost()
@@ -387,12 +397,12 @@ class EnvServer:
 
     def loop(self) -> None:
         """Every iteration, one returns line and one ``ctl/done`` each."""
-        self.out_dir.mkdir(parents=True, exist_ok=True)
+        private_dir(self.out_dir)  # 0700, its files 0600: every agent's return is in them
         path = self.out_dir / "returns.jsonl"
         truncate_jsonl(path, self.first)
         # a resumed run's wall_s continues from the last recorded line
         self.t0 = time.monotonic() - self._recorded_wall_s(path)
-        with open(path, "a", encoding="utf-8") as out:
+        with open_private(path, "a", encoding="utf-8") as out:
             for k in range(self.first, self.cfg.iterations):
                 self.iteration(k, out)
                 line = self.last_line
@@ -413,7 +423,7 @@ class EnvServer:
         """Log the failure and tell every process on ``ctl/error``."""
         log.error("%s", reason)
         try:
-            self.bus.put(self.error_sub, CtlMsg.error(reason, SOURCE).encode())
+            self.bus.put(error_key(self.run, SOURCE), CtlMsg.error(reason, SOURCE).encode())
         except Exception as exc:  # the session may be gone; the exit code still tells
             log.debug("could not publish the error: %s", exc)
 
@@ -474,7 +484,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return ExitCode.FAILURE
     log.info("resolved config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
-    bus = Bus.client(args.connect, name="env_server", **credentials_from_env())
+    drops = DropCounter("env_server")
+    bus = Bus.client(args.connect, name="env_server", drops=drops, **credentials_from_env())
     try:
         bus.open(retry_s=min(10.0, cfg.start_timeout_s))
     except Exception as exc:
@@ -482,7 +493,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return ExitCode.FAILURE
     server = None
     try:
-        server = EnvServer(cfg, args.run_dir, bus, stop, start=max(0, args.resume_from))
+        server = EnvServer(
+            cfg, args.run_dir, bus, stop, start=max(0, args.resume_from), drops=drops
+        )
         code = server.run_all()
     except ValueError as exc:
         log.error("bad configuration: %s", exc)

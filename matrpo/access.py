@@ -39,6 +39,7 @@ from bus.access import (
     write_dictionary,
     write_user_credentials,
 )
+from bus.config import transport_limits
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import RunConfig
 from topology import Graph, build
@@ -68,11 +69,13 @@ def write_run_access(cfg: RunConfig, directory: Path) -> tuple[Path, Path]:
 
 def zenohd_config(cfg: RunConfig, listen: str, dictionary_file: str) -> dict:
     """A full zenohd router config for the run (the same schema as the Python router's)."""
+    sections = access_sections(cfg.run_id, run_graph(cfg), cfg.mode, dictionary_file)
+    sections["transport"].update(transport_limits())  # message-size cap, no shared memory
     return {
         "mode": "router",
         "listen": {"endpoints": [listen]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        **access_sections(cfg.run_id, run_graph(cfg), cfg.mode, dictionary_file),
+        **sections,
     }
 
 

@@ -12,9 +12,14 @@ everything on Ctrl-C, on a failed process or after ``--timeout-s``, and on succe
 completed (``run_contract.rundir``); the continuation computes what the uninterrupted run
 would have.
 
-With ``--write-config`` it only resolves and writes ``<run-dir>/config.json`` and exits 0:
-the first step of a run whose processes are started one by one elsewhere (docker-compose.yml's
-``config`` service, or one process per host), each of them given ``--config`` that file.
+With ``--write-config [FILE]`` it only resolves and writes ``<run-dir>/config.json`` (or FILE)
+and creates each process's private folder ``<run-dir>/<name>/`` (0700), then exits 0: the first
+step of a run whose processes are started one by one elsewhere (docker-compose.yml's ``config``
+service, which mounts each folder into its own container, or one process per host), each of
+them given ``--config`` that file.
+
+Every process's folder and the logs are private to the user running the run (0700 folders,
+0600 files, ``run_contract.rundir.private_dir``); config.json and the plot stay readable.
 
 The embedded router authenticates every process with its own user name and a fresh random
 password and enforces an access policy generated from the topology (``bus.access``; README,
@@ -66,7 +71,7 @@ from run_contract.config import (
     paper_update,
 )
 from run_contract.plumbing import LOG_FORMAT, ExitCode, on_stop_signals, signal_exit_code
-from run_contract.rundir import resume_point, truncate_jsonl
+from run_contract.rundir import open_private, private_dir, resume_point, truncate_jsonl
 
 log = logging.getLogger("matrpo.launcher")
 
@@ -186,8 +191,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--log-level", default="INFO", help="python log level of every process's "
                    "log file "
                    "(default: %(default)s)")  # fmt: skip
-    g.add_argument("--write-config", action="store_true", help="only write <run-dir>/config.json "
-                   "and exit (start the processes yourself, e.g. docker-compose)")  # fmt: skip
+    g.add_argument("--write-config", nargs="?", const="", default=None, metavar="FILE",
+                   help="only write the config (to FILE, default <run-dir>/config.json) and "
+                   "each process's private folder <run-dir>/<name>/, and exit (start the "
+                   "processes yourself, e.g. docker-compose)")  # fmt: skip
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("-v", "--verbose", action="store_true", help="print every log line of the "
                    "launcher on the terminal too, not only warnings and errors")  # fmt: skip
@@ -302,8 +309,8 @@ class Child:
     _log: IO[bytes] | None = field(default=None, repr=False)
 
     def start(self) -> None:
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed in close_log()
+        private_dir(self.log_path.parent)
+        self._log = open_private(self.log_path, "ab")  # 0600; closed in close_log()
         env = dict(os.environ, PYTHONUNBUFFERED="1", **self.extra_env)
         self.proc = subprocess.Popen(
             self.cmd,
@@ -591,8 +598,9 @@ CONSOLE_FORMAT = "matrpo-run: %(levelname)s %(message)s"
 def _setup_logging(level: str, run_dir: Path, verbose: bool) -> None:
     """``--log-level`` to <run-dir>/logs/launcher.log; to the terminal only warnings and errors
     (all of ``level`` with ``--verbose``), which :func:`main` routes through the progress bar."""
-    (run_dir / "logs").mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(run_dir / "logs" / "launcher.log")
+    path = private_dir(run_dir / "logs") / "launcher.log"
+    open_private(path, "ab").close()  # created (or made) 0600 before the handler appends to it
+    handler = logging.FileHandler(path)
     handler.setFormatter(logging.Formatter(LOG_FORMAT))
     logging.getLogger("matrpo").addHandler(handler)
     console = logging.StreamHandler()
@@ -696,9 +704,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.credentials and not args.connect:
         parser.error("--credentials is for an external router (--connect)")
     args.run_dir.mkdir(parents=True, exist_ok=True)
-    if args.write_config:
-        path = args.run_dir.resolve() / "config.json"
+    if args.write_config is not None:
+        path = Path(args.write_config or args.run_dir / "config.json").resolve()
         cfg.save(path)
+        # the folders exist before any process starts: docker mounts each as a volume subpath
+        for name in ("env_server", *cfg.learner_names()):
+            private_dir(args.run_dir / name)
         tqdm.write(f"matrpo-run: wrote {path} (key prefix matrpo/{cfg.run_id}/, "
                    f"{cfg.agents} agents, mode {cfg.mode})", file=sys.stdout)  # fmt: skip
         return ExitCode.OK

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agent_node.agent import Agent
+from agent_node.agent import Agent, CheckpointError, load_checkpoint
 from agent_node.policy import head_logits
 from agent_node.steps import learner_input, make_learners
 from env_server import BatchedEnv, save_gif
@@ -62,7 +62,13 @@ def load_team(run_dir: Path) -> tuple[RunConfig, list[Agent]]:
         path = checkpoint_path(run_dir, cfg, agent.q)
         if not path.exists():
             raise FileNotFoundError(f"checkpoint {path} not found")
-        agent.load_state_dict(torch.load(path, weights_only=False))
+        state = load_checkpoint(path)  # data only (weights_only=True): no pickled code runs
+        try:
+            agent.load_state_dict(state)
+        except (KeyError, RuntimeError, TypeError, ValueError) as err:
+            raise CheckpointError(
+                f"checkpoint {path} does not fit the run's learner: {err}"
+            ) from err
         log.info("loaded %s (trained for %d iterations)", path, agent.iteration)
     return cfg, agents
 

@@ -15,7 +15,7 @@ from typing import Any
 
 from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
 from run_contract.roles import Mode
-from run_contract.rundir import atomic_write
+from run_contract.rundir import PUBLIC_FILE, atomic_write
 
 TASKS = ("navigation", "treasure")
 """the paper's two tasks (env_server builds them)."""
@@ -202,8 +202,9 @@ class RunConfig:
         return cls(**data)
 
     def save(self, path: Path) -> None:
-        """Write atomically as JSON."""
-        atomic_write(path, json.dumps(self.to_dict(), indent=2, sort_keys=True).encode())
+        """Write atomically as JSON, readable by every process (it holds no private data)."""
+        text = json.dumps(self.to_dict(), indent=2, sort_keys=True).encode()
+        atomic_write(path, text, mode=PUBLIC_FILE)
 
     @classmethod
     def load(cls, path: Path) -> RunConfig:

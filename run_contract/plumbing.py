@@ -41,6 +41,18 @@ class ExitCode(IntEnum):
     PEER_FAILURE = 3
 
 
+REASON_LIMIT = 200
+"""characters of a peer's error reason that reach a log line (the rest is cut and counted)."""
+
+
+def log_safe(text: object, limit: int = REASON_LIMIT) -> str:
+    """``text`` as one printable log line of at most about ``limit`` characters: control
+    characters (newlines, escapes) shown escaped, so a peer's words can never forge a line."""
+    value = str(text)
+    shown = "".join(c if c.isprintable() else repr(c)[1:-1] for c in value[:limit])
+    return shown if len(value) <= limit else f"{shown}... [{len(value) - limit} more characters]"
+
+
 def signal_exit_code(signum: int) -> int:
     """The exit code of a process stopped by signal ``signum``: 128 + signum."""
     return 128 + signum

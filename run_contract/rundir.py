@@ -17,6 +17,12 @@ one, and the newest iteration every learner has is always among each learner's l
 ``matrpo-run --resume`` restarts every process at :func:`resume_point`, the last iteration that
 every learner has a checkpoint of and the env server has a returns line for. No torch here:
 the launcher imports this module and must start fast.
+
+Each process's folder (``agent_<q>/``, ``central/``, ``env_server/``, the launcher's ``logs/``)
+is private to the user running it: :func:`private_dir` makes it 0700 (and everything already in
+it 0700 / 0600, whatever an earlier run left), and every file written here is created 0600
+(:func:`atomic_write`, :func:`open_private`); only ``config.json`` is written readable
+(``mode=PUBLIC_FILE``), as it holds no private data.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import os
 import re
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO, BinaryIO
 
 log = logging.getLogger("run_contract.rundir")
 
@@ -38,6 +44,45 @@ CHECKPOINT_DIR = "checkpoints"
 LATEST = "checkpoint.pt"
 _NAME = re.compile(r"iteration_(\d+)\.pt")
 _TMP = ".tmp"
+PRIVATE_DIR = 0o700
+"""the mode of a process's own folder (and of its subfolders)."""
+PRIVATE_FILE = 0o600
+"""the mode of every file a process writes in its folder (checkpoints, JSON lines, logs)."""
+PUBLIC_FILE = 0o644
+"""the mode of a file every process (and user) may read: config.json (less a umask)."""
+
+
+def private_dir(path: Path) -> Path:
+    """Create directory ``path`` (and missing parents) and make it private: ``path`` and every
+    directory in it 0700, every file in it 0600, also what an earlier run left with wider modes
+    (symbolic links are neither followed nor changed). Returns ``path``."""
+    path = Path(path)
+    path.mkdir(mode=PRIVATE_DIR, parents=True, exist_ok=True)
+    os.chmod(path, PRIVATE_DIR)
+    for root, dirs, files in os.walk(path):
+        for name in dirs:
+            if not os.path.islink(os.path.join(root, name)):
+                os.chmod(os.path.join(root, name), PRIVATE_DIR)
+        for name in files:
+            if not os.path.islink(os.path.join(root, name)):
+                os.chmod(os.path.join(root, name), PRIVATE_FILE)
+    return path
+
+
+def open_private(path: Path, mode: str = "a", encoding: str | None = None) -> IO:
+    """Open ``path`` for writing (``mode`` "a"/"w", text or with "b" binary) as a 0600 file:
+    created 0600 if new, made 0600 if it exists (a symbolic link there is refused, not
+    followed)."""
+    if mode.replace("b", "") not in ("a", "w"):
+        raise ValueError(f"open_private: mode {mode!r} is not a write mode")
+    flags = os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | (os.O_APPEND if "a" in mode else os.O_TRUNC)
+    fd = os.open(path, flags, PRIVATE_FILE)
+    try:
+        os.fchmod(fd, PRIVATE_FILE)
+        return os.fdopen(fd, mode, encoding=encoding)
+    except BaseException:
+        os.close(fd)
+        raise
 
 
 def checkpoint_path(out_dir: Path, iteration: int) -> Path:
@@ -50,16 +95,25 @@ def temp_path(path: Path) -> Path:
     return path.with_name(f"{path.name}{_TMP}{os.getpid()}")
 
 
-def atomic_write(path: Path, data: bytes | Callable[[BinaryIO], object]) -> None:
+def atomic_write(
+    path: Path, data: bytes | Callable[[BinaryIO], object], mode: int = PRIVATE_FILE
+) -> None:
     """Write ``data`` (bytes, or a function that writes to the open file) to ``path`` so that
     ``path`` is never half-written: to :func:`temp_path` in the same directory, fsynced, then
     renamed over ``path``. A failure removes the temporary and re-raises; a kill mid-write
-    leaves at most the temporary, which :func:`prepare_learner_dir` removes."""
+    leaves at most the temporary, which :func:`prepare_learner_dir` removes.
+
+    The file is created with ``mode``: :data:`PRIVATE_FILE` (0600, exactly) unless the caller
+    asks for :data:`PUBLIC_FILE`; a missing parent directory of a private file is created 0700."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    private = not mode & 0o077
+    path.parent.mkdir(mode=PRIVATE_DIR if private else 0o777, parents=True, exist_ok=True)
     tmp = temp_path(path)
     try:
-        with open(tmp, "wb") as f:
+        flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW
+        with os.fdopen(os.open(tmp, flags, mode), "wb") as f:
+            if private:
+                os.fchmod(f.fileno(), mode)
             if isinstance(data, bytes):
                 f.write(data)
             else:
@@ -146,9 +200,10 @@ def truncate_jsonl(path: Path, iteration: int) -> int:
 
 
 def prepare_learner_dir(out_dir: Path, iteration: int) -> None:
-    """Before (re)starting a learner at ``iteration``: drop leftover temporaries, checkpoints of
-    later iterations (an abandoned continuation) and metrics lines of iterations >= it."""
-    out_dir = Path(out_dir)
+    """Before (re)starting a learner at ``iteration``: make its folder private
+    (:func:`private_dir`), drop leftover temporaries, checkpoints of later iterations (an
+    abandoned continuation) and metrics lines of iterations >= it."""
+    out_dir = private_dir(out_dir)
     folder = out_dir / CHECKPOINT_DIR
     for parent in (out_dir, folder):
         if parent.is_dir():
@@ -171,9 +226,10 @@ def link_latest(source: Path, latest: Path) -> None:
     tmp = temp_path(latest)
     tmp.unlink(missing_ok=True)
     try:
-        os.link(source, tmp)
+        os.link(source, tmp)  # the same inode: the source's mode (0600)
     except OSError:
-        tmp.write_bytes(Path(source).read_bytes())
+        with open_private(tmp, "wb") as f:
+            f.write(Path(source).read_bytes())
     os.replace(tmp, latest)
 
 

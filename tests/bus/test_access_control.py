@@ -16,7 +16,17 @@ import zenoh
 from bus_procs import kill, start_router
 from packaging.version import Version
 
-from bus import Bus, action_key, alive_key, all_action_keys, all_alive_keys, obs_key
+from bus import (
+    Bus,
+    CtlMsg,
+    action_key,
+    alive_key,
+    all_action_keys,
+    all_alive_keys,
+    all_error_keys,
+    error_key,
+    obs_key,
+)
 from bus.access import (
     CREDENTIALS_ENV,
     PASSWORDS_FILE,
@@ -70,8 +80,9 @@ def test_ring_of_4_agent_gets_exactly_its_links_keys():
         assert links["subscribe"] == hears, q
         assert links["receive"] == hears, q
         left = (q - 1) % 4
-        expected_put = {f"{p}/agent/{q}/action", f"{p}/ctl/error", f"{p}/scale/{q}", *sends}
-        expected_sub = {f"{p}/env/obs/{q}", f"{p}/ctl/error", f"{p}/scale/{left}", *hears}
+        own_error = f"{p}/ctl/error/agent_{q}"  # its own error key only
+        expected_put = {f"{p}/agent/{q}/action", own_error, f"{p}/scale/{q}", *sends}
+        expected_sub = {f"{p}/env/obs/{q}", f"{p}/ctl/error/*", f"{p}/scale/{left}", *hears}
         if q == 0:
             expected_put.add(f"{p}/scale/total")
         else:
@@ -94,10 +105,11 @@ def test_env_server_and_baselines():
     env = _rules(acl, "env_server")
     assert env["put"] == {f"{p}/env/obs/{q}" for q in range(3)} | {
         f"{p}/ctl/done",
-        f"{p}/ctl/error",
+        f"{p}/ctl/error/env",
     }
-    assert env["subscribe"] == {f"{p}/agent/*/action", f"{p}/ctl/error"}
-    assert env["receive"] == {f"{p}/agent/{q}/action" for q in range(3)} | {f"{p}/ctl/error"}
+    assert env["subscribe"] == {f"{p}/agent/*/action", f"{p}/ctl/error/*"}
+    errors = {f"{p}/ctl/error/{s}" for s in ("env", "agent_0", "agent_1", "agent_2")}
+    assert env["receive"] == {f"{p}/agent/{q}/action" for q in range(3)} | errors
     assert env["see-tokens"] == {f"{p}/alive/agent/{q}" for q in range(3)}
     # a publisher must learn of the wildcard subscription of the env server
     assert f"{p}/agent/*/action" in _rules(acl, "agent_1")["learn-subscribers"]
@@ -106,7 +118,7 @@ def test_env_server_and_baselines():
     central = access_control(RUN, ring(3), "centralized")
     assert [s["id"] for s in central["subjects"]] == ["env_server", "central"]
     rules = _rules(central, "central")
-    assert rules["put"] == {f"{p}/agent/{q}/action" for q in range(3)} | {f"{p}/ctl/error"}
+    assert rules["put"] == {f"{p}/agent/{q}/action" for q in range(3)} | {f"{p}/ctl/error/central"}
     assert _rules(central, "env_server")["watch"] == {f"{p}/alive/central/*"}
 
 
@@ -294,6 +306,34 @@ def test_agent_cannot_forge_another_agents_action_or_token(acl_router):
             payloads.append(got[1])
         assert payloads == [b"late%d" % i for i in range(5)]
         assert seen == [(alive_key(RUN, "agent", 0), True)]
+
+
+def test_agent_can_report_an_error_only_in_its_own_name(acl_router):
+    """agent_1's credentials: its own error key reaches the env server and agent_0 (positive
+    control); agent_2's and the env server's error keys never do, so it cannot stop the run
+    in anyone else's name."""
+    endpoint, creds = acl_router
+    errors = all_error_keys(RUN)
+    with (
+        _client(endpoint, creds, "agent_1") as a1,
+        _client(endpoint, creds, "agent_0") as a0,
+        _client(endpoint, creds, "env_server") as env,
+    ):
+        for rx in (env, a0):
+            rx.subscribe(errors)
+        for other in ("agent_2", "env"):  # declared before the subscriptions' probes finish
+            a1.publisher(error_key(RUN, other))
+        deliver(a1, error_key(RUN, "agent_1"), env, errors)
+        while a0.recv(errors, timeout=0.5) is not None:  # a0 got the positive control too
+            pass
+        while env.recv(errors, timeout=0) is not None:
+            pass
+        for _ in range(5):
+            a1.put(error_key(RUN, "agent_2"), CtlMsg.error("disk full", "agent_2").encode())
+            a1.put(error_key(RUN, "env"), CtlMsg.error("disk full", "env").encode())
+        time.sleep(0.5)  # time for the forged ones to arrive, if they could
+        assert env.pending(errors) == 0
+        assert a0.pending(errors) == 0
 
 
 @pytest.mark.parametrize(

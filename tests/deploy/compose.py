@@ -13,9 +13,13 @@ service into one process:
   that no listener has;
 - paths under a volume's mount point, in the command or the environment, go to a host
   directory (a temporary directory for a named volume, its subdirectory for a long-syntax
-  ``volume: {subpath: ...}`` mount, the repository file for a bind mount); any other absolute
-  path is an error, and, as with Docker, a process whose mount source does not exist when it
-  starts (a subpath no one-shot step wrote) is not started.
+  ``volume: {subpath: ...}`` mount, the repository file for a bind mount); a directory of the
+  image that only holds mount points (``--run-dir /matrpo/run`` of a client that mounts just
+  ``/matrpo/run/agent_0``) goes to a per-service directory of ``plan(image_dir=...)`` holding a
+  symbolic link for each of those mount points and nothing else, so the process sees there
+  what its container would; any other absolute path is an error, and, as with Docker, a
+  process whose mount source does not exist when it starts (a subpath no one-shot step wrote)
+  is not started.
 
 Files written by one service for another (the ``access`` step's router config, which names the
 router's password dictionary by path) need no extra translation: the compose file mounts them
@@ -186,6 +190,8 @@ class Process:
     """container ports it listens on."""
     mounts: dict[str, Path] = field(default_factory=dict)
     """{container path: host path}; like Docker, each must exist when the process starts."""
+    links: dict[Path, Path] = field(default_factory=dict)
+    """{link in the service's image directory: host path of the mount point it stands for}."""
 
 
 def _mount_entry(entry: Any) -> tuple[str, str, str]:
@@ -209,7 +215,11 @@ def _mounts(service: dict, volumes: dict, compose_dir: Path, volume_dirs: dict) 
     out = {}
     for entry in service.get("volumes") or []:
         source, target, subpath = _mount_entry(entry)
-        if source.startswith((".", "/", "~")):
+        is_path = source.startswith((".", "/", "~"))
+        if (kind_of(entry) == "bind") != is_path:
+            # Compose: a bind mounts a path, a volume mount names a declared volume
+            raise ComposeError(f"volume entry {entry!r}: a {kind_of(entry)} mount of {source!r}")
+        if is_path:
             host = (compose_dir / source).resolve()
             if not host.exists():
                 raise ComposeError(f"bind mount source {source} does not exist")
@@ -220,6 +230,13 @@ def _mounts(service: dict, volumes: dict, compose_dir: Path, volume_dirs: dict) 
             raise ComposeError(f"volume {source!r} is not declared under top-level volumes")
         out[target.rstrip("/")] = host
     return out
+
+
+def kind_of(entry: Any) -> str:
+    """``volume`` or ``bind`` (the short syntax's kind follows from its source)."""
+    if isinstance(entry, dict):
+        return str(entry.get("type"))
+    return "bind" if str(entry).startswith((".", "/", "~")) else "volume"
 
 
 def mounts_of(compose: dict, name: str, volume_dirs: Mapping[str, Path], compose_dir: Path = ROOT
@@ -234,10 +251,22 @@ def host_path(path: str, mounts: Mapping[str, Path]) -> str:
     return _translate_path(path, dict(mounts), "path")
 
 
-def _translate_path(arg: str, mounts: dict[str, Path], where: str) -> str:
+def _translate_path(
+    arg: str,
+    mounts: dict[str, Path],
+    where: str,
+    image: Path | None = None,
+    links: dict[Path, Path] | None = None,
+) -> str:
     for target in sorted(mounts, key=len, reverse=True):
         if arg == target or arg.startswith(target + "/"):
             return str(mounts[target]) + arg[len(target) :]
+    below = [t for t in mounts if t.startswith(arg.rstrip("/") + "/")]
+    if image is not None and below:
+        # an image directory holding mount points: the service's own copy, links to the mounts
+        if links is not None:
+            links.update({image / t.lstrip("/"): mounts[t] for t in below})
+        return str(image / arg.lstrip("/"))
     raise ComposeError(f"{where}: path {arg} is on no volume of the service")
 
 
@@ -249,11 +278,13 @@ def plan(
     volume_dirs: Mapping[str, Path],
     compose_dir: Path = ROOT,
     python: str = sys.executable,
+    image_dir: Path | None = None,
 ) -> list[Process]:
     """Every service as a Process, in start order.
 
     ``host_of(service)`` is the address the test runs the service at; ``port_of(service, p)``
-    the port that stands for container port ``p`` of that service.
+    the port that stands for container port ``p`` of that service; ``image_dir / <service>``
+    stands for the service's image directories that hold only mount points (none: an error).
     """
     services: dict[str, dict] = compose["services"]
     volumes = compose.get("volumes") or {}
@@ -281,6 +312,8 @@ def plan(
     for name in start_order(services):
         svc = services[name]
         mounts = _mounts(svc, volumes, compose_dir, dict(volume_dirs))
+        image = image_dir / name if image_dir is not None else None
+        links: dict[Path, Path] = {}
         argv = []
         for arg in command_of(svc):
             m = ENDPOINT.fullmatch(arg)
@@ -298,7 +331,7 @@ def plan(
                 else:
                     raise ComposeError(f"{name}: endpoint {arg} names no service")
             elif arg.startswith("/"):
-                arg = _translate_path(arg, mounts, name)
+                arg = _translate_path(arg, mounts, name, image, links)
             argv.append(arg)
         if is_router(svc):
             argv = [python, "-m", "bus.router", *argv]
@@ -323,6 +356,7 @@ def plan(
                 host=host_of(name),
                 listens=listens.get(name, []),
                 mounts=mounts,
+                links=links,
             )
         )
     return processes
@@ -344,6 +378,10 @@ def start(
     missing = [str(h) for h in p.mounts.values() if not h.exists()]
     if missing:
         raise ComposeError(f"{p.name}: mount sources missing at start: {missing}")
+    for link, target in p.links.items():  # the mount points of its image directories
+        link.parent.mkdir(parents=True, exist_ok=True)
+        if not link.is_symlink():
+            link.symlink_to(target, target_is_directory=True)
     env0 = dict(base_env if base_env is not None else os.environ)
     with open(log, "wb") as out:
         return subprocess.Popen(
@@ -448,7 +486,7 @@ def agent_services(compose_data: dict) -> dict[str, int]:
 def check_short_training(run_dir: Path, compose_data: dict) -> None:
     """The run directory holds the SHORT training of every agent service, and its agents'
     parameters are those of the in-process reference run of the same config."""
-    cfg = RunConfig.load(run_dir / "config.json")
+    cfg = RunConfig.load(run_dir / "public" / "config.json")
     # the compose variables reached the config step
     assert (cfg.run_id, cfg.iterations, cfg.episodes, cfg.steps, cfg.seed) == (
         "compose-test", 2, 4, 20, 5
@@ -462,7 +500,7 @@ def check_short_training(run_dir: Path, compose_data: dict) -> None:
     for q in range(cfg.agents):
         metrics = (run_dir / f"agent_{q}" / "metrics.jsonl").read_text().splitlines()
         assert len(metrics) == 2, q
-        state = torch.load(run_dir / f"agent_{q}" / "checkpoint.pt", weights_only=False)
+        state = torch.load(run_dir / f"agent_{q}" / "checkpoint.pt", weights_only=True)
         assert state["iteration"] == 2
         theta = torch.cat([t.reshape(-1) for t in state["policy"].values()])
         assert torch.allclose(theta, reference[q].theta, atol=1e-5, rtol=0), q

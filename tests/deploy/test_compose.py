@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import json
 import re
+import stat
 import subprocess
 import sys
 import time
@@ -26,7 +27,6 @@ from .test_lock import DEV as DEV_LOCK
 from .test_lock import pins
 
 RUN_TIMEOUT_S = 180.0
-RUN_MOUNT = "/matrpo/run"
 CLIENTS = ("env_server", "agent_0", "agent_1", "agent_2")
 
 
@@ -40,7 +40,11 @@ def local_plan(data, tmp_path):
     for d in volume_dirs.values():
         d.mkdir()
     processes = compose.plan(
-        data, host_of=lambda _name: "127.0.0.1", port_of=port_of, volume_dirs=volume_dirs
+        data,
+        host_of=lambda _name: "127.0.0.1",
+        port_of=port_of,
+        volume_dirs=volume_dirs,
+        image_dir=tmp_path / "images",
     )
     return processes, volume_dirs
 
@@ -64,6 +68,14 @@ def test_compose_services_run_as_local_processes_and_train(tmp_path):
         assert all(outcome.codes[p.name] == 0 for p in processes), outcome.report()
         assert len(agent_services(data)) == 3
         check_short_training(volume_dirs["run"], data)
+        # every process's folder is private: 0700, its files 0600 (config.json readable)
+        for name in CLIENTS:
+            folder = volume_dirs["run"] / name
+            assert stat.S_IMODE(folder.stat().st_mode) == 0o700, name
+            files = [f for f in folder.rglob("*") if f.is_file()]
+            assert files and {stat.S_IMODE(f.stat().st_mode) for f in files} == {0o600}, name
+        config_mode = (volume_dirs["run"] / "public" / "config.json").stat().st_mode
+        assert stat.S_IMODE(config_mode) & 0o444 == 0o444
         # the training went through a router enforcing authentication and the policy
         router_log = outcome.logs["zenohd"].read_text()
         assert "access control on (default deny" in router_log, router_log
@@ -174,22 +186,66 @@ def test_defaults_give_a_plan_without_variables(tmp_path):
     assert config.argv[config.argv.index("--iterations") + 1] == "20"
 
 
-def test_run_volume_variable_binds_a_host_directory(tmp_path):
-    host_dir = tmp_path / "outputs"
-    host_dir.mkdir()
-    data = compose.load(variables={"MATRPO_RUN_VOLUME": str(host_dir)})
-    processes, _ = local_plan(data, tmp_path)
-    agent = next(p for p in processes if p.name == "agent_1")
-    assert agent.argv[agent.argv.index("--run-dir") + 1] == str(host_dir)
+def test_each_container_sees_only_its_own_run_folder(tmp_path):
+    """Of the run volume, the env server and each agent mount only their own folder
+    (read-write) and public/ (read-only, config.json): no client mounts another's folder, the
+    volume's root or anything that holds another's; the config step writes config.json to
+    public/ and creates every folder (a subpath must exist when its container starts)."""
+    data = compose.load(variables={})
+    volume_dirs = {name: tmp_path / name for name in data["volumes"]}
+    run = volume_dirs["run"]
+    config_cmd = compose.command_of(data["services"]["config"])
+    config_mounts = compose.mounts_of(data, "config", volume_dirs)
+    written = config_cmd[config_cmd.index("--write-config") + 1]
+    assert compose.host_path(written, config_mounts) == str(run / "public" / "config.json")
+    clients = ["env_server", *sorted(agent_services(data))]
+    for name in [*clients, "access"]:
+        svc = data["services"][name]
+        mounts = compose.mounts_of(data, name, volume_dirs)
+        cmd = compose.command_of(svc)
+        config = cmd[cmd.index("--config") + 1]
+        assert compose.host_path(config, mounts) == str(run / "public" / "config.json"), name
+        own = {run / "public"} | ({run / name} if name in clients else set())
+        under_run = {h for h in mounts.values() if h.is_relative_to(run)}
+        assert under_run == own, (name, mounts)
+        for entry in svc["volumes"]:
+            if isinstance(entry, dict) and entry["source"] == "run":
+                public = entry["volume"]["subpath"] == "public"
+                assert bool(entry.get("read_only")) == public, (name, entry)
+    for name in clients:  # where the process writes is its own folder
+        mounts = compose.mounts_of(data, name, volume_dirs)
+        cmd = compose.command_of(data["services"][name])
+        inside = f"{cmd[cmd.index('--run-dir') + 1]}/{name}/checkpoint.pt"
+        assert compose.host_path(inside, mounts) == str(run / name / "checkpoint.pt"), name
+    # in the harness the run dir is the service's image directory: links to its mounts only
+    (tmp_path / "plan").mkdir()
+    processes, volume_dirs = local_plan(compose.load(variables={}), tmp_path / "plan")
+    for p in processes:
+        if p.name in clients:
+            assert sorted(p.links.values()) == [volume_dirs["run"] / p.name], p.links
+
+
+def test_config_step_creates_every_folder_private(tmp_path):
+    data = compose.load(variables=SHORT)
+    processes, volume_dirs = local_plan(data, tmp_path)
+    config = next(p for p in processes if p.name == "config")
+    outcome = compose.run([config], tmp_path / "logs", timeout_s=60)
+    assert outcome.codes == {"config": 0}, outcome.report()
+    run = volume_dirs["run"]
+    names = ["env_server", *sorted(agent_services(data))]
+    assert sorted(p.name for p in run.iterdir()) == sorted(["public", *names])
+    for name in names:
+        assert stat.S_IMODE((run / name).stat().st_mode) == 0o700, name
+    assert stat.S_IMODE((run / "public" / "config.json").stat().st_mode) & 0o444 == 0o444
 
 
 def test_environment_paths_on_a_volume_are_translated(tmp_path):
     def edit(services):
-        services["agent_0"]["environment"] = {"MATRPO_CREDENTIALS": "/matrpo/run/agent_0.json"}
+        services["agent_0"]["environment"] = {"MATRPO_CREDENTIALS": "/matrpo/run/agent_0/a.json"}
 
     processes, volume_dirs = local_plan(_mutated(edit), tmp_path)
     agent = next(p for p in processes if p.name == "agent_0")
-    assert agent.env["MATRPO_CREDENTIALS"] == str(volume_dirs["run"] / "agent_0.json")
+    assert agent.env["MATRPO_CREDENTIALS"] == str(volume_dirs["run"] / "agent_0" / "a.json")
 
 
 @pytest.mark.slow
@@ -271,6 +327,15 @@ def _replace(cmd, old, new):
         ),
         # an undeclared volume
         (lambda s: s["agent_2"].update(volumes=["other:/matrpo/run"]), "not declared"),
+        # a volume mount of a host path (Compose wants a declared volume there)
+        (lambda s: s["agent_2"]["volumes"][1].update(source="/tmp/run"), "volume mount of"),
+        # a file of another agent's folder: agent_1 mounts only its own
+        (
+            lambda s: s["agent_1"]["environment"].update(
+                MATRPO_CREDENTIALS="/matrpo/run/agent_0/checkpoint.pt"
+            ),
+            "on no volume",
+        ),
         # a subpath escaping its volume
         (lambda s: s["agent_1"]["volumes"][1]["volume"].update(subpath="../run"), "subpath"),
         # the credentials file on a path the service does not mount
@@ -295,11 +360,13 @@ def test_a_subpath_nobody_wrote_fails_at_start(tmp_path):
 
     processes, volume_dirs = local_plan(_mutated(edit), tmp_path)
     agent = next(p for p in processes if p.name == "agent_0")
-    (volume_dirs["access"] / "agent_0").mkdir()  # what the access step writes for agent_0
+    # what the config and access steps write for agent_0
+    for folder in ("run/public", "access/agent_0"):
+        (tmp_path / f"volume-{folder}").mkdir(parents=True)
     with pytest.raises(ComposeError, match="mount sources missing"):
         compose.start(agent, tmp_path / "agent_0.log")
-    agent.mounts.pop("/matrpo/access/agent_0")  # the control: the rest of its mounts exist
-    assert all(h.exists() for h in agent.mounts.values())
+    assert agent.mounts.pop("/matrpo/run/agent_0") == volume_dirs["run"] / "agent_9"
+    assert all(h.exists() for h in agent.mounts.values())  # the control: the rest exist
 
 
 def test_wrong_flag_fails_its_process(tmp_path):
@@ -314,10 +381,12 @@ def test_wrong_flag_fails_its_process(tmp_path):
 
     processes, volume_dirs = local_plan(_mutated(edit), tmp_path)
     keep = [p for p in processes if p.name in ("zenohd", "env_server")]
-    # the access step does not run: its (empty) directories let the mounts exist, and both
-    # programs stop at their command line before reading any file
+    # the config and access steps do not run: their (empty) directories let the mounts exist,
+    # and both programs stop at their command line before reading any file
     for name in ("router", "env_server"):
         (volume_dirs["access"] / name).mkdir()
+    for name in ("public", "env_server"):
+        (volume_dirs["run"] / name).mkdir()
     for p in keep:
         p.one_shot = False
         p.daemon = False
@@ -345,7 +414,9 @@ def test_dockerfile_installs_cpu_torch_then_the_lock_then_the_project():
     for name, svc in data["services"].items():
         if "build" in svc:
             assert svc["build"]["dockerfile"] == "Dockerfile", name
-            assert any(v.endswith(":" + RUN_MOUNT) for v in svc["volumes"]), name
+            volumes = svc["volumes"]
+            sources = [v["source"] if isinstance(v, dict) else v.split(":")[0] for v in volumes]
+            assert "run" in sources, name
 
 
 def test_python_router_takes_its_endpoints_from_the_config_file(tmp_path):

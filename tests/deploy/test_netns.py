@@ -95,6 +95,7 @@ def test_router_env_server_and_agents_in_separate_namespaces_train(tmp_path, nam
         host_of=lambda name: address.get(name, "127.0.0.1"),
         port_of=lambda _name, port: port,  # every namespace has its own ports
         volume_dirs=volume_dirs,
+        image_dir=tmp_path / "images",
     )
     for p in processes:
         if p.name in nodes:

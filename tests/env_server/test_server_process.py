@@ -30,7 +30,16 @@ from launcher_procs import (  # noqa: E402
     start_server,
 )
 
-from bus import ActionMsg, Bus, CtlMsg, ObsMsg, action_key, ctl_key, obs_key  # noqa: E402
+from bus import (  # noqa: E402
+    ActionMsg,
+    Bus,
+    CtlMsg,
+    ObsMsg,
+    action_key,
+    all_error_keys,
+    ctl_key,
+    obs_key,
+)
 from run_contract.plumbing import ExitCode  # noqa: E402
 from tests.procs import free_port, leftovers, port_open, wait_until  # noqa: E402
 
@@ -178,8 +187,8 @@ def test_killed_agent_makes_the_server_fail_naming_it(tmp_path, router):
 
     def listen_error(cfg):
         with Bus.client(endpoint, name="listener") as bus:
-            bus.subscribe(ctl_key(cfg.run_id, "error"))
-            item = bus.recv(ctl_key(cfg.run_id, "error"), timeout=30)
+            bus.subscribe(all_error_keys(cfg.run_id))
+            item = bus.recv(all_error_keys(cfg.run_id), timeout=30)
             if item is not None:
                 errors.append(CtlMsg.decode(item[1]))
 

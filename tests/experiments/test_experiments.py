@@ -72,7 +72,7 @@ def test_runner_writes_rows_equal_to_direct_runs_and_a_plot(tmp_path):
         saved = tmp_path / "runs" / f"{cfg.mode}_seed{cfg.seed}"
         assert RunConfig.load(saved / "config.json") == cfg
         for agent in agents:
-            state = torch.load(saved / f"agent_{agent.q}" / "checkpoint.pt", weights_only=False)
+            state = torch.load(saved / f"agent_{agent.q}" / "checkpoint.pt", weights_only=True)
             assert state["iteration"] == cfg.iterations
             for name, value in agent.policy.state_dict().items():
                 assert torch.equal(state["policy"][name], value), (cfg.mode, agent.q, name)

@@ -90,13 +90,13 @@ def assert_every_checkpoint_complete(
     for name in names:
         out = run_dir / name
         for k in rundir.completed(out):
-            state = torch.load(rundir.checkpoint_path(out, k), weights_only=False)
+            state = torch.load(rundir.checkpoint_path(out, k), weights_only=True)
             assert keys <= set(state), (name, k, set(state))
             assert state["iteration"] == k, (name, k)
             assert state["optimizer"]["state"], "the critic's Adam moments are saved"
         latest = out / rundir.LATEST
         if latest.exists():  # relinked after each save: the newest or, if killed, the one before
-            k = torch.load(latest, weights_only=False)["iteration"]
+            k = torch.load(latest, weights_only=True)["iteration"]
             assert k in rundir.completed(out)[-2:], (name, k)
         for tmp in out.rglob("*.tmp*"):
             pid = int(tmp.name.rsplit(".tmp", 1)[1])
@@ -114,7 +114,7 @@ def assert_same_as(run_dir: Path, expected: dict[str, dict], iterations: int) ->
     """Final checkpoints equal `expected` (name -> state dict) and every per-iteration file has
     each iteration exactly once."""
     for name in expected:
-        state = torch.load(run_dir / name / rundir.LATEST, weights_only=False)
+        state = torch.load(run_dir / name / rundir.LATEST, weights_only=True)
         assert state["iteration"] == iterations, name
         for part in ("policy", "critic"):
             for key, tensor in expected[name][part].items():
@@ -204,7 +204,7 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
         agent.save_checkpoint(path)
     monkeypatch.undo()
     assert path.read_bytes() == before
-    assert torch.load(path, weights_only=False)["iteration"] == 0
+    assert torch.load(path, weights_only=True)["iteration"] == 0
     assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
 
 
@@ -318,7 +318,7 @@ def test_killed_env_server_stops_everything_naming_it_and_resume_matches(tmp_pat
     whole = tmp_path / "whole"
     code, out = run_to_end(launch(whole, *TINY, "--iterations", str(iterations)), timeout=RUN_S)
     assert code == 0, out
-    expected = {n: torch.load(whole / n / rundir.LATEST, weights_only=False) for n in LEARNERS}
+    expected = {n: torch.load(whole / n / rundir.LATEST, weights_only=True) for n in LEARNERS}
 
     run_dir = tmp_path / "envkill"
     proc = launch(run_dir, *TINY, "--iterations", str(iterations))

@@ -22,7 +22,7 @@ N = 3
 
 
 def checkpoint_params(run_dir, q):
-    state = torch.load(run_dir / f"agent_{q}" / "checkpoint.pt", weights_only=False)
+    state = torch.load(run_dir / f"agent_{q}" / "checkpoint.pt", weights_only=True)
     return torch.cat([t.reshape(-1) for t in state["policy"].values()]), state
 
 
@@ -80,7 +80,7 @@ def test_baseline_modes_over_processes_equal_inprocess(tmp_path, mode, chunks):
     names = ["central"] if mode == "centralized" else [f"agent_{q}" for q in range(N)]
     assert len(agents) == len(names)
     for name, agent in zip(names, agents, strict=True):
-        state = torch.load(run_dir / name / "checkpoint.pt", weights_only=False)
+        state = torch.load(run_dir / name / "checkpoint.pt", weights_only=True)
         theta = torch.cat([t.reshape(-1) for t in state["policy"].values()])
         assert torch.allclose(theta, agent.theta, atol=1e-5, rtol=0), name
         metrics = [json.loads(x) for x in (run_dir / name / "metrics.jsonl").open()]
@@ -230,7 +230,7 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
             while not (run_dir / "config.json").exists() and proc.poll() is None:
                 time.sleep(0.05)
             forged = forged_messages(RunConfig.load(run_dir / "config.json"))
-            from bus import action_key, alive_key, ctl_key, link_key, obs_key, scale_key
+            from bus import action_key, alive_key, ctl_key, error_key, link_key, obs_key, scale_key
 
             keys = {
                 "obs": [obs_key("forged", q) for q in range(N)],
@@ -243,7 +243,11 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
                 ],
                 "dtype": [link_key("forged", 0, 1, 0)],
                 "scale": [scale_key("forged", q) for q in range(N)],
-                "ctl": [ctl_key("forged", "error"), ctl_key("forged", "done")],
+                "ctl": [
+                    *(error_key("forged", f"agent_{q}") for q in range(N)),
+                    error_key("forged", "env"),
+                    ctl_key("forged", "done"),
+                ],
             }
 
             agents_up = [alive_key("forged", "agent", q) for q in range(N)]

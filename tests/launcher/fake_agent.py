@@ -30,7 +30,17 @@ from pathlib import Path
 
 import numpy as np
 
-from bus import ActionMsg, Bus, CtlMsg, DropCounter, ObsMsg, action_key, alive_key, ctl_key, obs_key
+from bus import (
+    ActionMsg,
+    Bus,
+    CtlMsg,
+    DropCounter,
+    ObsMsg,
+    action_key,
+    alive_key,
+    all_error_keys,
+    obs_key,
+)
 from bus.access import credentials_from_env
 from env_server import BatchedEnv
 from run_contract.config import RunConfig
@@ -87,7 +97,7 @@ def run(cfg: RunConfig, run_dir: Path, bus: Bus, q: int) -> None:
     die = _die_at()
     drops = DropCounter(f"fake_agent_{q}")
     key = obs_key(cfg.run_id, q)
-    error_key = ctl_key(cfg.run_id, "error")
+    error_key = all_error_keys(cfg.run_id)
     bus.subscribe(key)
     bus.subscribe(error_key)
     bus.declare_token(alive_key(cfg.run_id, "agent", q))

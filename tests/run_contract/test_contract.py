@@ -4,6 +4,8 @@ disk, roles agree with what the processes do, atomic writes never leave half a f
 from __future__ import annotations
 
 import json
+import os
+import stat
 
 import pytest
 
@@ -11,7 +13,7 @@ from env_server import BatchedEnv
 from run_contract.config import RunConfig
 from run_contract.plumbing import ExitCode, StopFlag, signal_exit_code
 from run_contract.roles import Mode
-from run_contract.rundir import atomic_write
+from run_contract.rundir import atomic_write, link_latest, open_private, private_dir
 from run_contract.sizes import obs_dims
 
 
@@ -79,6 +81,51 @@ def test_an_atomic_write_that_fails_leaves_the_old_file_and_no_temporary(tmp_pat
     assert sorted(p.name for p in tmp_path.iterdir()) == ["state.bin"]
     atomic_write(path, lambda f: f.write(b"new"))
     assert path.read_bytes() == b"new"
+
+
+def mode_of(path) -> int:
+    return stat.S_IMODE(os.lstat(path).st_mode)
+
+
+def test_private_files_are_0600_in_0700_folders_and_config_json_stays_readable(tmp_path):
+    """atomic_write and open_private create 0600 files (a new parent 0700), also over an
+    existing wider file; private_dir makes a folder an earlier run left open private, all of
+    it, without following a link out of it; a public file keeps the umask's mode."""
+    atomic_write(tmp_path / "agent_0" / "checkpoints" / "iteration_000001.pt", b"state")
+    assert mode_of(tmp_path / "agent_0" / "checkpoints") == 0o700
+    assert mode_of(tmp_path / "agent_0" / "checkpoints" / "iteration_000001.pt") == 0o600
+    wide = tmp_path / "env_server" / "returns.jsonl"
+    wide.parent.mkdir(mode=0o755)
+    wide.write_text("{}\n")
+    os.chmod(wide, 0o644)
+    outside = tmp_path / "outside.txt"
+    outside.write_text("not ours")
+    os.chmod(outside, 0o644)
+    (wide.parent / "link").symlink_to(outside)
+    assert private_dir(wide.parent) == wide.parent
+    assert mode_of(wide.parent) == 0o700 and mode_of(wide) == 0o600
+    assert mode_of(outside) == 0o644  # a link is not followed
+    os.chmod(wide, 0o644)
+    with open_private(wide, "a", encoding="utf-8") as f:
+        f.write("{}\n")
+    assert mode_of(wide) == 0o600 and wide.read_text() == "{}\n{}\n"
+    with open_private(tmp_path / "agent_0" / "metrics.jsonl", "ab") as f:
+        f.write(b"x")
+    assert mode_of(tmp_path / "agent_0" / "metrics.jsonl") == 0o600
+    with pytest.raises(ValueError, match="write mode"):
+        open_private(wide, "r")
+    with pytest.raises(OSError):  # a link planted in the folder is not followed
+        open_private(wide.parent / "link", "a")
+    assert outside.read_text() == "not ours" and mode_of(outside) == 0o644
+    link_latest(tmp_path / "agent_0" / "checkpoints" / "iteration_000001.pt",
+                tmp_path / "agent_0" / "checkpoint.pt")  # fmt: skip
+    assert mode_of(tmp_path / "agent_0" / "checkpoint.pt") == 0o600
+    umask = os.umask(0o022)
+    try:
+        RunConfig().save(tmp_path / "config.json")
+    finally:
+        os.umask(umask)
+    assert mode_of(tmp_path / "config.json") == 0o644
 
 
 def test_exit_codes_and_the_stop_flag():

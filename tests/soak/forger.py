@@ -50,6 +50,7 @@ from bus import (
     action_key,
     ctl_key,
     decode,
+    error_key,
     link_key,
     obs_key,
     scale_key,
@@ -73,7 +74,7 @@ def allowed_targets(run: str) -> dict[str, str]:
         link_key(run, 0, 1, 1) + "#dtype": "dtype",  # same key, the wrong-dtype payload
         scale_key(run, 1): "scale",
         action_key(run, 1): "action",
-        ctl_key(run, "error"): "ctl",
+        error_key(run, "agent_1"): "ctl",
     }
 
 
@@ -93,6 +94,8 @@ def denied_targets(run: str) -> dict[str, str]:
         scale_key(run, 2): "scale",
         scale_total_key(run): "scale",
         ctl_key(run, "done"): "ctl",
+        error_key(run, "agent_0"): "ctl",
+        error_key(run, "env"): "ctl",
     }
 
 
