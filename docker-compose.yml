@@ -3,8 +3,8 @@
 # through its explicit endpoint tcp/zenohd:7447; multicast scouting is off everywhere. The
 # router authenticates every process (user/password) and enforces the run's default-deny
 # access policy; the `access` step generates both, with fresh passwords, into the volume
-# `access`, of which each container mounts only its own directory (README, "docker-compose and
-# many hosts"; needs Docker Compose >= 2.26 for `volume: subpath`). The same holds for the run
+# `access`, of which each container mounts only its own directory (docs/deployment.md; needs
+# Docker Compose >= 2.26 for `volume: subpath`). The same holds for the run
 # volume `run`: the `config` step writes public/config.json and one private folder (0700) per
 # process; the env server and each agent mount only their own folder (read-write) and public/
 # (read-only), so no container can read another's policy, critic, rewards or returns.
@@ -20,7 +20,7 @@
 # MATRPO_ADMM_ACTIVATIONS, MATRPO_SEED, MATRPO_AGENTS (must equal the number of agent_<q>
 # services), MATRPO_TOPOLOGY, MATRPO_RUN_ID, ZENOH_PUBLISH (host address:port the router is
 # published on). Outputs on the host: docs/deployment.md (a bind-backed `run` volume).
-# Adding an agent: see README, "docker-compose and many hosts".
+# Adding an agent: see docs/deployment.md, "A fourth agent".
 # tests/deploy/test_compose.py runs each service's command below as a local process.
 
 x-matrpo: &matrpo

@@ -1,4 +1,4 @@
-"""``matrpo-access``: credentials and a zenohd router config for one run (README, "Security").
+"""``matrpo-access``: credentials and a zenohd router config for one run (docs/security.md).
 
 Writes into ``--out DIR``:
 

@@ -40,7 +40,7 @@ def test_multiprocess_run_equals_inprocess_run(tmp_path, kind, chunks):
         launch(run_dir, *SMALL, "--schedule", kind, "--rollout-chunks", str(chunks))
     )
     assert code == 0, out
-    assert "(authenticated, access control)" in out  # the default: README, "Security"
+    assert "(authenticated, access control)" in out  # the default: docs/security.md
     reference = inprocess_params(run_dir)
     for q in range(N):
         theta, state = checkpoint_params(run_dir, q)

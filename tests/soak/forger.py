@@ -22,7 +22,7 @@ starts one per launcher run). It
 
 It never sends a well-formed message that a receiver could accept on a key it is allowed to
 use (a correct-looking LinkMsg of the activation in progress, or a CtlMsg ``error``): an
-authorised neighbour can do that (README, Security, Limits) and it would change the run.
+authorised neighbour can do that (docs/security.md, Limits) and it would change the run.
 On exit it writes what it sent and saw to ``--out`` (JSON).
 """
 
