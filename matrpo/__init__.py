@@ -1,1 +1,2 @@
-"""The application around the processes: run configuration, launcher, plots."""
+"""The application around the processes: the launcher (matrpo-run), experiments, the GIF
+renderer, plots and the access CLI. No library package imports it."""

@@ -58,7 +58,12 @@ def flood(args: argparse.Namespace) -> int:
     cfg = {"mode": "client", "connect": {"endpoints": [args.connect]},
            "scouting": {"multicast": {"enabled": False}},
            "transport": {"shared_memory": shm}}  # fmt: skip
-    session = zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
+    try:
+        config = zenoh.Config.from_json5(json.dumps(cfg))
+    except zenoh.ZError:  # an older zenoh (< 1.x with shm optimisation): its defaults then
+        del shm["transport_optimization"]
+        config = zenoh.Config.from_json5(json.dumps(cfg))
+    session = zenoh.open(config)
     if args.wait_token:
         deadline = time.monotonic() + 20
         while not [r for r in session.liveliness().get(args.wait_token, timeout=1) if r.ok]:
