@@ -108,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="matrpo-run",
         description="Run MATRPO (or a baseline) as separate processes over Zenoh: an embedded "
         "router, the env server and one process per agent. Keys live under matrpo/<run_id>/.",
-        epilog="Flags left out keep the value of --config (or the RunConfig default). Outputs: "
+        epilog="Flags left out keep the value of --config, else the default shown. Outputs: "
         "<run-dir>/config.json, env_server/returns.jsonl, agent_<q>/..., logs/<process>.log, "
         "learning_curve.png.",
     )
