@@ -3,7 +3,8 @@
 Notation for agent q: x = θ^q − θ^q_old; its incident links e ∈ E(q) with incidence signs C_e^q
 (±1); per link and head n the estimator z_e^{qn} ∈ R^M and dual y_e^{qn} ∈ R^M, stacked here
 as tensors of shape (L, N, M) for the L = |E(q)| incident links, in a fixed link order.
-Nothing in this module knows about the bus: messages are just tensors.
+Nothing in this module knows about the bus: messages are just tensors (`link_ratio_bound`,
+`implausible_link_ratios`: what a received r may be).
 """
 
 from __future__ import annotations
@@ -12,8 +13,11 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
+
+from run_contract.hyperparameters import UpdateConfig
 
 
 def admm_weights(adv: Tensor, y: Tensor, z: Tensor, signs: Tensor, beta: float) -> Tensor:
@@ -170,3 +174,62 @@ def backtracking_guard(
             return GuardResult(candidate, fraction, candidate_kl)
         fraction *= shrink
     return GuardResult(theta_prev, 0.0, kl(theta_prev))
+
+
+LINK_SAFETY = 25.0
+"""Safety factor of `link_ratio_bound` over its second-order estimate 2·KL (on Σr²/M; 5× on the
+root mean square). Measured honest messages used at most 6.5 % of the bound with the guard on,
+3 % without (docs/security.md)."""
+UNGUARDED_KL_FACTOR = 40.0
+"""With the guard off nothing caps the exact KL of a step: this allowance, as a multiple of δ/N,
+takes guard_kl_factor's place in `link_kl_cap`. Measured (navigation N = 3): an unguarded step's
+KL overshot δ/N by 1.5–4× with Fisher damping 1e-2 (docs/algorithm.md), by up to 71× with
+damping 0, and Σr²/M grew to 52·δ/N over 25 unguarded iterations."""
+
+
+def link_kl_cap(cfg: UpdateConfig) -> float:
+    """The largest mean exact KL (from θ_old, summed over the N heads) of the θ whose log-ratios
+    a neighbour sends: guard_kl_factor·δ/N when the guard is on (it accepts no θ beyond, and
+    keeps the previous, accepted θ otherwise), else UNGUARDED_KL_FACTOR·δ/N (an allowance)."""
+    return (cfg.guard_kl_factor if cfg.guard else UNGUARDED_KL_FACTOR) * cfg.max_kl
+
+
+def link_ratio_bound(cfg: UpdateConfig) -> float:
+    """Bound on Σₙ Σₘ (rⁿₘ)² / M of an honest neighbour's signed log-ratios r (N, M).
+
+    r = C_e log Υ(θ^j) is the neighbour j's log-likelihood ratio of its factored policy at its
+    new θ^j against θ^j_old, per head n and shared sample m (the sign C_e = ±1 drops out of r²).
+    For one head and one observation, with p = π_old and p' = π_θ, the second-order expansion of
+    KL(p ‖ p') in the log-ratio ρ = log p'/p is E_{a∼p}[ρ²]/2 (the first-order term
+    E_p[ρ] = −KL is itself second order). Averaged over the M samples and summed over the heads,
+    (1/M) Σₘ Σₙ (rⁿₘ)² ≈ 2·KL̄, where KL̄ is the mean KL the guard checks (`MatrpoLearner.kl`),
+    so an honest message has Σr²/M ≈ 2·KL̄ ≤ 2·`link_kl_cap(cfg)`.
+
+    The estimate is not exact: the sampled actions come from each agent's own head, not from
+    the neighbour's model of it, the expansion holds for small steps only, and with
+    link_values='linear' r is the linearisation Jx of the accepted step (eq. 17). Measured on
+    navigation rollouts (N = 3, M = 200 to 2,000, up to 40 iterations) and treasure: Σr²/M
+    reached 2.5·(2·KL̄); with the guard on (either link_values) at most 1.6·(2·link_kl_cap),
+    i.e. 6.5 % of the bound; without it (damping 0.1, or 0) at most 3 %. With the guard off
+    the bound rests on the UNGUARDED_KL_FACTOR allowance, not on a guarantee.
+
+    The bound also caps every entry: |rⁿₘ| ≤ sqrt(M · bound). With the guard on, every θ an
+    agent holds (θ_old, then each accepted θ) is inside the KL cap, so the bound holds at every
+    activation whatever the history; unguarded, each step starts afresh from θ_old.
+    """
+    return LINK_SAFETY * 2.0 * link_kl_cap(cfg)
+
+
+def implausible_link_ratios(r: np.ndarray | Tensor, bound: float) -> str | None:
+    """None if the received r (N, M) satisfies Σr²/M ≤ `bound` (`link_ratio_bound`), else why
+    not (computed in float64: no float32 input overflows)."""
+    values = np.asarray(r, dtype=np.float64)
+    if values.ndim != 2 or values.shape[1] < 1:
+        return f"r of shape {values.shape} is not (N, M)"
+    mean_square = float(np.square(values).sum() / values.shape[1])
+    if not math.isfinite(mean_square) or mean_square > bound:
+        return (
+            f"sum(r^2)/M = {mean_square:.4g} exceeds the trust-region bound {bound:.4g} "
+            f"(max |r| = {float(np.abs(values).max()):.4g})"
+        )
+    return None

@@ -20,14 +20,16 @@ import secrets
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from agent_node.advantages import common_scale
+from agent_node.admm import implausible_link_ratios, link_ratio_bound
+from agent_node.advantages import common_scale, implausible_scale_sum
 from agent_node.agent import Agent, load_checkpoint, timed
 from agent_node.steps import learner_input, make_learner, record_step, scale_mode
 from bus import (
@@ -50,7 +52,7 @@ from bus import (
 )
 from bus.access import credentials_from_env
 from bus.control import read_error
-from bus.schemas import Message
+from bus.schemas import VALUE, DecodeError, Message, decode
 from run_contract import rundir
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import RunConfig
@@ -143,13 +145,18 @@ class AgentProcess:
         timeout: float,
         what: str,
         peer: str,
+        accept: Callable[[Any], str | None] | None = None,
         **validate: Any,
     ) -> Any:
         """The next valid message from process `peer` on subscription `key`; malformed ones are
-        counted drops. Raises PeerFailure naming `peer` if its liveliness token disappears (and
-        nothing arrives within LOST_GRACE_S) or after `timeout` seconds of silence."""
+        counted drops. `accept` (optional) is a plausibility check of a well-formed message: it
+        returns None to accept it, else the reason, and the message is a counted `value` drop
+        naming the key and `peer`, and the wait goes on. Raises PeerFailure naming `peer` if its
+        liveliness token disappears (and nothing arrives within LOST_GRACE_S) or after `timeout`
+        seconds without an acceptable message (saying how many it dropped)."""
         begun = time.monotonic()
         lost_at: float | None = None
+        dropped: Counter[str] = Counter()
 
         def check() -> None:
             nonlocal lost_at
@@ -172,15 +179,25 @@ class AgentProcess:
                 )
 
         def timed_out() -> PeerFailure:
+            rejected = ", ".join(f"{n} {reason}" for reason, n in sorted(dropped.items()))
             return PeerFailure(
                 f"{self.name}: no {what} from {peer} within {timeout:g} s (timeout; {peer} "
                 f"{'lost' if peer in self.lost else 'still alive'})"
+                + (f"; dropped on {key}: {rejected}" if rejected else "")
             )
 
         for got in self.bus.messages(key, timeout, check=check, timed_out=timed_out, poll_s=POLL_S):
-            msg = self.drops.decode(got[1], expect, key=got[0], **validate)
-            if msg is not None:
+            try:
+                msg = decode(got[1], expect, **validate)
+            except DecodeError as err:
+                self.drops.drop(err, got[0])
+                dropped[err.reason] += 1
+                continue
+            why = accept(msg) if accept is not None else None
+            if why is None:
                 return msg
+            self.drops.count(VALUE, got[0], f"implausible {what} from {peer}: {why}")
+            dropped[VALUE] += 1
         raise AssertionError("unreachable: Bus.messages ends only by raising")
 
     # ------------------------------------------------------------------ setup
@@ -297,6 +314,8 @@ class AgentProcess:
                 wait,
                 "masked scale sum",
                 f"agent_{n - 1}",
+                # the sum back, unmasked, holds this agent's own share
+                accept=lambda m: implausible_scale_sum(m.value - mask, sum_squares),
                 match={"iteration": k, "hop": n - 1},
                 senders={n - 1},
             )
@@ -309,6 +328,7 @@ class AgentProcess:
                 wait,
                 "masked scale sum",
                 f"agent_{self.q - 1}",
+                accept=lambda m: implausible_scale_sum(m.value, 0.0),  # the mask is positive
                 match={"iteration": k, "hop": self.q - 1},
                 senders={self.q - 1},
             )
@@ -322,6 +342,7 @@ class AgentProcess:
                 wait,
                 "scale total",
                 "agent_0",
+                accept=lambda m: implausible_scale_sum(m.value, sum_squares),
                 match={"iteration": k, "hop": n},
                 senders={0},
             ).value
@@ -332,6 +353,11 @@ class AgentProcess:
         learner = agent.learner(incident_edges(self.graph, self.q))
         rounds = schedule(self.graph, cfg.schedule, cfg.update.admm_activations, cfg.seed, k)
         shape = (cfg.agents, cfg.samples)
+        bound = link_ratio_bound(cfg.update)  # every agent of the run has the same update config
+
+        def plausible(msg: LinkMsg) -> str | None:
+            return implausible_link_ratios(msg.r, bound)
+
         for a, edge in activations_of(rounds, self.q):
             with timed(agent, "time/admm_compute_s"):
                 r = learner.activate(edge)
@@ -347,6 +373,9 @@ class AgentProcess:
                     cfg.link_timeout_s,
                     f"link {edge} message of activation {a} (iteration {k})",
                     f"agent_{other}",
+                    accept=plausible,
+                    # any other activation, earlier or later, is a `stale` drop at once: an
+                    # honest neighbour sends its later ones on this link only after this one
                     match={"iteration": k, "activation": a, "edge": edge},
                     senders={other},
                     shape={"r": shape},

@@ -4,6 +4,7 @@ run, privacy of what agents publish, robustness to malformed messages, clean shu
 from __future__ import annotations
 
 import json
+import re
 import threading
 import time
 
@@ -12,9 +13,21 @@ import pytest
 import torch
 
 from agent_node.inprocess import train_inprocess
-from bus import ActionMsg, Bus, LinkMsg, ObsMsg, ScaleMsg, all_keys, decode
+from bus import (
+    ActionMsg,
+    Bus,
+    LinkMsg,
+    ObsMsg,
+    ScaleMsg,
+    all_keys,
+    decode,
+    link_key,
+    scale_key,
+    scale_total_key,
+)
 from run_contract.config import RunConfig
 from tests.procs import free_port
+from topology import build, schedule
 
 from .cluster import SMALL, launch, processes_mentioning, router, run_to_end
 
@@ -217,6 +230,31 @@ def forged_messages(cfg: RunConfig) -> dict[str, list[bytes]]:
     }
 
 
+def implausible_messages(cfg: RunConfig) -> dict[str, list[bytes]]:
+    """Well-formed messages in place (right iteration, activation, edge, sender, key) whose
+    values no honest peer can send, by key: r = 1e30 and r = 10 (Σr²/M = 300, the bound is
+    0.225) for every activation of every link and sender, and masked scale sums and totals
+    below every agent's own share. Without the plausibility checks they would be used."""
+    n, m, run = cfg.agents, cfg.samples, cfg.run_id
+    out: dict[str, list[bytes]] = {}
+    for k in range(cfg.iterations):
+        rounds = schedule(build(cfg.topology, n), cfg.schedule, cfg.update.admm_activations,
+                          cfg.seed, k)  # fmt: skip
+        for a, rnd in enumerate(rounds):
+            for edge in rnd:
+                for q in edge:
+                    out.setdefault(link_key(run, *edge, q), []).extend(
+                        LinkMsg(k, a, q, edge, np.full((n, m), v, np.float32)).encode()
+                        for v in (1e30, 10.0)
+                    )
+        for q in range(n):
+            out.setdefault(scale_key(run, q), []).append(ScaleMsg(k, q, -1.0, q).encode())
+        out.setdefault(scale_total_key(run), []).extend(
+            ScaleMsg(k, 0, v, n).encode() for v in (-1.0, 0.0)
+        )
+    return out
+
+
 def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
     clean_dir = tmp_path / "clean"
     code, out = run_to_end(launch(clean_dir, *SMALL, "--run-id", "clean"))
@@ -230,6 +268,7 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
             while not (run_dir / "config.json").exists() and proc.poll() is None:
                 time.sleep(0.05)
             forged = forged_messages(RunConfig.load(run_dir / "config.json"))
+            implausible = implausible_messages(RunConfig.load(run_dir / "config.json"))
             from bus import action_key, alive_key, ctl_key, error_key, link_key, obs_key, scale_key
 
             keys = {
@@ -261,6 +300,9 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
                         for key in keys[kind]:
                             for p in payloads:
                                 bus.put(key, p)
+                    for key, payloads in implausible.items():
+                        for p in payloads:
+                            bus.put(key, p)
                     time.sleep(0.2)
 
             injector = threading.Thread(target=inject, daemon=True)
@@ -281,6 +323,11 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
         for line in (run_dir / f"agent_{q}" / "metrics.jsonl").open()
     ]
     assert sum(drops) > 0
+    for q in range(N):  # the implausible ones were dropped as `value`, naming the sender
+        log = (run_dir / "logs" / f"agent_{q}.log").read_text()
+        assert re.search(r"dropped message on '\S+/link/\S+': implausible link .* from agent_", log)
+        assert "exceeds the trust-region bound" in log
+        assert re.search(r"dropped message on '\S+/scale/\S+': implausible .*below", log)
     env_drops = json.loads((run_dir / "env_server" / "returns.jsonl").read_text().splitlines()[-1])[
         "drops"
     ]

@@ -1,0 +1,256 @@
+"""Plausibility checks on what crosses the wire (docs/security.md, "Plausibility checks"):
+honest link messages of real ADMM activations stay well inside `link_ratio_bound`, lies
+outside it are dropped by the agent process, which waits on for the genuine message."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import defaultdict, deque
+
+import numpy as np
+import pytest
+import torch
+
+from agent_node import inprocess
+from agent_node.admm import (
+    LINK_SAFETY,
+    UNGUARDED_KL_FACTOR,
+    implausible_link_ratios,
+    link_ratio_bound,
+)
+from agent_node.advantages import common_scale, implausible_scale_sum
+from agent_node.learner import MatrpoLearner, run_admm
+from agent_node.log_ratio import log_ratios
+from agent_node.process import AgentProcess, PeerFailure
+from agent_node.steps import make_learners
+from bus import LinkMsg, ScaleMsg, all_error_keys, decode, link_key, scale_key, scale_total_key
+from env_server import BatchedEnv
+from run_contract.config import RunConfig
+from run_contract.hyperparameters import NetworkConfig, UpdateConfig
+from topology import build, incidence_sign, incident_edges, schedule
+
+from .conftest import default_dtype
+from .test_fast_paths import prepared
+
+
+@pytest.fixture(autouse=True)
+def _float32():
+    with default_dtype(torch.float32):
+        yield
+
+
+def mean_square(r: torch.Tensor) -> float:
+    return float((r.double() ** 2).sum()) / r.shape[1]
+
+
+def test_bound_is_the_safety_factor_times_twice_the_kl_cap():
+    upd = UpdateConfig(max_kl=0.003)
+    assert link_ratio_bound(upd) == pytest.approx(LINK_SAFETY * 2 * 1.5 * 0.003)
+    off = dataclasses.replace(upd, guard=False)
+    assert link_ratio_bound(off) == pytest.approx(LINK_SAFETY * 2 * UNGUARDED_KL_FACTOR * 0.003)
+    assert implausible_link_ratios(np.zeros((3, 10), np.float32), 0.1) is None
+    huge = np.full((3, 10), 1e30, np.float32)  # its float32 square overflows: still rejected
+    assert "exceeds" in implausible_link_ratios(huge, 0.1)
+    # the bound caps every entry at sqrt(M · bound)
+    one = np.zeros((3, 100), np.float32)
+    one[1, 7] = np.sqrt(100 * 0.1) * 1.01
+    assert implausible_link_ratios(one, 0.1) is not None
+    one[1, 7] = np.sqrt(100 * 0.1) * 0.99
+    assert implausible_link_ratios(one, 0.1) is None
+
+
+def test_scale_sum_must_hold_the_agents_own_share():
+    assert implausible_scale_sum(10.0, 10.0) is None
+    assert implausible_scale_sum(1e6, 10.0) is None  # inflated: consistent, not detectable
+    assert implausible_scale_sum(10.0 * (1 - 1e-9), 10.0) is None  # float rounding of the mask
+    for lie in (9.9, 0.0, -1.0, float("inf"), float("nan")):
+        assert implausible_scale_sum(lie, 10.0) is not None, lie
+    assert implausible_scale_sum(0.0, 0.0) is None and implausible_scale_sum(-1.0, 0.0)
+
+
+def honest_activations(agents, upd: UpdateConfig, rounds: int):
+    """Every activation's (learner, edge, r) of a cyclic ADMM run on the agents' samples."""
+    graph = build("ring", len(agents))
+    learners = {a.q: a.learner(incident_edges(graph, a.q), upd) for a in agents}
+    seen = []
+    for edges in schedule(graph, "cyclic", rounds):
+        for i, j in edges:
+            r_i, r_j = learners[i].activate((i, j)), learners[j].activate((i, j))
+            seen += [(learners[i], (i, j), r_i), (learners[j], (i, j), r_j)]
+            learners[i].complete((i, j), r_j)
+            learners[j].complete((i, j), r_i)
+    return seen
+
+
+def stretched(learner: MatrpoLearner, edge, factor: float) -> torch.Tensor:
+    """The signed exact log-ratios of the learner's step made `factor` times as long."""
+    theta = learner.theta_old + factor * (learner.theta - learner.theta_old)
+    with torch.no_grad():
+        lr = log_ratios(learner.policy, theta, learner.obs, learner.actions, learner.logp_old)
+    return incidence_sign(edge, learner.agent) * lr
+
+
+@pytest.mark.parametrize(
+    "change",
+    [{}, {"link_values": "linear"}, {"guard": False}, {"guard": False, "link_values": "linear"}],
+    ids=["default", "linear", "unguarded", "unguarded-linear"],
+)
+def test_honest_link_messages_stay_well_inside_the_bound_and_lies_do_not(change):
+    _, agents = prepared(3)
+    upd = dataclasses.replace(UpdateConfig(max_kl=0.003, beta=1.0), **change)
+    bound = link_ratio_bound(upd)
+    seen = honest_activations(agents, upd, 30)
+    # measured, the largest Σr²/M over the bound: 0.032 default, 0.031 linear, 0.0012 unguarded
+    # (either); 0.065 in a 40-iteration training of M = 2,000 (docs/security.md)
+    assert max(mean_square(r) / bound for _, _, r in seen) < 0.1
+    moved = [(lr, e, r) for lr, e, r in seen if mean_square(r) > 0.5 * 2 * upd.max_kl]
+    assert len(moved) > len(seen) // 2  # most steps reach the trust region's boundary
+    for learner, edge, r in moved:
+        assert implausible_link_ratios(torch.full_like(r, 1e30), bound) is not None
+        assert implausible_link_ratios(100 * r, bound) is not None
+        assert implausible_link_ratios(stretched(learner, edge, 100.0), bound) is not None
+
+
+# ------------------------------------------------------------------ the agent process
+
+
+class FakeBus:
+    """In-memory stand-in for `bus.Bus`: per-key queues; `put` may answer (``on_put``)."""
+
+    def __init__(self) -> None:
+        self.queues: dict[str, deque] = defaultdict(deque)
+        self.puts: list[tuple[str, bytes]] = []
+        self.on_put = None
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.puts.append((key, payload))
+        if self.on_put is not None:
+            self.on_put(key, payload)
+
+    def recv(self, key: str, timeout: float = 0):
+        queue = self.queues[key]
+        return queue.popleft() if queue else None
+
+    def messages(self, key, timeout, *, check, timed_out, poll_s):
+        while True:  # bounded: every pass pops a message or raises
+            check()
+            if not self.queues[key]:
+                raise timed_out()
+            yield self.queues[key].popleft()
+
+    def send(self, key: str, msg) -> None:
+        self.queues[key].append((key, msg.encode()))
+
+
+def two_agents(cfg: RunConfig):
+    env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
+    agents = make_learners(cfg)
+    inprocess.rollout(cfg, env, agents, 0)
+    inprocess.scale_advantages(cfg, agents)
+    return agents
+
+
+def process(cfg: RunConfig, tmp_path, q: int, bus: FakeBus) -> AgentProcess:
+    proc = AgentProcess(cfg, tmp_path, bus, q)
+    proc._ctl_error = all_error_keys(cfg.run_id)
+    return proc
+
+
+CFG2 = RunConfig(
+    n_agents=2, episodes=4, steps=10, seed=5, link_timeout_s=1.0,
+    network=NetworkConfig(hidden=(16, 16)), update=UpdateConfig(admm_activations=6),
+)  # fmt: skip
+
+
+def test_lying_neighbour_is_dropped_and_the_genuine_messages_give_the_same_result(tmp_path):
+    """Before every genuine message of agent 1, it also sends r = 1e30, 100·r, a copy of its r
+    for the next activation (from the future) and one for the last (stale): agent 0 drops
+    them all, counted, and ends with exactly the parameters of the honest exchange."""
+    cfg, edge, k = CFG2, (0, 1), 0
+    ref = two_agents(cfg)
+    rounds = schedule(build("ring", 2), cfg.schedule, cfg.update.admm_activations, cfg.seed, k)
+    learners = {a.q: a.learner(incident_edges(build("ring", 2), a.q)) for a in ref}
+    run_admm(learners, rounds)
+
+    agents, bus = two_agents(cfg), FakeBus()
+    neighbour = agents[1].learner([edge])
+    proc = process(cfg, tmp_path, 0, bus)
+    proc.agent = agents[0]
+    back = link_key(cfg.run_id, 0, 1, 1)
+
+    def answer(key: str, payload: bytes) -> None:
+        mine = decode(payload, LinkMsg)
+        r = neighbour.activate(edge)
+        neighbour.complete(edge, torch.from_numpy(mine.r))
+        a, genuine = mine.activation, r.numpy()
+        for lie in (
+            LinkMsg(k, a, 1, edge, np.full_like(genuine, 1e30)),
+            LinkMsg(k, a, 1, edge, 100 * genuine),
+            LinkMsg(k, a + 1, 1, edge, genuine),  # from the future: never used later either
+            LinkMsg(k, max(a - 1, 0) if a else a + 2, 1, edge, genuine),
+        ):
+            bus.send(back, lie)
+        bus.send(back, LinkMsg(k, a, 1, edge, genuine))
+
+    bus.on_put = answer
+    proc.admm(k)
+    assert torch.equal(agents[0].theta, learners[0].theta)
+    assert not torch.equal(agents[0].theta, ref[0].theta)  # it moved
+    n = cfg.update.admm_activations
+    assert proc.drops.counts == {"value": 2 * n, "stale": 2 * n}
+    assert proc.drops.by_key[("value", back)] == 2 * n
+
+
+def test_a_neighbour_that_only_lies_ends_in_a_timeout_naming_it(tmp_path):
+    cfg, edge = CFG2, (0, 1)
+    agents, bus = two_agents(cfg), FakeBus()
+    proc = process(cfg, tmp_path, 0, bus)
+    proc.agent = agents[0]
+    back = link_key(cfg.run_id, 0, 1, 1)
+    m = cfg.samples
+
+    def lies(key, payload):
+        for _ in range(3):
+            bus.send(back, LinkMsg(0, 0, 1, edge, np.full((2, m), 50.0, np.float32)))
+
+    bus.on_put = lies
+    with pytest.raises(PeerFailure) as err:
+        proc.admm(0)
+    text = str(err.value)
+    assert "no link (0, 1) message of activation 0 (iteration 0) from agent_1" in text
+    assert "(timeout; agent_1 still alive); dropped on" in text and "3 value" in text
+
+
+def test_scale_sums_below_the_agents_own_share_are_dropped(tmp_path):
+    cfg = RunConfig(n_agents=3, episodes=4, steps=10, link_timeout_s=1.0)
+    run, own, k = cfg.run_id, 7.5, 0
+    bus = FakeBus()
+    proc = process(cfg, tmp_path, 1, bus)
+    for lie in (-1.0,):  # a masked running sum is positive
+        bus.send(scale_key(run, 0), ScaleMsg(k, 0, lie, 0))
+    bus.send(scale_key(run, 0), ScaleMsg(k, 0, 1000.0, 0))
+    for lie in (0.0, own / 2, -3.0):
+        bus.send(scale_total_key(run), ScaleMsg(k, 0, lie, 3))
+    bus.send(scale_total_key(run), ScaleMsg(k, 0, own + 2.0, 3))
+    assert proc.scale(k, own) == common_scale(own + 2.0, 3 * cfg.samples)
+    assert bus.puts == [(scale_key(run, 1), ScaleMsg(k, 1, 1000.0 + own, 1).encode())]
+    assert proc.drops.counts == {"value": 4}
+
+    # agent 0: the sum coming back, once unmasked, must hold agent 0's own share
+    bus0 = FakeBus()
+    proc0 = process(cfg, tmp_path, 0, bus0)
+
+    def back(key, payload):
+        if key == scale_key(run, 0):
+            sent = decode(payload, ScaleMsg).value  # mask + own
+            bus0.send(scale_key(run, 2), ScaleMsg(k, 2, sent - own - 1.0, 2))  # total −1
+            bus0.send(scale_key(run, 2), ScaleMsg(k, 2, sent - own / 2, 2))  # below own
+            bus0.send(scale_key(run, 2), ScaleMsg(k, 2, sent + 4.0, 2))
+
+    bus0.on_put = back
+    scale = proc0.scale(k, own)
+    total = decode(bus0.puts[-1][1], ScaleMsg)
+    assert bus0.puts[-1][0] == scale_total_key(run) and total.hop == 3
+    assert total.value == pytest.approx(own + 4.0, rel=1e-9)
+    assert scale == common_scale(total.value, 3 * cfg.samples)
+    assert proc0.drops.counts == {"value": 2}
