@@ -13,7 +13,7 @@ import sys
 
 import numpy as np
 import pytest
-from bus_procs import HERE, SRC, kill, spawn, start_router
+from bus_procs import HERE, SRC, kill, router_process, spawn, start_router
 
 from bus import Bus, DropCounter, LinkMsg, client_config, encode, router_config
 from bus.access import (
@@ -115,12 +115,8 @@ def test_put_refuses_a_payload_above_the_cap(tmp_path):
 @pytest.fixture
 def fresh_router():
     """A bus.router process of its own (its memory is measured)."""
-    port = free_port()
-    proc = start_router(port)
-    try:
-        yield proc, f"tcp/127.0.0.1:{port}"
-    finally:
-        kill(proc)
+    with router_process() as router:
+        yield router
 
 
 @pytest.mark.parametrize("size", [MAX_MESSAGE_BYTES, BIG], ids=["4MiB-passes", "50MB-dropped"])
