@@ -99,8 +99,8 @@ def rollout(cfg: RunConfig, env: BatchedEnv, agents: list[Agent], iteration: int
     """B episodes × T steps in lockstep; returns the (B, N) per-agent reward sums."""
     obs = env.reset(seed=cfg.reset_seed(iteration))
     totals = np.zeros((cfg.episodes, env.n_agents))
+    views = [cfg.mode.views(a.q, cfg.agents) for a in agents]
     for _ in range(cfg.steps):
-        views = [cfg.mode.views(a.q, cfg.agents) for a in agents]
         acts = [
             a.act(learner_input(a, [obs[v] for v in vs]))
             for a, vs in zip(agents, views, strict=True)

@@ -44,14 +44,13 @@ from bus import (
     alive_key,
     all_error_keys,
     error_key,
-    error_source,
     link_key,
     obs_key,
     scale_key,
     scale_total_key,
 )
 from bus.access import credentials_from_env
-from bus.control import read_error
+from bus.control import peer_error
 from bus.schemas import VALUE, DecodeError, Message, decode
 from run_contract import rundir
 from run_contract.cli import DefaultsHelpFormatter
@@ -131,12 +130,9 @@ class AgentProcess:
 
     def check(self) -> None:
         """Raise if a peer reported a fatal error on its ctl/error/<source> key."""
-        while (got := self.bus.recv(self._ctl_error, timeout=0)) is not None:
-            if error_source(got[0]) == self.name:
-                continue  # our own report, echoed back
-            msg = read_error(self.drops, *got)
-            if msg is not None:
-                raise PeerFailure(f"{msg.source} failed: {log_safe(msg.body['reason'])}")
+        msg = peer_error(self.bus, self._ctl_error, self.drops, own=self.name)
+        if msg is not None:
+            raise PeerFailure(f"{msg.source} failed: {log_safe(msg.body['reason'])}")
 
     def wait(
         self,

@@ -58,18 +58,13 @@ class _SampleQueue:
         self._bytes = 0
         self._cond = threading.Condition()
 
-    def room(self, size: int) -> bool:
-        """Whether an item of ``size`` bytes would fit now."""
-        with self._cond:
-            return len(self._items) < self.max_samples and self._bytes + size <= self.max_bytes
-
-    def offer(self, item: tuple[str, bytes]) -> bool:
-        """Append ``item``; False (nothing kept) if it would exceed a bound."""
-        size = len(item[1])
+    def offer(self, key: str, size: int, payload: Callable[[], bytes]) -> bool:
+        """Append ``(key, payload())`` if ``size`` more bytes fit; else False, and ``payload``
+        (the copy out of zenoh's buffer) is never called."""
         with self._cond:
             if len(self._items) >= self.max_samples or self._bytes + size > self.max_bytes:
                 return False
-            self._items.append(item)
+            self._items.append((key, payload()))
             self._bytes += size
             self._cond.notify()
         return True
@@ -249,8 +244,7 @@ class Bus:
 
             def on_sample(sample: zenoh.Sample) -> None:  # on zenoh's thread: never block
                 key = str(sample.key_expr)
-                # no copy of a sample that cannot fit (room is re-checked by offer)
-                if not (q.room(len(sample.payload)) and q.offer((key, sample.payload.to_bytes()))):
+                if not q.offer(key, len(sample.payload), sample.payload.to_bytes):
                     drops.count(OVERFLOW, key, f"{OVERFLOW}: queue of {key_expr!r} full ({limit})")
 
             sub = self.session.declare_subscriber(key_expr, on_sample)

@@ -41,11 +41,10 @@ from bus import (
     all_error_keys,
     ctl_key,
     error_key,
-    error_source,
     obs_key,
 )
 from bus.access import credentials_from_env
-from bus.control import read_error
+from bus.control import peer_error
 from bus.schemas import SENDER, STALE, VALUE
 from env_server.batched import BatchedEnv, StepResult
 from run_contract.cli import DefaultsHelpFormatter
@@ -211,12 +210,9 @@ class EnvServer:
     def _check_peer_errors(self) -> None:
         """Raise RunFailure if a peer reported an error on its ``ctl/error/<source>`` key
         (malformed ones, and ones naming another source, are drops)."""
-        while (item := self.bus.recv(self.error_sub, timeout=0)) is not None:
-            if error_source(item[0]) == SOURCE:
-                continue  # our own report, echoed back
-            msg = read_error(self.drops, *item)
-            if msg is not None:
-                raise RunFailure(f"{msg.source} reported an error: {log_safe(msg.body['reason'])}")
+        msg = peer_error(self.bus, self.error_sub, self.drops, own=SOURCE)
+        if msg is not None:
+            raise RunFailure(f"{msg.source} reported an error: {log_safe(msg.body['reason'])}")
 
     def _check_alive(self, k: int, t: int) -> None:
         lost = self.peers.lost()
