@@ -100,6 +100,158 @@ def link_update(y: Tensor, r_own: Tensor, r_other: Tensor, beta: float) -> tuple
     return z_own, nu
 
 
+@dataclass(frozen=True)
+class TrustRegionSolution:
+    """The minimiser of problem (28) for an H̄ that need not equal G."""
+
+    x: object
+    """the step, as the caller's `solve` returns it (a tensor, or a tuple of blocks)."""
+    multiplier: float
+    """λ ≥ 0 of the trust-region constraint."""
+    on_boundary: bool
+    """True when the constraint is active (λ > 0)."""
+    model_kl: float
+    """½xᵀH̄x of the returned x."""
+    solves: int
+    """linear solves spent."""
+
+
+def solve_trust_region(
+    solve: Callable[[float], object],
+    model_kl: Callable[[object], float],
+    max_kl: float,
+    penalty: float,
+    tol: float,
+    max_solves: int,
+    scale: Callable[[object, float], object],
+) -> TrustRegionSolution:
+    """argmin −Vᵀx + (c/2) xᵀGx subject to ½xᵀH̄x ≤ δ' (problem 28 with H̄ ≠ G), c = |E(q)|β.
+
+    The KKT conditions give (λH̄ + cG) x(λ) = V with λ ≥ 0 and λ(½xᵀH̄x − δ') = 0. If the
+    unconstrained minimiser x(0) is inside the trust region it is the answer; otherwise
+    φ(λ) = ½x(λ)ᵀH̄x(λ) decreases in λ and λ solves φ(λ) = δ'. The search runs on
+    ψ(λ) = φ(λ)^(−1/2), which is affine in λ when H̄ = G (φ(λ) = φ(0)c²/(λ + c)²; then the
+    first secant step is exact), by secant steps kept inside a bracket (regula falsi). The
+    returned x is scaled by sqrt(δ'/φ) onto the boundary when the search stops with φ > δ',
+    so it never leaves the trust region.
+
+    Args:
+        solve: λ → x(λ), the solution of (λH̄ + cG)x = V (the caller warm-starts it).
+        model_kl: x → ½xᵀH̄x.
+        max_kl: δ' = δ/N > 0. penalty: c > 0. tol: accept |φ/δ' − 1| ≤ tol.
+        max_solves: at most this many calls of `solve` (≥ 2).
+        scale: (x, α) → αx for the caller's representation of x.
+    """
+    if max_kl <= 0 or penalty <= 0 or not 0 < tol < 1 or max_solves < 2:
+        raise ValueError(
+            f"need max_kl > 0, penalty > 0, 0 < tol < 1, max_solves >= 2; got "
+            f"{max_kl}, {penalty}, {tol}, {max_solves}"
+        )
+    x = solve(0.0)
+    kl = model_kl(x)
+    solves = 1
+    if kl <= max_kl * (1.0 + tol):
+        return TrustRegionSolution(x, 0.0, False, kl, solves)
+    target = 1.0 / math.sqrt(max_kl)
+    lo, psi_lo = 0.0, 1.0 / math.sqrt(kl)
+    hi, psi_hi, x_hi, kl_hi = math.inf, math.inf, None, 0.0
+    lam = penalty * (math.sqrt(kl / max_kl) - 1.0)  # exact when H̄ = G
+    while solves < max_solves:
+        x = solve(lam)
+        kl = model_kl(x)
+        solves += 1
+        if abs(kl / max_kl - 1.0) <= tol:
+            return TrustRegionSolution(x, lam, True, kl, solves)
+        psi = 1.0 / math.sqrt(kl) if kl > 0 else math.inf
+        if kl > max_kl:
+            lo, psi_lo = lam, psi
+        else:
+            hi, psi_hi, x_hi, kl_hi = lam, psi, x, kl
+        if math.isinf(hi):
+            # no feasible point yet: the H̄ = G model φ ∝ (λ + c)⁻² through this point
+            lam = max((lam + penalty) * math.sqrt(kl / max_kl) - penalty, 2.0 * lo + penalty)
+        else:
+            lam = lo + (hi - lo) * (target - psi_lo) / (psi_hi - psi_lo)
+            width = hi - lo
+            lam = min(max(lam, lo + 0.01 * width), hi - 0.01 * width)
+    if x_hi is not None:
+        return TrustRegionSolution(x_hi, hi, True, kl_hi, solves)
+    alpha = math.sqrt(max_kl / kl)
+    return TrustRegionSolution(scale(x, alpha), lo, True, max_kl, solves)
+
+
+def link_residual(r_a: Tensor, r_b: Tensor) -> float:
+    """‖rᵃ + rᵇ‖ / sqrt((‖rᵃ‖² + ‖rᵇ‖²)/2): the disagreement on a link, symmetric in its ends.
+
+    Both endpoints hold the same two float32 arrays (one sent, one received), and every
+    operation here is symmetric in them, so both compute the same value bit for bit: the
+    stopping rule (`LinkStop`) needs no message of its own. 0 at consensus (rᵃ = −rᵇ).
+    """
+    num = float(torch.linalg.vector_norm(r_a + r_b))
+    sq_a = float(torch.dot(r_a.reshape(-1), r_a.reshape(-1)))
+    sq_b = float(torch.dot(r_b.reshape(-1), r_b.reshape(-1)))
+    denom = math.sqrt(0.5 * (sq_a + sq_b))
+    return num / denom if denom > 0 else (0.0 if num == 0 else math.inf)
+
+
+@dataclass
+class LinkStop:
+    """When a link's ADMM has converged or stalled (UpdateConfig.admm_tol, admm_patience).
+
+    Fed the link's residual after each of its activations; both endpoints see the same
+    residuals (`link_residual`), so they stop the link at the same activation.
+    """
+
+    tol: float
+    """stop at residual ≤ tol (0: off)."""
+    patience: int
+    """stop after this many activations without a new minimum (0: off)."""
+    best: float = math.inf
+    since_best: int = 0
+    stopped: bool = False
+
+    def update(self, residual: float) -> bool:
+        """Record a residual; True when the link stops now."""
+        if residual < self.best:
+            self.best, self.since_best = residual, 0
+        else:
+            self.since_best += 1
+        if (self.tol > 0 and residual <= self.tol) or (
+            self.patience > 0 and self.since_best >= self.patience
+        ):
+            self.stopped = True
+        return self.stopped
+
+
+def kl_line_search(
+    theta_old: Tensor,
+    x: Tensor,
+    kl: Callable[[Tensor], float],
+    max_kl: float,
+    shrink: float,
+    max_backtracks: int,
+) -> tuple[Tensor, float, float]:
+    """θ = θ_old + α·x for the largest tried α with kl(θ) ≤ max_kl (TRPO's line search on the
+    KL alone: the team objective is not known to any one agent); θ_old when none passes.
+
+    The full step is tried first; if its KL is above max_kl, the next α is the quadratic
+    estimate sqrt(max_kl/kl) (the KL grows as α² near θ_old; ×0.98 so that the estimate
+    lands inside), then α shrinks by `shrink` per try.
+
+    Returns:
+        (θ, α, kl(θ)).
+    """
+    fraction = 1.0
+    for _ in range(max_backtracks):
+        candidate = theta_old + fraction * x
+        candidate_kl = kl(candidate)
+        if candidate_kl <= max_kl:
+            return candidate, fraction, candidate_kl
+        estimate = 0.98 * fraction * math.sqrt(max_kl / candidate_kl)
+        fraction = estimate if fraction == 1.0 else fraction * shrink
+    return theta_old.clone(), 0.0, 0.0
+
+
 def consensus_residual(r_own: Tensor, r_other: Tensor) -> float:
     """‖r^i + r^j‖ / ‖r^i‖: how far two neighbours' signed log-ratios are from agreement."""
     denom = float(torch.linalg.vector_norm(r_own))
@@ -220,16 +372,50 @@ def link_ratio_bound(cfg: UpdateConfig) -> float:
     return LINK_SAFETY * 2.0 * link_kl_cap(cfg)
 
 
-def implausible_link_ratios(r: np.ndarray | Tensor, bound: float) -> str | None:
+def copies_ratio_bound(cfg: UpdateConfig, n_agents: int) -> float:
+    """Bound on Σ_{n≠j} Σₘ (rⁿₘ)² / M of the copies' rows of neighbour j's r (other_heads =
+    'copies'; row j, its network head, is bounded by `link_ratio_bound`).
+
+    The copies are uⁿ = wⁿ/c with c = |E(j)|β ≥ β. At the first activation wⁿ = Â^j, and the
+    pooled advantage scale makes Σ_q mean(Â^q)² = N, so Σ_{n≠j} ‖uⁿ‖²/M ≤ (N − 1)·N/β²; at
+    consensus uⁿ is agent n's own head, inside its trust region: (N − 1)·2·`link_kl_cap`. The
+    bound is LINK_SAFETY times their sum. Measured on navigation N = 3 (jacobi, 30 rounds, 6
+    iterations): the copies reached 1.0× the first term at β = 1, 1.9× at β = 3 and, with the
+    Fisher primal, 20× at β = 10 (where the second term dominates): at most 8 % of the bound.
+    With adv_scale 'none' or 'own' the first term does not hold (the caller passes inf).
+    """
+    others = n_agents - 1
+    return LINK_SAFETY * (others * n_agents / cfg.beta**2 + others * 2.0 * link_kl_cap(cfg))
+
+
+def implausible_link_ratios(
+    r: np.ndarray | Tensor,
+    bound: float,
+    copies: tuple[int, float] | None = None,
+) -> str | None:
     """None if the received r (N, M) satisfies Σr²/M ≤ `bound` (`link_ratio_bound`), else why
-    not (computed in float64: no float32 input overflows)."""
+    not (computed in float64: no float32 input overflows). With copies = (j, copies_bound)
+    (other_heads = 'copies', j the sender), row j is checked against `bound` and the other
+    rows together against copies_bound (`copies_ratio_bound`)."""
     values = np.asarray(r, dtype=np.float64)
     if values.ndim != 2 or values.shape[1] < 1:
         return f"r of shape {values.shape} is not (N, M)"
+    if copies is None:
+        return _mean_square_above(values, bound, "")
+    row, copies_bound = copies
+    if not 0 <= row < values.shape[0]:
+        return f"sender row {row} outside r's {values.shape[0]} rows"
+    others = np.delete(values, row, axis=0)
+    return _mean_square_above(values[row : row + 1], bound, " (own head)") or (
+        _mean_square_above(others, copies_bound, " (copies)") if others.size else None
+    )
+
+
+def _mean_square_above(values: np.ndarray, bound: float, what: str) -> str | None:
     mean_square = float(np.square(values).sum() / values.shape[1])
     if not math.isfinite(mean_square) or mean_square > bound:
         return (
-            f"sum(r^2)/M = {mean_square:.4g} exceeds the trust-region bound {bound:.4g} "
+            f"sum(r^2)/M{what} = {mean_square:.4g} exceeds the trust-region bound {bound:.4g} "
             f"(max |r| = {float(np.abs(values).max()):.4g})"
         )
     return None

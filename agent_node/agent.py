@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from agent_node.advantages import centre, flatten_time_major, gae
+from agent_node.features import History, push
 from agent_node.fisher import make_fisher_vector_product, mean_kl
 from agent_node.learner import MatrpoLearner
 from agent_node.log_ratio import log_ratios, make_weighted_jacobian_transpose
@@ -95,7 +96,8 @@ class Agent:
     Args:
         role: 'matrpo', 'independent' or 'centralized'.
         agent_id: q (0 for the centralized learner).
-        obs_dim: size of the observation this learner sees.
+        obs_dim: size of the observation this learner sees (its raw learner input; the
+            networks take the features of `network.policy_history` / `critic.history` on it).
         n_agents: N.
         seed: the run seed.
         update, critic, network: hyperparameters.
@@ -119,9 +121,14 @@ class Agent:
         # which columns of the joint action the policy models, and which heads it acts with
         self.action_columns = role.action_columns(agent_id, n_agents)
         self.act_heads = role.act_heads(agent_id, n_agents)
+        # input features from the learner's own observation stream (agent_node.features)
+        self.policy_history = History(network.policy_history, network.policy_history_frames)
+        self.critic_history = History(critic.history, critic.history_frames)
         torch.manual_seed(derive_seed(seed, agent_id, SEED_INIT))
-        self.policy = FactoredPolicy(obs_dim, n_heads, N_ACTIONS, network.hidden)
-        self.critic = Critic(obs_dim, network.hidden)
+        self.policy = FactoredPolicy(
+            self.policy_history.dim(obs_dim), n_heads, N_ACTIONS, network.hidden
+        )
+        self.critic = Critic(self.critic_history.dim(obs_dim), network.hidden)
         self.optimizer = torch.optim.Adam(self.critic.parameters(), lr=critic.lr)
         self.act_gen = torch.Generator().manual_seed(derive_seed(seed, agent_id, SEED_ACT))
         self.critic_gen = torch.Generator().manual_seed(derive_seed(seed, agent_id, SEED_CRITIC))
@@ -129,14 +136,58 @@ class Agent:
         self.iteration = 0
         self.rollout = Rollout()
         self._batch: dict[str, Tensor] = {}
+        self._act_frames: np.ndarray | None = None
+        """(B, m, obs_dim): per episode row, the policy's history buffer while acting."""
+        self._act_seen = np.zeros(0, dtype=bool)
+        """(B,): the rows whose episode `_act_frames` holds."""
         self.stats: dict[str, float] = {}
         """this iteration's metrics (names as in the README)."""
 
     # ------------------------------------------------------------------ acting
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Sample actions for B parallel episodes: obs (B, obs_dim) → (B, len(act_heads))."""
-        obs_t = torch.from_numpy(obs)
+    def policy_input(
+        self, obs: np.ndarray, first: np.ndarray | None = None, offset: int = 0
+    ) -> np.ndarray:
+        """The policy's input for b episodes of a rollout step, advancing their history.
+
+        obs: (b, obs_dim), the learner input of episode rows offset .. offset + b − 1 of the B;
+        first: (b,) bool, True where obs is the first observation of its episode (step 0 of
+        the iteration, or the previous step ended the row's episode); required unless
+        `policy_history` is 'none'. Returns (b, policy input size): obs itself for 'none'.
+        Rows are independent, so acting on chunks of the B episodes in turn gives the rows of
+        acting on all B at once, and the features `prepare` computes from the rollout."""
+        h = self.policy_history
+        if h.kind == "none":
+            return obs
+        if first is None:
+            raise ValueError(f"policy_history {h.kind!r}: pass first= (episode starts)")
+        first = np.asarray(first, dtype=bool)
+        b, stop = obs.shape[0], offset + obs.shape[0]
+        if first.shape != (b,):
+            raise ValueError(f"first must have shape ({b},), got {first.shape}")
+        if self._act_frames is None or self._act_frames.shape[0] < stop:
+            grown = np.zeros((stop, h.n_frames, obs.shape[1]), dtype=obs.dtype)
+            seen = np.zeros(stop, dtype=bool)
+            if self._act_frames is not None:
+                grown[: self._act_frames.shape[0]] = self._act_frames
+                seen[: self._act_seen.shape[0]] = self._act_seen
+            self._act_frames, self._act_seen = grown, seen
+        unknown = ~first & ~self._act_seen[offset:stop]
+        if unknown.any():
+            raise RuntimeError(
+                f"episode rows {(np.flatnonzero(unknown) + offset).tolist()} continue an "
+                "episode whose earlier observations this learner has not acted on"
+            )
+        frames = push(self._act_frames[offset:stop], obs, first)
+        self._act_frames[offset:stop] = frames
+        self._act_seen[offset:stop] = True
+        return h.features(frames)
+
+    def act(self, obs: np.ndarray, first: np.ndarray | None = None, offset: int = 0) -> np.ndarray:
+        """Sample actions for b parallel episodes: obs (b, obs_dim) → (b, len(act_heads)).
+
+        first, offset: which episodes these are, for the policy's history (`policy_input`)."""
+        obs_t = torch.from_numpy(self.policy_input(obs, first, offset))
         acts = sample_actions(self.policy, self.theta, obs_t, self.act_heads, self.act_gen)
         return acts.numpy().astype(np.int64)
 
@@ -147,23 +198,27 @@ class Agent:
         r = self.rollout
         if not len(r):
             raise RuntimeError("prepare() called with an empty rollout")
-        obs = torch.from_numpy(np.stack(r.obs))  # (T, B, obs)
-        next_obs = torch.from_numpy(np.stack(r.next_obs))
+        raw, ends = np.stack(r.obs), np.stack(r.ends)  # (T, B, obs), (T, B)
+        # each network's features; 'none' keeps the raw arrays (the paper's o_t)
+        obs = torch.from_numpy(self.policy_history.rollout(raw, ends)[0])
+        critic_obs, critic_next = self.critic_history.rollout(raw, ends, np.stack(r.next_obs))
+        critic_obs, critic_next = torch.from_numpy(critic_obs), torch.from_numpy(critic_next)
         with torch.no_grad():
-            values, next_values = self.critic(obs), self.critic(next_obs)
+            values, next_values = self.critic(critic_obs), self.critic(critic_next)
         adv, targets = gae(
             torch.from_numpy(np.stack(r.rewards)),
             values,
             next_values,
             torch.from_numpy(np.stack(r.terminated)),
-            torch.from_numpy(np.stack(r.ends)),
+            torch.from_numpy(ends),
             self.critic_cfg.gamma,
             self.critic_cfg.gae_lambda,
         )
         actions = torch.from_numpy(np.stack(r.actions))[..., self.action_columns]
         centred, sum_squares = centre(flatten_time_major(adv))
         self._batch = {
-            "obs": flatten_time_major(obs),
+            "obs": flatten_time_major(obs),  # the policy's input
+            "critic_obs": flatten_time_major(critic_obs),
             "actions": flatten_time_major(actions),
             "adv": centred,
             "targets": flatten_time_major(targets),
@@ -194,7 +249,7 @@ class Agent:
     def fit_critic(self) -> float:
         """Adam on ½(V(o) − target)² over minibatches; returns the last epoch's mean loss."""
         cfg, batch = self.critic_cfg, self._batch
-        obs, targets = batch["obs"], batch["targets"]
+        obs, targets = batch["critic_obs"], batch["targets"]
         n = obs.shape[0]
         mean_loss = float("nan")
         for _ in range(cfg.epochs):
@@ -231,8 +286,13 @@ class Agent:
     def finish_admm(self, learner: MatrpoLearner) -> None:
         """Adopt the learner's final θ and record the iteration's ADMM metrics."""
         hist = learner.history
-        self.stats["trpo/kl"] = learner.kl(learner.theta)
+        theta = learner.finalize()
+        self.stats["trpo/kl"] = learner.kl(theta)
+        self.stats["trpo/acting_kl"] = learner.acting_kl(theta)
+        if learner.cfg.final_line_search:
+            self.stats["admm/final_fraction"] = learner.final_fraction
         self.stats["admm/activations"] = float(len(hist))
+        self.stats["admm/primal_steps"] = float(learner.primal_steps)
         if hist:
             self.stats["admm/residual_first"] = hist[0].residual
             self.stats["admm/residual_last"] = hist[-1].residual
@@ -295,6 +355,7 @@ class Agent:
         self.iteration += 1
         self.rollout = Rollout()
         self._batch = {}
+        self._act_frames, self._act_seen = None, np.zeros(0, dtype=bool)
         self.stats = {}
         return out
 

@@ -9,14 +9,15 @@ which vanishes at θ_old).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
 from torch.func import jvp, vjp
 
-from agent_node.linearised import LinearisedMLP, fisher_cotangent
-from agent_node.policy import FactoredPolicy, head_logits
+from agent_node.linearised import LinearisedMLP, fisher_cotangent, score_weights
+from agent_node.log_ratio import log_ratio_jvp
+from agent_node.policy import FactoredPolicy, head_log_probs, head_logits
 
 
 def mean_kl(policy: FactoredPolicy, theta: Tensor, obs: Tensor, logits_old: Tensor) -> Tensor:
@@ -37,6 +38,17 @@ def kl_of_logits(logits_old: Tensor, logits: Tensor) -> Tensor:
     return (logp_old.exp() * (logp_old - logp)).sum(dim=(-1, -2)).mean()
 
 
+def head_mask(n_heads: int, heads: Sequence[int] | None) -> Tensor | None:
+    """(N, 1) ones on `heads`, zeros elsewhere; None for all heads (no masking)."""
+    if heads is None:
+        return None
+    if not heads or any(not 0 <= n < n_heads for n in heads):
+        raise ValueError(f"heads {list(heads)} must be a non-empty subset of 0..{n_heads - 1}")
+    mask = torch.zeros(n_heads, 1)
+    mask[list(heads)] = 1.0
+    return mask
+
+
 def make_fisher_vector_product(
     policy: FactoredPolicy,
     theta_old: Tensor,
@@ -44,6 +56,7 @@ def make_fisher_vector_product(
     damping: float,
     stride: int = 1,
     closed_form: bool = True,
+    heads: Sequence[int] | None = None,
 ) -> Callable[[Tensor], Tensor]:
     """Build v ↦ (∇²_θ mean_kl at θ_old + damping·I) v, the curvature of the trust region.
 
@@ -53,6 +66,7 @@ def make_fisher_vector_product(
         damping: added multiple of the identity (keeps CG well posed).
         stride: sample stride ≥ 1.
         closed_form: use `LinearisedMLP` (True) or torch.func jvp/vjp (False); equal results.
+        heads: the KL of these heads only (None: all N), e.g. the acting head alone.
     Returns:
         fvp: v (D,) → (D,).
     """
@@ -60,6 +74,7 @@ def make_fisher_vector_product(
         raise ValueError(f"stride must be >= 1, got {stride}")
     if damping < 0:
         raise ValueError(f"damping must be >= 0, got {damping}")
+    mask = head_mask(policy.n_heads, heads)
     obs_s = obs[::stride]
     n_used = obs_s.shape[0]
     if closed_form:
@@ -67,7 +82,8 @@ def make_fisher_vector_product(
         lin_probs = torch.softmax(lin.logits, dim=-1)
 
         def fvp_closed(v: Tensor) -> Tensor:
-            return lin.vjp(fisher_cotangent(lin_probs, lin.jvp(v))) / n_used + damping * v
+            u = lin.jvp(v) if mask is None else lin.jvp(v) * mask
+            return lin.vjp(fisher_cotangent(lin_probs, u)) / n_used + damping * v
 
         return fvp_closed
 
@@ -79,11 +95,61 @@ def make_fisher_vector_product(
 
     def fvp(v: Tensor) -> Tensor:
         _, u = jvp(logits_of, (theta_old,), (v,))
-        g = fisher_cotangent(probs, u)
+        g = fisher_cotangent(probs, u if mask is None else u * mask)
         (fv,) = vjp_fn(g / n_used)
         return fv + damping * v
 
     return fvp
+
+
+def make_gauss_newton_product(
+    policy: FactoredPolicy,
+    theta_old: Tensor,
+    obs: Tensor,
+    actions: Tensor,
+    damping: float,
+    closed_form: bool = True,
+    heads: Sequence[int] | None = None,
+) -> Callable[[Tensor], Tensor]:
+    """Build v ↦ (G + damping·I) v with G = (1/M) Σₙ JⁿᵀJⁿ (paper eq. 32).
+
+    Jⁿ (M, D) is the Jacobian at θ_old of head n's log-probabilities of the sampled actions.
+    G is the quadratic form of the linearised consensus penalty (‖Jⁿx‖²/M) and an unbiased
+    sample estimate of the Fisher (E over a ∼ π_old of (∇log π(a)·x)²), of rank ≤ N·M.
+    One JVP and one VJP per product, on all M samples.
+
+    Args:
+        obs: (M, obs_dim); actions: (M, N) int64; damping: ε ≥ 0;
+        heads: the sum over these heads only (None: all N).
+    Returns:
+        gvp: v (D,) → (D,).
+    """
+    if damping < 0:
+        raise ValueError(f"damping must be >= 0, got {damping}")
+    mask = head_mask(policy.n_heads, heads)
+    n_samples = obs.shape[0]
+    if closed_form:
+        lin = LinearisedMLP(policy, theta_old, obs)
+
+        def gvp_closed(v: Tensor) -> Tensor:
+            jv = log_ratio_jvp(lin, actions, v)
+            if mask is not None:
+                jv = jv * mask
+            return lin.vjp(score_weights(lin.logits, actions, jv)) / n_samples + damping * v
+
+        return gvp_closed
+
+    def logp_of(th: Tensor) -> Tensor:
+        return head_log_probs(policy, th, obs, actions)
+
+    _, vjp_fn = vjp(logp_of, theta_old)
+
+    def gvp(v: Tensor) -> Tensor:
+        _, jv = jvp(logp_of, (theta_old,), (v,))
+        (gv,) = vjp_fn((jv if mask is None else jv * mask) / n_samples)
+        return gv + damping * v
+
+    return gvp
 
 
 def fisher_vector_product(

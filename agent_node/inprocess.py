@@ -17,8 +17,8 @@ import numpy as np
 from agent_node.agent import Agent, timed
 from agent_node.learner import run_admm
 from agent_node.steps import (
+    act_on,
     advantage_scales,
-    learner_input,
     make_learners,
     pooled_scale,
     record_step,
@@ -100,11 +100,9 @@ def rollout(cfg: RunConfig, env: BatchedEnv, agents: list[Agent], iteration: int
     obs = env.reset(seed=cfg.reset_seed(iteration))
     totals = np.zeros((cfg.episodes, env.n_agents))
     views = [cfg.mode.views(a.q, cfg.agents) for a in agents]
+    ended: np.ndarray | None = None  # step 0: every episode was just reset
     for _ in range(cfg.steps):
-        acts = [
-            a.act(learner_input(a, [obs[v] for v in vs]))
-            for a, vs in zip(agents, views, strict=True)
-        ]
+        acts = [act_on(a, [obs[v] for v in vs], ended) for a, vs in zip(agents, views, strict=True)]
         joint = np.zeros((cfg.episodes, cfg.agents), dtype=acts[0].dtype)
         for vs, act in zip(views, acts, strict=True):
             joint[:, vs] = act
@@ -120,7 +118,7 @@ def rollout(cfg: RunConfig, env: BatchedEnv, agents: list[Agent], iteration: int
                 truncated=res.truncated,
                 view_final_obs=[res.final_obs[v] for v in vs],
             )
-        obs = res.obs
+        obs, ended = res.obs, np.logical_or(res.terminated, res.truncated)
     return totals
 
 

@@ -18,15 +18,18 @@ import torch
 from torch import Tensor
 
 from agent_node.admm import (
+    LinkStop,
     admm_primal_step,
     admm_weights,
     backtracking_guard,
-    consensus_residual,
+    kl_line_search,
+    link_residual,
     link_update,
     local_lagrangian,
+    solve_trust_region,
 )
 from agent_node.cg import CGResult, KrylovRecycler, conjugate_gradient
-from agent_node.fisher import make_fisher_vector_product
+from agent_node.fisher import head_mask, make_fisher_vector_product, make_gauss_newton_product
 from agent_node.linearised import LinearisedMLP
 from agent_node.log_ratio import log_ratio_jvp, make_weighted_jacobian_transpose
 from agent_node.policy import FactoredPolicy, head_logits
@@ -48,7 +51,11 @@ class ActivationStats:
     kl: float
     """exact mean KL of the accepted θ (NaN when the guard is off: not computed)."""
     residual: float = float("nan")
-    """‖r_own + r_other‖/‖r_own‖ after the exchange."""
+    """`link_residual` of the two ends' r after the exchange (the same at both ends)."""
+    solves: int = 1
+    """linear solves of the primal step (> 1 only for primal = 'exact')."""
+    stopped: bool = False
+    """the link stopped after this activation (converged or stalled)."""
 
 
 class MatrpoLearner:
@@ -63,6 +70,13 @@ class MatrpoLearner:
         links: the agent's incident links E(q), in a fixed order.
         cfg: update hyperparameters.
         warm_start: an optional (D,) initial CG guess (e.g. last iteration's final solution).
+
+    With ``cfg.other_heads == 'copies'`` the non-acting heads' log-ratios are free variables
+    u (N, M) (row q unused) instead of network heads. Only the acting head is a policy, so
+    only it is in the trust region (½xᵀH̄x ≤ δ/N over head q; at consensus uⁿ is agent n's
+    own head n, inside agent n's region, and the joint KL is at most N·δ/N = δ, problem 7).
+    The copies' part of (18) is −(1/M)wⁿᵀuⁿ + (c/2M)‖uⁿ‖² with c = |E(q)|β, minimised
+    exactly by uⁿ = wⁿ/c (docs/algorithm.md).
     """
 
     def __init__(
@@ -92,16 +106,41 @@ class MatrpoLearner:
         self.links = tuple(links)
         self._index = {e: k for k, e in enumerate(self.links)}
         self.signs = torch.tensor([incidence_sign(e, agent) for e in self.links], dtype=adv.dtype)
+        self.copies = cfg.other_heads == "copies"
+        # the heads the network carries in the consensus and the trust region
+        net_heads = [agent] if self.copies else None
+        self._net_mask = head_mask(n_heads, net_heads)
+        if self._net_mask is not None:
+            self._net_mask = self._net_mask.to(adv.dtype)
         self.logp_old, self._jt = make_weighted_jacobian_transpose(
             policy, self.theta_old, obs, actions, cfg.closed_form_jacobians
         )
-        self._fvp = make_fisher_vector_product(
-            policy,
-            self.theta_old,
-            obs,
-            cfg.cg_damping,
-            cfg.fisher_stride,
-            cfg.closed_form_jacobians,
+        fisher = cfg.primal in ("fisher", "exact")
+        self._fvp = (
+            make_fisher_vector_product(
+                policy,
+                self.theta_old,
+                obs,
+                damping=cfg.cg_damping,
+                stride=cfg.fisher_stride,
+                closed_form=cfg.closed_form_jacobians,
+                heads=net_heads,
+            )
+            if fisher
+            else None
+        )
+        self._gvp = (
+            make_gauss_newton_product(
+                policy,
+                self.theta_old,
+                obs,
+                actions,
+                damping=cfg.gn_damping,
+                closed_form=cfg.closed_form_jacobians,
+                heads=net_heads,
+            )
+            if cfg.primal in ("gauss_newton", "exact")
+            else None
         )
         with torch.no_grad():
             self._logp_old_all = torch.log_softmax(head_logits(policy, self.theta_old, obs), -1)
@@ -110,32 +149,59 @@ class MatrpoLearner:
         shape = (len(self.links), n_heads, n_samples)
         self.z = torch.zeros(shape, dtype=adv.dtype)
         self.y = torch.zeros(shape, dtype=adv.dtype)
+        self.u = torch.zeros(n_heads, n_samples, dtype=adv.dtype)
+        """the copies' log-ratios (N, M), row q unused; stays 0 with other_heads='network'."""
         self.solution = warm_start.clone() if warm_start is not None else None
-        self._recycler = KrylovRecycler(cfg.cg_recycle) if cfg.cg_recycle > 0 else None
+        self._recycler = (
+            KrylovRecycler(cfg.cg_recycle) if cfg.cg_recycle > 0 and cfg.primal != "exact" else None
+        )
         self._pending: dict[Edge, tuple[Tensor, ActivationStats]] = {}
-        self._evaluated: list[tuple[Tensor, Tensor, float]] = []
+        self._evaluated: list[tuple[Tensor, Tensor, float, float]] = []
         self._lin: LinearisedMLP | None = None
+        self._stops = {e: LinkStop(cfg.admm_tol, cfg.admm_patience) for e in self.links}
         self.history: list[ActivationStats] = []
+        self.primal_steps = 0
+        """primal steps taken (one per round the agent is active in, whatever its links)."""
+        self.final_fraction = 1.0
+        """the fraction of θ − θ_old that `finalize` kept (1: the final θ was inside δ/N)."""
 
     def _evaluate(self, theta: Tensor) -> tuple[Tensor, float]:
         """Exact log-ratios (N, M) and mean KL at θ from one forward pass.
 
         The guard asks for the KL and the merit of the same candidate, and the previous θ's
         merit, then the accepted θ's log-ratios are sent: the last two θ are remembered
-        (by identity) so each costs one forward pass.
+        (by identity) so each costs one forward pass. With copies, the KL is the acting
+        head's (the network's other heads are never used) and rows n ≠ q of the log-ratios
+        are the copies u.
         """
-        for seen, lr, kl in self._evaluated:
+        for seen, lr, kl, _ in self._evaluated:
             if seen is theta:
                 return lr, kl
         with torch.no_grad():
             logp = torch.log_softmax(head_logits(self.policy, theta, self.obs), dim=-1)
             lr = logp.gather(-1, self._action_index).squeeze(-1).T - self.logp_old
-            kl = float((self._probs_old * (self._logp_old_all - logp)).sum((-1, -2)).mean())
-        self._evaluated = [*self._evaluated[-1:], (theta, lr, kl)]
+            per_head = (self._probs_old * (self._logp_old_all - logp)).sum(-1)  # (M, N)
+            acting = float(per_head[:, self.agent].mean())
+            if self.copies:
+                kl = acting
+                lr = self._with_copies(lr)
+            else:
+                kl = float(per_head.sum(-1).mean())
+        self._evaluated = [*self._evaluated[-1:], (theta, lr, kl, acting)]
         return lr, kl
 
+    def acting_kl(self, theta: Tensor) -> float:
+        """Exact mean KL at θ from θ_old of the acting head q alone (the policy that acts)."""
+        self._evaluate(theta)
+        return next(a for seen, _, _, a in self._evaluated if seen is theta)
+
+    def _with_copies(self, lr: Tensor) -> Tensor:
+        """The network's row q, the copies u elsewhere."""
+        mask = self._net_mask
+        return lr * mask + self.u * (1.0 - mask)
+
     def kl(self, theta: Tensor) -> float:
-        """Exact mean KL of the factored policy at θ from θ_old."""
+        """Exact mean KL at θ from θ_old of the factored policy (with copies: its acting head)."""
         return self._evaluate(theta)[1]
 
     def _merit(self, theta: Tensor) -> float:
@@ -150,29 +216,82 @@ class MatrpoLearner:
             guess = (self.solution if cfg.warm_start else None, None)
         x0, hx0 = guess
         record = recycler.add if recycler is not None else None
+        matvec = self._fvp if cfg.primal == "fisher" else self._gvp
         solve = conjugate_gradient(
-            self._fvp, v, cfg.cg_iters, cfg.cg_tol, x0=x0, hx0=hx0, record=record
+            matvec, v, cfg.cg_iters, cfg.cg_tol, x0=x0, hx0=hx0, record=record
         )
         if recycler is not None:
             recycler.add(solve.x, solve.hx)
         return solve
 
+    def _primal(self, w: Tensor) -> tuple[Tensor, Tensor, CGResult, bool, int]:
+        """The primal step (x (D,), copies u (N, M), the last CG solve, on_boundary, solves)."""
+        cfg = self.cfg
+        penalty = len(self.links) * cfg.beta
+        if self.copies:
+            w_net, w_cp = w * self._net_mask, w * (1.0 - self._net_mask)
+        else:
+            w_net, w_cp = w, torch.zeros_like(w)
+        v = self._jt(w_net)
+        if cfg.primal != "exact":
+            solve = self._solve(v)
+            self.solution = solve.x
+            # one problem over [x, u]: H̄ = G = I/M on the copies, so s_u = M·(w_cp/M) = w_cp
+            step = admm_primal_step(v, solve.x, len(self.links), cfg.beta, cfg.max_kl)
+            return step.x, w_cp / penalty, solve, step.on_boundary, 1
+        solves: list[CGResult] = []
+
+        def solve_at(lam: float) -> tuple[Tensor, Tensor]:
+            def matvec(p: Tensor) -> Tensor:
+                return penalty * self._gvp(p) + (lam * self._fvp(p) if lam > 0 else 0.0)
+
+            x0 = self.solution if cfg.warm_start else None
+            res = conjugate_gradient(matvec, v, cfg.cg_iters, cfg.cg_tol, x0=x0)
+            solves.append(res)
+            self.solution = res.x
+            return res.x, w_cp / penalty
+
+        def model_kl(xu: tuple[Tensor, Tensor]) -> float:
+            return 0.5 * float(torch.dot(xu[0], self._fvp(xu[0])))
+
+        tr = solve_trust_region(
+            solve_at,
+            model_kl,
+            cfg.max_kl,
+            penalty,
+            cfg.tr_search_tol,
+            cfg.tr_search_evals,
+            scale=lambda xu, a: (a * xu[0], xu[1]),
+        )
+        x, u = tr.x
+        return x, u, solves[-1], tr.on_boundary, tr.solves
+
+    def active(self, edge: Edge) -> bool:
+        """False once the link has converged or stalled (`LinkStop`); both ends agree."""
+        return not self._stops[edge].stopped
+
     def activate(self, edge: Edge) -> Tensor:
-        """Primal step for an activation of `edge`; returns r = C_e^q log Υ(θ^q), (N, M)."""
-        if edge not in self._index:
-            raise KeyError(f"agent {self.agent} is not an endpoint of link {edge}")
-        if edge in self._pending:
-            raise RuntimeError(f"link {edge} activated twice without completing")
+        """Primal step for an activation of `edge` alone; returns r = C_e^q log Υ(θ^q) (N, M)."""
+        return self.step((edge,))[edge]
+
+    def step(self, edges: Sequence[Edge]) -> dict[Edge, Tensor]:
+        """One primal step for a round in which `edges` (incident to q) are active; returns
+        per edge the signed log-ratios r = C_e^q log Υ(θ^q) (N, M) to send on it."""
+        if not edges:
+            raise ValueError("a primal step needs at least one active link")
+        for edge in edges:
+            if edge not in self._index:
+                raise KeyError(f"agent {self.agent} is not an endpoint of link {edge}")
+            if edge in self._pending:
+                raise RuntimeError(f"link {edge} activated twice without completing")
         cfg = self.cfg
         w = admm_weights(self.adv, self.y, self.z, self.signs, cfg.beta)
-        v = self._jt(w)
-        solve = self._solve(v)
-        self.solution = solve.x
-        step = admm_primal_step(v, solve.x, len(self.links), cfg.beta, cfg.max_kl)
+        x, u, solve, on_boundary, solves = self._primal(w)
+        self.primal_steps += 1
         if cfg.guard:
             guarded = backtracking_guard(
                 theta_old=self.theta_old,
-                x=step.x,
+                x=x,
                 theta_prev=self.theta,
                 merit=self._merit if cfg.guard_merit else None,
                 kl=self.kl,
@@ -184,21 +303,26 @@ class MatrpoLearner:
             self.theta, fraction, kl = guarded.theta, guarded.fraction, guarded.kl
         else:
             # the KL is only logged: with the guard off it is not worth a forward pass here
-            self.theta, fraction, kl = self.theta_old + step.x, 1.0, float("nan")
+            self.theta, fraction, kl = self.theta_old + x, 1.0, float("nan")
+            self.u = u
         if cfg.link_values == "exact":
             lr = self._evaluate(self.theta)[0]
         else:
-            x = self.theta - self.theta_old
             with torch.no_grad():
                 if self._lin is None:  # built once: the linearisation point is fixed
                     self._lin = LinearisedMLP(self.policy, self.theta_old, self.obs)
-                lr = log_ratio_jvp(self._lin, self.actions, x)
-        r = incidence_sign(edge, self.agent) * lr
-        stats = ActivationStats(
-            edge, solve.residual, solve.iterations, step.on_boundary, fraction, kl
-        )
-        self._pending[edge] = (r, stats)
-        return r
+                lr = log_ratio_jvp(self._lin, self.actions, self.theta - self.theta_old)
+            if self.copies:
+                lr = self._with_copies(lr)
+        out = {}
+        for edge in edges:
+            r = incidence_sign(edge, self.agent) * lr
+            stats = ActivationStats(
+                edge, solve.residual, solve.iterations, on_boundary, fraction, kl, solves=solves
+            )
+            self._pending[edge] = (r, stats)
+            out[edge] = r
+        return out
 
     def complete(self, edge: Edge, r_other: Tensor) -> ActivationStats:
         """Link update (ν, z, y) of `edge` with the neighbour's signed log-ratios (N, M)."""
@@ -212,9 +336,26 @@ class MatrpoLearner:
         k = self._index[edge]
         r_other = r_other.to(r_own.dtype)
         self.z[k], self.y[k] = link_update(self.y[k], r_own, r_other, self.cfg.beta)
-        stats.residual = consensus_residual(r_own, r_other)
+        stats.residual = link_residual(r_own, r_other)
+        stats.stopped = self._stops[edge].update(stats.residual)
         self.history.append(stats)
         return stats
+
+    def finalize(self) -> Tensor:
+        """The iteration's θ: with `final_line_search`, backtracked toward θ_old until its
+        exact KL is at most final_kl_factor·δ/N (the trust region of problem 7 on the policy
+        that acts; ADMM's intermediate θ are not constrained exactly). Returns θ (D,)."""
+        cfg = self.cfg
+        if cfg.final_line_search:
+            self.theta, self.final_fraction, _ = kl_line_search(
+                self.theta_old,
+                self.theta - self.theta_old,
+                self.kl,
+                cfg.final_kl_factor * cfg.max_kl,
+                cfg.line_search_shrink,
+                cfg.line_search_backtracks,
+            )
+        return self.theta
 
 
 def run_admm(
@@ -222,14 +363,25 @@ def run_admm(
 ) -> list[list[ActivationStats]]:
     """Drive all agents' learners through a schedule in one process.
 
-    Each round's links are disjoint (one link, or a matching), so both endpoints of every
-    link activate, swap r, and complete. Returns, per round, the stats of every endpoint.
+    In each round every agent with active links among the round's takes one primal step with
+    them (`MatrpoLearner.step`), then both ends of every such link swap r and complete it:
+    exactly what each agent process does over the bus (`agent_node.process`). Links that
+    have stopped (`MatrpoLearner.active`) sit the round out. Returns, per round, the stats
+    of every endpoint.
     """
     out: list[list[ActivationStats]] = []
     for edges in rounds:
+        live = [e for e in edges if learners[e[0]].active(e)]
+        by_agent: dict[int, list[Edge]] = {}
+        for edge in live:
+            for q in edge:
+                by_agent.setdefault(q, []).append(edge)
+        sent = {q: learners[q].step(mine) for q, mine in sorted(by_agent.items())}
         stats: list[ActivationStats] = []
-        for i, j in edges:
-            r_i, r_j = learners[i].activate((i, j)), learners[j].activate((i, j))
-            stats += [learners[i].complete((i, j), r_j), learners[j].complete((i, j), r_i)]
+        for i, j in live:
+            stats += [
+                learners[i].complete((i, j), sent[j][(i, j)]),
+                learners[j].complete((i, j), sent[i][(i, j)]),
+            ]
         out.append(stats)
     return out

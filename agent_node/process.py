@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import secrets
 import sys
 import threading
@@ -28,10 +29,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from agent_node.admm import implausible_link_ratios, link_ratio_bound
+from agent_node.admm import copies_ratio_bound, implausible_link_ratios, link_ratio_bound
 from agent_node.advantages import common_scale, implausible_scale_sum
 from agent_node.agent import Agent, load_checkpoint, timed
-from agent_node.steps import learner_input, make_learner, record_step, scale_mode
+from agent_node.steps import act_on, make_learner, record_step, scale_mode
 from bus import (
     ActionMsg,
     Bus,
@@ -63,7 +64,7 @@ from run_contract.plumbing import (
     setup_logging,
 )
 from run_contract.roles import CENTRAL, Mode
-from topology import activations_of, build, incident_edges, other_end, schedule
+from topology import build, incident_edges, other_end, rounds_of, schedule
 
 POLL_S = 0.05
 """how often a waiting loop checks for peer failures between messages."""
@@ -266,7 +267,10 @@ class AgentProcess:
                 chunks.append(msgs)
                 if t == cfg.steps:
                     continue
-                actions = agent.act(learner_input(agent, [m.obs for m in msgs]))
+                # step 0 follows the iteration's reset; later, this chunk's rows whose episode
+                # the step before ended start a new one (the policy's history restarts)
+                ended = None if t == 0 else np.logical_or(msgs[0].terminated, msgs[0].truncated)
+                actions = act_on(agent, [m.obs for m in msgs], ended, offset=c * bc)
                 for col, v in enumerate(self.views):
                     action = ActionMsg(k, t, v, actions[:, col], chunk=c)
                     self.bus.put(action_key(run, v), action.encode())
@@ -350,34 +354,45 @@ class AgentProcess:
         rounds = schedule(self.graph, cfg.schedule, cfg.update.admm_activations, cfg.seed, k)
         shape = (cfg.agents, cfg.samples)
         bound = link_ratio_bound(cfg.update)  # every agent of the run has the same update config
+        copies = cfg.update.other_heads == "copies"
+        copies_bound = (
+            copies_ratio_bound(cfg.update, cfg.agents) if scale_mode(cfg) == "pooled" else math.inf
+        )
 
         def plausible(msg: LinkMsg) -> str | None:
-            return implausible_link_ratios(msg.r, bound)
-
-        for a, edge in activations_of(rounds, self.q):
-            with timed(agent, "time/admm_compute_s"):
-                r = learner.activate(edge)
-            self.bus.put(
-                link_key(run, edge[0], edge[1], self.q),
-                LinkMsg(k, a, self.q, edge, r.numpy()).encode(),
+            return implausible_link_ratios(
+                msg.r, bound, (msg.sender, copies_bound) if copies else None
             )
-            other = other_end(edge, self.q)
-            with timed(agent, "time/admm_wait_s"):
-                msg = self.wait(
-                    link_key(run, edge[0], edge[1], other),
-                    LinkMsg,
-                    cfg.link_timeout_s,
-                    f"link {edge} message of activation {a} (iteration {k})",
-                    f"agent_{other}",
-                    accept=plausible,
-                    # any other activation, earlier or later, is a `stale` drop at once: an
-                    # honest neighbour sends its later ones on this link only after this one
-                    match={"iteration": k, "activation": a, "edge": edge},
-                    senders={other},
-                    shape={"r": shape},
-                )
+
+        for a, edges in rounds_of(rounds, self.q):
+            live = [e for e in edges if learner.active(e)]  # both ends stop a link together
+            if not live:
+                continue
             with timed(agent, "time/admm_compute_s"):
-                learner.complete(edge, torch.from_numpy(msg.r))
+                sent = learner.step(live)
+            for edge in live:
+                self.bus.put(
+                    link_key(run, edge[0], edge[1], self.q),
+                    LinkMsg(k, a, self.q, edge, sent[edge].numpy()).encode(),
+                )
+            for edge in live:
+                other = other_end(edge, self.q)
+                with timed(agent, "time/admm_wait_s"):
+                    msg = self.wait(
+                        link_key(run, edge[0], edge[1], other),
+                        LinkMsg,
+                        cfg.link_timeout_s,
+                        f"link {edge} message of activation {a} (iteration {k})",
+                        f"agent_{other}",
+                        accept=plausible,
+                        # any other activation, earlier or later, is a `stale` drop at once: an
+                        # honest neighbour sends its later ones on this link only after this one
+                        match={"iteration": k, "activation": a, "edge": edge},
+                        senders={other},
+                        shape={"r": shape},
+                    )
+                with timed(agent, "time/admm_compute_s"):
+                    learner.complete(edge, torch.from_numpy(msg.r))
         agent.finish_admm(learner)
 
     def iteration(self, k: int) -> dict[str, float]:

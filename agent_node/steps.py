@@ -50,6 +50,22 @@ def learner_input(agent: Agent, view_obs: Sequence[np.ndarray]) -> np.ndarray:
     return np.concatenate(view_obs, axis=1) if agent.role.is_central else view_obs[0]
 
 
+def act_on(
+    agent: Agent,
+    view_obs: Sequence[np.ndarray],
+    ended: np.ndarray | None = None,
+    offset: int = 0,
+) -> np.ndarray:
+    """The learner's actions (b, len(act_heads)) for b episodes of one rollout step.
+
+    view_obs: per view a (b, obs_dim_v) array of episode rows offset .. offset + b − 1 of the
+    B; ended: (b,) bool, the previous step's terminated | truncated of those rows (its episode
+    ended, so this observation is the next one's reset observation), or None at step 0 of the
+    iteration (every episode was just reset). The policy's history starts anew at both."""
+    first = np.ones(len(view_obs[0]), dtype=bool) if ended is None else np.asarray(ended, bool)
+    return agent.act(learner_input(agent, view_obs), first=first, offset=offset)
+
+
 def record_step(
     agent: Agent,
     view_obs: Sequence[np.ndarray],

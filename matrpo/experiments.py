@@ -3,20 +3,35 @@
 `matrpo-experiment --methods matrpo independent centralized --task navigation --agents 3
 --seeds 0 1 2 --iterations 100 --out results/nav3` trains every combination through the
 in-process path (which the equivalence tests prove identical to the multi-process run), a
-uniform-random policy as the reference line, and writes
+uniform-random policy as the reference line, `--jobs` runs at a time (one process and one
+torch thread each), and writes
 
-    <out>/returns.csv       method,task,n_agents,seed,iteration,env_steps,team_return,wall_s
-    <out>/commands.txt      the exact command line and the machine
+    <out>/manifest.json     the sweep: the command, the --set overrides, every run's method,
+                            task, N, seed and RunConfig, and its status
+    <out>/returns.csv       method,task,n_agents,seed,iteration,env_steps,team_return,wall_s,
+                            admm_residual,kl: every finished run's rows (rewritten, atomically,
+                            as each run finishes, so it can be committed at any time)
+    <out>/commands.txt      each session's exact command line, the machine and its wall time
     <out>/learning_curves.png  mean and 95% confidence band per method (Student t over seeds)
     <out>/summary.txt       final returns per method and the gap MATRPO closes
-    <out>/runs/<method>_seed<s>/  with --checkpoints: config.json and each learner's checkpoint,
-                            the layout of a `matrpo-run` directory (so `matrpo-render` plays it)
+    <out>/runs/<method>_seed<s>/  config.json, rows.jsonl (the rows so far) and each learner's
+                            checkpoint after every iteration, the layout of a `matrpo-run`
+                            directory (so `matrpo-render` plays it); see `matrpo.sweep`
+
+A sweep outlives its session: `matrpo-experiment --resume <out>` continues every unfinished run
+from its last checkpoint (policy, critic, optimiser and RNG state, and the rows so far; the
+environment is reseeded at every iteration, so it needs none), and a resumed run equals an
+uninterrupted one bit for bit. `matrpo-experiment --status <out>` prints the runs done,
+running and unfinished, the iterations left and the hours they will take, starting nothing.
 
 The CSV also carries, per iteration and averaged over the learners, `admm_residual` (the
 consensus residual at each agent's last ADMM activation, MATRPO only) and `kl` (the exact KL of
 the update), the diagnostics that explain a gap between MATRPO and centralized TRPO.
 
-Hyperparameters default to the paper's Table I for the task and size (`paper_update`).
+Hyperparameters default to the paper's Table I for the task and size (`paper_update`); the
+flags override them, and `--set SECTION.FIELD=VALUE` (repeatable; `update.beta=3`,
+`critic.epochs=10`, `schedule=random`) sets any field of every run's RunConfig last
+(`run_contract.config.with_overrides`).
 """
 
 from __future__ import annotations
@@ -24,23 +39,39 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import io
 import logging
+import multiprocessing
 import os
 import platform
 import shlex
+import signal
 import sys
+import threading
 import time
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+import traceback
+from collections.abc import Callable, Sequence
 from multiprocessing import get_context
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from matrpo import sweep
+from matrpo.sweep import DONE, FAILED, MANIFEST, RANDOM, RUNS, RunDir, SweepError
 from run_contract.cli import DefaultsHelpFormatter
-from run_contract.config import MODES, TASKS, RunConfig, paper_table_help, paper_update
+from run_contract.config import (
+    MODES,
+    TASKS,
+    OverrideError,
+    RunConfig,
+    paper_table_help,
+    paper_update,
+    with_overrides,
+)
 from run_contract.hyperparameters import NetworkConfig, UpdateConfig
+from run_contract.plumbing import ExitCode, exit_on_stop_signal, on_stop_signals
+from run_contract.rundir import PUBLIC_FILE, atomic_write
 
 if TYPE_CHECKING:
     from agent_node.inprocess import IterationResult
@@ -73,12 +104,41 @@ def mean_metric(metrics: Sequence[dict[str, float]], name: str) -> float | str:
     return float(np.mean(values)) if values else ""
 
 
-def run_one(method: str, cfg: RunConfig, save_dir: Path | None = None) -> list[dict]:
-    """Train one (method, seed) in this process; the rows of its learning curve. With
-    `save_dir`, leave the run's config and every learner's checkpoint there."""
+class Orphaned(RuntimeError):
+    """The sweep process that started this worker is gone: stop (the work is checkpointed)."""
+
+
+def iteration_row(cfg: RunConfig, method: str, r: IterationResult, wall_offset: float) -> dict:
+    """The CSV row of one trained iteration (`wall_offset`: the run's time before resuming)."""
+    return row(
+        cfg,
+        method,
+        r.iteration,
+        r.env_steps,
+        r.team_return,
+        wall_offset + r.wall_s,
+        mean_metric(r.agent_metrics, "admm/residual_last"),
+        mean_metric(r.agent_metrics, "trpo/kl"),
+    )
+
+
+def run_one(
+    method: str,
+    cfg: RunConfig,
+    run_dir: Path | None = None,
+    on_row: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Train one (method, seed) in this process; the rows of its learning curve.
+
+    With `run_dir` (`matrpo.sweep.RunDir`'s layout) the run continues from its last checkpoint
+    there, if any, checkpoints every learner after every iteration and records each row, so
+    that a run stopped at any moment and called again ends exactly as an uninterrupted one.
+    `on_row` is called with each new row once it is committed."""
     import torch
 
     from agent_node import inprocess
+    from agent_node.agent import load_checkpoint
+    from agent_node.steps import make_learners
 
     if cfg.mode != REFERENCES.get(method, method):
         raise ValueError(f"method {method!r} does not run with mode {cfg.mode!r}")
@@ -87,40 +147,71 @@ def run_one(method: str, cfg: RunConfig, save_dir: Path | None = None) -> list[d
         if method == "team_advantage"
         else inprocess.update_agents
     )
-
     torch.set_num_threads(cfg.torch_threads)
-    rows: list[dict] = []
+    agents = make_learners(cfg)
+    if run_dir is None:
+        rows: list[dict] = []
 
-    def on_iteration(r: IterationResult) -> None:
-        rows.append(
-            row(
-                cfg,
-                method,
-                r.iteration,
-                r.env_steps,
-                r.team_return,
-                r.wall_s,
-                mean_metric(r.agent_metrics, "admm/residual_last"),
-                mean_metric(r.agent_metrics, "trpo/kl"),
-            )
-        )
+        def record(r: IterationResult) -> None:
+            rows.append(iteration_row(cfg, method, r, 0.0))
+            if on_row is not None:
+                on_row(rows[-1])
 
-    agents = inprocess.train_inprocess(cfg, on_iteration, update=update)
-    if save_dir is not None:
-        save_dir.mkdir(parents=True, exist_ok=True)
-        cfg.save(save_dir / "config.json")
-        for agent in agents:
-            agent.save_checkpoint(save_dir / cfg.learner_name(agent.q) / "checkpoint.pt")
+        inprocess.train_inprocess(cfg, record, agents=agents, update=update)
+        return rows
+
+    run = RunDir(run_dir, cfg, method)
+    parent = multiprocessing.parent_process()  # None unless in a pool worker
+    with run.locked():
+        start = run.resume_point()
+        for i, agent in enumerate(agents):
+            if start:
+                path = run.checkpoint_file(i, start)
+                agent.load_state_dict(load_checkpoint(path))  # data only: no pickled code
+                if agent.iteration != start:
+                    raise SweepError(f"{path} holds iteration {agent.iteration}, not {start}")
+        run.prepare(start)
+        rows = run.rows()
+        offset = float(rows[-1]["wall_s"]) if rows else 0.0
+        if start:
+            log.info("%s: resumed at iteration %d", run.path.name, start)
+
+        with run.open_rows() as out:
+
+            def commit(r: IterationResult) -> None:
+                new = iteration_row(cfg, method, r, offset)
+                for i, agent in enumerate(agents):
+                    agent.save_checkpoint(run.checkpoint_file(i, agent.iteration))
+                run.commit(new, r.iteration + 1, out)
+                rows.append(new)
+                if on_row is not None:
+                    on_row(new)
+                if parent is not None and not parent.is_alive():
+                    raise Orphaned(f"{run.path.name}: the sweep process is gone; stopping")
+
+            inprocess.train_inprocess(cfg, commit, agents=agents, update=update)
     return rows
 
 
-def run_saved(job: tuple[str, RunConfig, Path | None]) -> list[dict]:
-    """`run_one` for a process pool (one picklable argument)."""
-    return run_one(*job)
+def run_random(cfg: RunConfig, run_dir: Path | None = None) -> list[dict]:
+    """The uniform-random joint policy's team return, one row per iteration's episodes.
+
+    Deterministic (seeded by the run seed, the env reset at every iteration); with `run_dir`
+    the rows are written there once complete, and a complete run's rows are read back."""
+    if run_dir is None:
+        return random_rows(cfg)
+    run = RunDir(run_dir, cfg, RANDOM)
+    with run.locked():
+        if run.resume_point() == cfg.iterations:
+            run.check_config()
+            return run.rows()
+        run.prepare(0)
+        rows = random_rows(cfg)
+        run.write_all_rows(rows)
+    return rows
 
 
-def run_random(cfg: RunConfig) -> list[dict]:
-    """The uniform-random joint policy's team return, one row per iteration's episodes."""
+def random_rows(cfg: RunConfig) -> list[dict]:
     from env_server import BatchedEnv
 
     env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs())
@@ -135,7 +226,7 @@ def run_random(cfg: RunConfig) -> list[dict]:
         rows.append(
             row(
                 cfg,
-                "random",
+                RANDOM,
                 k,
                 cfg.samples * (k + 1),
                 float(totals.mean()),
@@ -144,6 +235,28 @@ def run_random(cfg: RunConfig) -> list[dict]:
         )
     env.close()
     return rows
+
+
+def run_job(job: tuple[int, str, RunConfig, Path]) -> tuple[int, list[dict] | None, str | None]:
+    """One run of a sweep in a pool worker: (its index, its rows or None, the error or None)."""
+    index, method, cfg, run_dir = job
+    try:
+        if method == RANDOM:
+            return index, run_random(cfg, run_dir), None
+        return index, run_one(method, cfg, run_dir), None
+    except Orphaned as err:  # nobody to report to; the next --resume continues the run
+        log.warning("%s", err)
+        logging.shutdown()
+        os._exit(ExitCode.FAILURE)
+    except Exception as err:  # reported by the sweep, which carries on with the other runs
+        log.debug("%s failed", run_dir.name, exc_info=True)
+        return index, None, "".join(traceback.format_exception_only(err)).strip()
+
+
+def _worker_init(level: str) -> None:
+    """Pool workers: the sweep's log level; Ctrl-C is the sweep process's to handle."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
 def row(
@@ -261,11 +374,28 @@ def plot(rows: Sequence[dict], out_png: Path, title: str) -> None:
     plt.close(fig)
 
 
-def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+RESUME_KEEPS = {"resume", "jobs", "log_level", "checkpoints"}
+"""the options --resume may be given with (they do not change what a run computes)."""
+STATUS_KEEPS = {"status", "log_level"}
+
+
+def build_parser(only_given: bool = False) -> argparse.ArgumentParser:
+    """The command line; `only_given`: every default suppressed, so that the parsed namespace
+    holds only the options given (`given_options`)."""
     p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter
+        description=__doc__.split("\n\n")[0],
+        formatter_class=DefaultsHelpFormatter,
+        epilog="A sweep across sessions: start it with --out DIR; after a stop (Ctrl-C, a "
+        "killed session) `--resume DIR` continues every unfinished run from its last "
+        "iteration, and `--status DIR` shows what is left.",
     )
-    p.add_argument(
+
+    def add(*names: str, **kwargs: Any) -> None:
+        if only_given:
+            kwargs["default"] = argparse.SUPPRESS
+        p.add_argument(*names, **kwargs)
+
+    add(
         "--methods",
         nargs="+",
         choices=METHODS,
@@ -273,15 +403,15 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="methods to train (default: the three of the paper; team_advantage is a "
         "diagnostic reference that pools the agents' advantages)",
     )
-    p.add_argument("--task", choices=TASKS, default="navigation", help="which task")
-    p.add_argument("--agents", type=int, default=3, help="navigation: N")
-    p.add_argument("--hunters", type=int, default=6, help="treasure: hunters")
-    p.add_argument("--banks", type=int, default=2, help="treasure: banks")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="run seeds")
-    p.add_argument("--iterations", type=int, default=500, help="policy iterations per run")
-    p.add_argument("--episodes", type=int, default=100, help="B episodes per iteration")
-    p.add_argument("--steps", type=int, default=100, help="T steps per episode")
-    p.add_argument(
+    add("--task", choices=TASKS, default="navigation", help="which task")
+    add("--agents", type=int, default=3, help="navigation: N")
+    add("--hunters", type=int, default=6, help="treasure: hunters")
+    add("--banks", type=int, default=2, help="treasure: banks")
+    add("--seeds", type=int, nargs="+", default=[0, 1, 2], help="run seeds")
+    add("--iterations", type=int, default=500, help="policy iterations per run")
+    add("--episodes", type=int, default=100, help="B episodes per iteration")
+    add("--steps", type=int, default=100, help="T steps per episode")
+    add(
         "--admm-activations",
         type=int,
         default=None,
@@ -289,50 +419,83 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="K: ADMM activations per policy iteration "
         + paper_table_help(1, UpdateConfig().admm_activations),
     )
-    p.add_argument(
+    add(
         "--beta",
         type=float,
         default=None,
         help="ADMM penalty β " + paper_table_help(2, UpdateConfig().beta),
     )
-    p.add_argument(
+    add(
         "--max-kl",
         type=float,
         default=None,
         help="δ/N: each agent's KL bound " + paper_table_help(0, UpdateConfig().max_kl),
     )
-    p.add_argument(
+    add(
         "--cg-recycle",
         type=int,
         default=None,
         help="CG Krylov recycling: directions kept per iteration, 0 = off "
         f"(default: {UpdateConfig().cg_recycle})",
     )
-    p.add_argument(
+    add(
         "--hidden",
         type=int,
         nargs="+",
         default=None,
         help="hidden layer widths (default: " + " ".join(map(str, NetworkConfig().hidden)) + ")",
     )
-    p.add_argument(
-        "--checkpoints",
-        action="store_true",
-        help="keep every run's config and final checkpoints in <out>/runs/ (for matrpo-render)",
+    add(
+        "--set",
+        action="append",
+        default=None,
+        metavar="SECTION.FIELD=VALUE",
+        help="set a field of every run's RunConfig, after Table I and the flags above "
+        "(repeatable): e.g. update.beta=3, critic.epochs=10, network.hidden=64,64, "
+        "schedule=random; the value is parsed by the field's type (default: no overrides)",
     )
-    p.add_argument(
+    # every run keeps its checkpoints now; the flag stays so that old commands.txt still run
+    add("--checkpoints", action="store_true", help=argparse.SUPPRESS)
+    add(
         "--jobs",
         type=int,
         default=os.cpu_count() or 1,
-        help="runs trained at once (one process each)",
+        help="runs trained at once, each in its own process with one torch thread "
+        "(default: the number of cores, %(default)s here)",
     )
-    p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--log-level", default="WARNING", help="python log level")
-    return p.parse_args(argv)
+    add("--out", type=Path, help="directory of a new sweep (required unless --resume or --status)")
+    add(
+        "--resume",
+        type=Path,
+        metavar="DIR",
+        help="continue the sweep in DIR as its manifest.json records it; only --jobs and "
+        "--log-level may be given with it (default: start a new sweep in --out)",
+    )
+    add(
+        "--status",
+        type=Path,
+        metavar="DIR",
+        help="print the progress of the sweep in DIR and exit, starting nothing (default: off)",
+    )
+    add("--log-level", default="WARNING", help="python log level")
+    return p
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
+
+
+def given_options(argv: Sequence[str]) -> set[str]:
+    """The destinations of the options `argv` gives explicitly (whatever their value)."""
+    return set(vars(build_parser(only_given=True).parse_args(argv)))
 
 
 def configs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
-    """(method, RunConfig) of every run the arguments ask for."""
+    """(method, RunConfig) of every run the arguments ask for. Raises OverrideError for a bad
+    --set, and ValueError for repeated methods or seeds."""
+    for name, values in (("methods", args.methods), ("seeds", args.seeds)):
+        if len(set(values)) != len(values):
+            raise ValueError(f"--{name} repeats a value: {' '.join(map(str, values))}")
     base = RunConfig(
         task=args.task,
         n_agents=args.agents,
@@ -353,7 +516,16 @@ def configs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
     if overrides:
         base = dataclasses.replace(base, update=dataclasses.replace(base.update, **overrides))
     if args.hidden:
-        base = dataclasses.replace(base, network=NetworkConfig(hidden=tuple(args.hidden)))
+        base = dataclasses.replace(
+            base, network=dataclasses.replace(base.network, hidden=tuple(args.hidden))
+        )
+    assignments = args.set or []
+    for text in assignments:
+        name = text.partition("=")[0].strip()
+        if name in ("mode", "seed"):
+            flag = "--methods" if name == "mode" else "--seeds"
+            raise OverrideError(f"{text!r}: every run's {name} is set by {flag}")
+    base = with_overrides(base, assignments)
     return [
         (m, dataclasses.replace(base, mode=REFERENCES.get(m, m), seed=s))
         for m in args.methods
@@ -361,52 +533,213 @@ def configs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
     ]
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
-    args.out.mkdir(parents=True, exist_ok=True)
+def sweep_runs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
+    """Every run of a new sweep, in the order of returns.csv: the random policy per seed (on
+    the first method's config), then method × seed."""
     runs = configs(args)
-    machine = (
+    by_seed: dict[int, RunConfig] = {}
+    for _, cfg in runs:
+        by_seed.setdefault(cfg.seed, cfg)
+    return [(RANDOM, by_seed[s]) for s in args.seeds] + runs
+
+
+def machine() -> str:
+    return (
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}"
     )
-    (args.out / "commands.txt").write_text(
-        "matrpo-experiment "
-        + shlex.join(sys.argv[1:] if argv is None else list(argv))
-        + f"\nmachine: {machine}\n"
-    )
-    start = time.perf_counter()
+
+
+def sweep_rows(out: Path, manifest: dict[str, Any]) -> list[dict]:
+    """The rows of every finished run of the sweep, in the manifest's order."""
     rows: list[dict] = []
-    for s in args.seeds:
-        rows += run_random(dataclasses.replace(runs[0][1], seed=s))
-    with ProcessPoolExecutor(
-        max_workers=max(1, args.jobs), mp_context=get_context("spawn")
-    ) as pool:
-        jobs = [
-            (m, cfg, args.out / "runs" / f"{m}_seed{cfg.seed}" if args.checkpoints else None)
-            for m, cfg in runs
-        ]
-        for (method, cfg), result in zip(runs, pool.map(run_saved, jobs), strict=True):
-            rows += result
-            log.warning(
-                "done: %s seed %d, final team return %.2f",
-                method,
-                cfg.seed,
-                result[-1]["team_return"],
+    for entry in manifest["runs"]:
+        if entry["status"] == DONE:
+            run = RunDir(out / RUNS / entry["name"], sweep.run_config(entry), entry["method"])
+            rows += run.rows()
+    return rows
+
+
+def write_returns(out: Path, rows: Sequence[dict]) -> None:
+    """`<out>/returns.csv` with `rows`, atomically (never half a file, never a row twice)."""
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write(out / "returns.csv", text.getvalue().encode(), mode=PUBLIC_FILE)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    given = given_options(argv)
+    if args.status is not None and args.resume is not None:
+        parser.error("--status and --resume: give one of them")
+    if args.status is not None:
+        if given - STATUS_KEEPS:
+            parser.error(
+                f"--status DIR takes no other arguments; given: {_flags(given - STATUS_KEEPS)}"
             )
-    with (args.out / "returns.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-    title = f"{args.task} N={runs[0][1].agents}, {args.episodes}×{args.steps} steps per iteration"
-    plot(rows, args.out / "learning_curves.png", title)
+        try:
+            sys.stdout.write(sweep.status(args.status))
+        except SweepError as err:
+            parser.exit(ExitCode.FAILURE, f"matrpo-experiment: {err}\n")
+        return ExitCode.OK
+    command = "matrpo-experiment " + shlex.join(argv)
+    if args.resume is not None:
+        out = args.resume
+        extra = given - RESUME_KEEPS - {"out"}
+        if "out" in given and args.out.resolve() != out.resolve():
+            extra.add("out")
+        if extra:
+            parser.error(
+                f"--resume {out} continues the sweep exactly as {out / MANIFEST} records it, so "
+                f"it takes no arguments that define runs; given: {_flags(extra)}. Only --jobs "
+                "and --log-level may change; for other settings start a new sweep with --out."
+            )
+        try:
+            manifest = sweep.load_manifest(out)
+        except SweepError as err:
+            parser.error(str(err))
+        new = False
+    else:
+        if args.out is None:
+            parser.error("--out DIR is required for a new sweep (or --resume DIR, --status DIR)")
+        out = args.out
+        try:
+            runs = sweep_runs(args)
+        except ValueError as err:
+            parser.error(str(err))
+        if (out / MANIFEST).exists():
+            parser.error(
+                f"{out} already holds a sweep ({out / MANIFEST}): continue it with "
+                f"`matrpo-experiment --resume {out}`, see it with `--status {out}`, or choose "
+                "another --out"
+            )
+        manifest = sweep.new_manifest(command, args.set or [], runs, machine())
+        new = True
+    try:
+        return run_sweep(out, manifest, new, command, max(1, args.jobs), args.log_level.upper())
+    except SweepError as err:
+        log.error("%s", err)
+        return ExitCode.FAILURE
+
+
+def _flags(dests: set[str]) -> str:
+    return ", ".join(sorted("--" + d.replace("_", "-") for d in dests))
+
+
+def run_sweep(
+    out: Path, manifest: dict[str, Any], new: bool, command: str, jobs: int, level: str
+) -> int:
+    """Train every run of the manifest that is not done, `jobs` at a time; returns the exit
+    code (1 if a run failed; 128 + N when stopped by signal N, everything checkpointed)."""
+    out.mkdir(parents=True, exist_ok=True)
+    entries = manifest["runs"]
+    run_dirs = [RunDir(out / RUNS / e["name"], sweep.run_config(e), e["method"]) for e in entries]
+    with sweep.sweep_lock(out):
+        sweep.remove_temporaries(out)
+        if new:
+            for run in run_dirs:
+                run.reset()
+            lines = [command]
+            if manifest["overrides"]:
+                lines.append("overrides: " + " ".join(manifest["overrides"]))
+            (out / "commands.txt").write_text("\n".join([*lines, f"machine: {machine()}", ""]))
+        else:
+            for run in run_dirs:
+                run.check_config()
+            with (out / "commands.txt").open("a") as f:
+                f.write(f"resumed: {command}\nmachine: {machine()}\n")
+        manifest["jobs"] = jobs
+        sweep.save_manifest(out, manifest)
+        write_returns(out, sweep_rows(out, manifest))
+        pending = [i for i, e in enumerate(entries) if e["status"] != DONE]
+        start, code = time.perf_counter(), ExitCode.OK
+        restore = (
+            on_stop_signals(exit_on_stop_signal)
+            if threading.current_thread() is threading.main_thread()
+            else {}
+        )
+        try:
+            if pending:
+                code = train_pending(out, manifest, run_dirs, pending, jobs, level)
+        except SystemExit as stop:
+            code = stop.code if isinstance(stop.code, int) else ExitCode.FAILURE
+            log.warning(
+                "stopped; every finished iteration is checkpointed: continue with "
+                "matrpo-experiment --resume %s",
+                out,
+            )
+        finally:
+            for signum, handler in restore.items():
+                signal.signal(signum, handler)
+            wall = time.perf_counter() - start
+            with (out / "commands.txt").open("a") as f:
+                stopped = "" if code == ExitCode.OK else f" (exit code {int(code)})"
+                f.write(f"wall time: {wall:.0f} s{stopped}\n")
+        if all(e["status"] == DONE for e in entries):
+            finish(out, manifest)
+    return code
+
+
+def train_pending(
+    out: Path,
+    manifest: dict[str, Any],
+    run_dirs: list[RunDir],
+    pending: list[int],
+    jobs: int,
+    level: str,
+) -> int:
+    """Train the runs `pending` (indices into the manifest) in a pool of `jobs` processes,
+    recording each in the manifest and returns.csv as it finishes."""
+    entries, failed = manifest["runs"], []
+    work = [(i, entries[i]["method"], run_dirs[i].cfg, run_dirs[i].path) for i in pending]
+    pool = get_context("spawn").Pool(
+        processes=min(jobs, len(work)), initializer=_worker_init, initargs=(level,)
+    )
+    try:
+        for index, rows, error in pool.imap_unordered(run_job, work):
+            entry = entries[index]
+            if rows is None:
+                entry.update(status=FAILED, error=error)
+                failed.append(entry["name"])
+                log.error("failed: %s: %s", entry["name"], error)
+            else:
+                entry.pop("error", None)
+                entry.update(status=DONE, final_team_return=rows[-1]["team_return"])
+                log.warning(
+                    "done: %s seed %d, final team return %.2f",
+                    entry["method"],
+                    entry["seed"],
+                    rows[-1]["team_return"],
+                )
+            sweep.save_manifest(out, manifest)
+            write_returns(out, sweep_rows(out, manifest))
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
+    if failed:
+        log.error("%d run(s) failed: %s; rerun them with --resume %s", len(failed), failed, out)
+        return ExitCode.FAILURE
+    return ExitCode.OK
+
+
+def finish(out: Path, manifest: dict[str, Any]) -> None:
+    """The plot and the summary of a complete sweep."""
+    rows = sweep_rows(out, manifest)
+    cfg = sweep.run_config(manifest["runs"][0])
+    title = f"{cfg.task} N={cfg.agents}, {cfg.episodes}×{cfg.steps} steps per iteration"
+    plot(rows, out / "learning_curves.png", title)
     text_rows = [{k: str(v) for k, v in r.items()} for r in rows]
-    (args.out / "summary.txt").write_text(summary(text_rows))
-    with (args.out / "commands.txt").open("a") as f:
-        f.write(f"wall time: {time.perf_counter() - start:.0f} s\n")
-    return 0
+    (out / "summary.txt").write_text(summary(text_rows))
 
 
 if __name__ == "__main__":

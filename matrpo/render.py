@@ -74,22 +74,32 @@ def load_team(run_dir: Path) -> tuple[RunConfig, list[Agent]]:
 
 
 def team_actions(
-    cfg: RunConfig, agents: Sequence[Agent], obs: list[np.ndarray], greedy: bool
+    cfg: RunConfig,
+    agents: Sequence[Agent],
+    obs: list[np.ndarray],
+    greedy: bool,
+    first: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The joint action (B, N) of the team on per-agent observations, each agent on its own."""
+    """The joint action (B, N) of the team on per-agent observations, each agent on its own.
+
+    first: (B,) bool, True where obs starts an episode (for a policy with an observation
+    history, `NetworkConfig.policy_history`); None: every row does."""
+    first = np.ones(len(obs[0]), dtype=bool) if first is None else first
     if cfg.mode.is_central:
         joint_obs = learner_input(agents[0], obs)
         if not greedy:
-            return agents[0].act(joint_obs)
+            return agents[0].act(joint_obs, first)
+        x = agents[0].policy_input(joint_obs, first)
         with torch.no_grad():
-            logits = head_logits(agents[0].policy, agents[0].theta, torch.from_numpy(joint_obs))
+            logits = head_logits(agents[0].policy, agents[0].theta, torch.from_numpy(x))
         return logits.argmax(-1).numpy().astype(np.int64)
     if not greedy:
-        return np.stack([a.act(obs[a.q])[:, 0] for a in agents], axis=1)
+        return np.stack([a.act(obs[a.q], first)[:, 0] for a in agents], axis=1)
     columns = []
     for a in agents:
+        x = a.policy_input(obs[a.q], first)
         with torch.no_grad():
-            logits = head_logits(a.policy, a.theta, torch.from_numpy(obs[a.q]))
+            logits = head_logits(a.policy, a.theta, torch.from_numpy(x))
         columns.append(logits[:, a.q, :].argmax(-1).numpy())
     return np.stack(columns, axis=1).astype(np.int64)
 
@@ -111,8 +121,9 @@ def play(
             obs = env.reset(seed=render.seed + episode)
             frames.append(env.render_rgb(0))
             total = 0.0
-            for _ in range(length):
-                res = env.step(team_actions(cfg, agents, obs, render.greedy))
+            for t in range(length):
+                first = np.full(1, t == 0)  # the policy's history restarts with the episode
+                res = env.step(team_actions(cfg, agents, obs, render.greedy, first))
                 total += float(res.rewards.sum())
                 if res.terminated[0]:  # already reset: nothing of this episode left to draw
                     break

@@ -2,13 +2,19 @@
 
 The launcher writes it as `<run-dir>/config.json`; every process loads that file (`--config`),
 so all of them derive the same schedule, seeds and sizes. It holds no private data.
+`with_overrides` applies command-line ``SECTION.FIELD=VALUE`` assignments to a RunConfig.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import enum
 import json
 import re
+import types
+import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +31,7 @@ NAMED_TOPOLOGIES = ("ring", "line", "star", "complete")
 """communication graphs built from N alone (topology.build)."""
 TOPOLOGIES = (*NAMED_TOPOLOGIES, "edges")
 """every graph kind: the named ones, or an explicit edge list (RunConfig.edges)."""
-SCHEDULES = ("cyclic", "random", "matching")
+SCHEDULES = ("cyclic", "random", "matching", "jacobi")
 """ADMM activation schedules (topology.schedule)."""
 REWARD_MODES = ("paper", "shared")
 """the paper's private rewards, or mpe2's own shared reward."""
@@ -80,7 +86,7 @@ class RunConfig:
     edges: tuple[tuple[int, int], ...] = ()
     """the edge list when topology == 'edges'."""
     schedule: str = "cyclic"
-    """ADMM activation schedule: cyclic, random or matching."""
+    """ADMM activation schedule: cyclic, random, matching or jacobi (every link each round)."""
     update: UpdateConfig = field(default_factory=UpdateConfig)
     """the policy update."""
     critic: CriticConfig = field(default_factory=CriticConfig)
@@ -226,3 +232,171 @@ def paper_table_help(column: int, fallback: float) -> str:
     (0: δ/N, 1: K, 2: β) where it lists the task and N, else ``fallback``."""
     rows = ", ".join(f"{task} N={n}: {v[column]:g}" for (task, n), v in PAPER_TABLE.items())
     return f"(default: Table I for the task and N -- {rows}; otherwise {fallback:g})"
+
+
+# --------------------------------------------------------------------------- overrides
+
+
+class OverrideError(ValueError):
+    """A ``SECTION.FIELD=VALUE`` assignment that names no field, or whose value does not parse
+    as the field's type or is refused by the config's own checks."""
+
+
+_TRUE = ("true", "yes", "on", "1")
+_FALSE = ("false", "no", "off", "0")
+
+
+def with_overrides(cfg: RunConfig, assignments: Sequence[str]) -> RunConfig:
+    """``cfg`` with each assignment applied in turn: ``SECTION.FIELD=VALUE`` for a field of a
+    nested config (``update.beta=3``, ``critic.epochs=10``, ``network.hidden=64,64``) or
+    ``FIELD=VALUE`` for one of RunConfig's own (``schedule=random``).
+
+    VALUE is parsed by the field's declared type: bool (true/false, yes/no, on/off, 1/0), int,
+    float, str, an enum by value (``mode=independent``), ``X | None`` (``none``), and tuples as
+    comma-separated items (``64,64``; ``()`` or nothing for the empty tuple) or as a JSON list
+    (``edges=[[0,1],[1,2]]``). The result passes RunConfig's own validation. Raises
+    :class:`OverrideError` naming the assignment: no ``=``, an unknown field (with the close
+    names), a section without a field, a value of the wrong type, the same field twice, or a
+    value the config refuses."""
+    seen: dict[str, str] = {}
+    for text in assignments:
+        name, sep, raw = text.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise OverrideError(f"{text!r}: expected SECTION.FIELD=VALUE (or FIELD=VALUE)")
+        if name in seen:
+            raise OverrideError(f"{text!r}: {name} is already set by {seen[name]!r}")
+        seen[name] = text
+        cfg = _assign(cfg, name.split("."), raw, text)
+    return cfg
+
+
+def settable_fields(kind: type = RunConfig, prefix: str = "") -> dict[str, Any]:
+    """Every name :func:`with_overrides` accepts, with its type: ``{"update.beta": float, ...}``."""
+    out: dict[str, Any] = {}
+    for name, hint in typing.get_type_hints(kind).items():
+        if name not in {f.name for f in dataclasses.fields(kind)}:
+            continue
+        if dataclasses.is_dataclass(hint):
+            out.update(settable_fields(hint, f"{prefix}{name}."))
+        else:
+            out[f"{prefix}{name}"] = hint
+    return out
+
+
+def _assign(obj: Any, parts: list[str], raw: str, text: str, prefix: str = "") -> Any:
+    """``obj`` (a config dataclass) with the field at ``parts`` set from ``raw``."""
+    kind = type(obj)
+    hints = typing.get_type_hints(kind)
+    names = [f.name for f in dataclasses.fields(kind)]
+    name, path = parts[0], f"{prefix}{parts[0]}"
+    if name not in names:
+        known = list(settable_fields(RunConfig))
+        close = difflib.get_close_matches(f"{prefix}{'.'.join(parts)}", known, n=3)
+        guess = f" (did you mean {', '.join(close)}?)" if close else ""
+        where = f"fields of {prefix[:-1]}" if prefix else "RunConfig's fields"
+        raise OverrideError(f"{text!r}: unknown field {path!r}{guess}; {where}: {', '.join(names)}")
+    hint = hints[name]
+    if dataclasses.is_dataclass(hint):
+        if len(parts) == 1:
+            fields = ", ".join(f"{path}.{f.name}" for f in dataclasses.fields(hint))
+            raise OverrideError(f"{text!r}: {path} is a section; set one of its fields: {fields}")
+        value = _assign(getattr(obj, name), parts[1:], raw, text, f"{path}.")
+    elif len(parts) > 1:
+        raise OverrideError(f"{text!r}: {path} is a field ({_type_name(hint)}), not a section")
+    else:
+        try:
+            value = parse_value(raw, hint)
+        except ValueError as err:
+            raise OverrideError(f"{text!r}: {path} expects {_type_name(hint)}: {err}") from err
+    try:
+        return dataclasses.replace(obj, **{name: value})
+    except (TypeError, ValueError) as err:
+        if isinstance(err, OverrideError):
+            raise
+        raise OverrideError(f"{text!r}: {err}") from err
+
+
+def parse_value(raw: str, hint: Any) -> Any:
+    """``raw`` (command-line text) as a value of type ``hint``; ValueError if it is not one."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    text = raw.strip()
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and text.lower() in ("none", "null"):
+            return None
+        errors = []
+        for option in (a for a in args if a is not type(None)):
+            try:
+                return parse_value(raw, option)
+            except ValueError as err:
+                errors.append(str(err))
+        raise ValueError("; ".join(errors))
+    if hint is bool:
+        if text.lower() in _TRUE:
+            return True
+        if text.lower() in _FALSE:
+            return False
+        raise ValueError(f"{raw!r} is not one of {'/'.join(_TRUE + _FALSE)}")
+    if hint is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise ValueError(f"{raw!r} is not an integer") from None
+    if hint is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise ValueError(f"{raw!r} is not a number") from None
+    if hint is str:
+        return raw
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        try:
+            return hint(text)
+        except ValueError:
+            choices = ", ".join(str(m.value) for m in hint)
+            raise ValueError(f"{raw!r} is not one of {choices}") from None
+    if origin is tuple:
+        return _parse_tuple(text, args)
+    raise ValueError(f"{_type_name(hint)} cannot be given on the command line")
+
+
+def _parse_tuple(text: str, args: tuple[Any, ...]) -> tuple[Any, ...]:
+    if text.startswith("["):
+        try:
+            items = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{text!r} is not a JSON list ({err.msg})") from None
+        if not isinstance(items, list):
+            raise ValueError(f"{text!r} is not a JSON list")
+        items = [x if isinstance(x, str) else json.dumps(x) for x in items]
+    else:
+        inner = text[1:-1] if text.startswith("(") and text.endswith(")") else text
+        items = [x.strip() for x in inner.split(",")] if inner.strip() else []
+        if any(not x for x in items) and items[-1:] != [""]:
+            raise ValueError(f"{text!r} has an empty item")
+        items = [x for x in items if x]  # "64," is a one-tuple
+    if len(args) == 2 and args[1] is Ellipsis:
+        kinds = [args[0]] * len(items)
+    else:
+        kinds = list(args)
+        if len(items) != len(kinds):
+            raise ValueError(f"{text!r} has {len(items)} items, expected {len(kinds)}")
+    return tuple(parse_value(x, k) for x, k in zip(items, kinds, strict=True))
+
+
+def _type_name(hint: Any) -> str:
+    """How an error message names the type ``hint``: 'float', 'tuple of int', ..."""
+    if hint is bool:
+        return "bool (true/false)"
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        return f"one of {', '.join(str(m.value) for m in hint)}"
+    if isinstance(hint, type) and typing.get_origin(hint) is None:
+        return hint.__name__
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            inner = _type_name(args[0])
+            example = "[[0,1],[1,2]]" if typing.get_origin(args[0]) is tuple else "1,2 or [1,2]"
+            return f"tuple of {inner} (e.g. {example})"
+        return f"({', '.join(_type_name(a) for a in args)})"
+    return str(hint)

@@ -8,6 +8,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+HISTORIES = ("none", "diff", "stack")
+"""network input features from a learner's own observation stream (agent_node/features.py):
+o_t; [o_t, o_t − o_{t−1}]; the last k observations, newest first."""
+
+PRIMAL_STEPS = ("fisher", "gauss_newton", "exact")
+"""how the ADMM primal step is solved (UpdateConfig.primal)."""
+OTHER_HEADS = ("network", "copies")
+"""what carries the non-acting heads' log-ratios (UpdateConfig.other_heads)."""
+
 
 @dataclass(frozen=True)
 class UpdateConfig:
@@ -56,7 +65,32 @@ class UpdateConfig:
     line_search_shrink: float = 0.5
     """step fraction multiplier per backtrack (ADMM guard and TRPO line search)."""
     line_search_backtracks: int = 10
-    """maximum backtracks of the TRPO line search (baselines)."""
+    """maximum backtracks of the TRPO line search (baselines, and `final_line_search`)."""
+    primal: str = "fisher"
+    """the primal step's H̄ (problem 28): 'fisher': the stride-sampled Fisher + cg_damping·I
+    in the closed form of eqs. 33–37 (exact only if H̄ = G); 'gauss_newton': H̄ = G + gn_damping·I
+    with G = (1/M) Σₙ JⁿᵀJⁿ (eq. 32), where the closed form is exact; 'exact': H̄ the Fisher, the
+    penalty's G, (λH̄ + |E(q)|βG)x = V with λ found by a 1-D search on the KL boundary."""
+    gn_damping: float = 1e-3
+    """ε of H̄ = G + εI in the 'gauss_newton' and 'exact' primal steps (G is rank ≤ N·M)."""
+    other_heads: str = "network"
+    """'network': the N heads are network heads (the paper); 'copies': only the acting head
+    is a network head, the others' log-ratios are free per-sample variables (docs/algorithm.md)."""
+    final_line_search: bool = False
+    """after the last activation, backtrack θ toward θ_old until its exact KL is at most
+    final_kl_factor·δ/N (TRPO's line search on the KL alone)."""
+    final_kl_factor: float = 1.0
+    """the final line search accepts KL ≤ final_kl_factor·δ/N."""
+    admm_tol: float = 0.0
+    """a link stops once its symmetric residual (`agent_node.admm.link_residual`) is at most
+    this; 0 = never early."""
+    admm_patience: int = 0
+    """a link stops once its residual has not reached a new minimum for this many of its
+    activations; 0 = off. Both ends compute the same residuals, so both stop together."""
+    tr_search_tol: float = 0.05
+    """'exact' primal: accept λ when the model KL is within this relative distance of δ/N."""
+    tr_search_evals: int = 8
+    """'exact' primal: most linear solves per activation in the search for λ."""
 
     def __post_init__(self) -> None:
         checks = {
@@ -72,10 +106,23 @@ class UpdateConfig:
             "line_search_shrink": 0 < self.line_search_shrink < 1,
             "line_search_backtracks": self.line_search_backtracks >= 1,
             "guard_backtracks": self.guard_backtracks >= 1,
+            "primal": self.primal in PRIMAL_STEPS,
+            "gn_damping": self.gn_damping > 0,
+            "other_heads": self.other_heads in OTHER_HEADS,
+            "final_kl_factor": self.final_kl_factor >= 1,
+            "admm_tol": self.admm_tol >= 0,
+            "admm_patience": self.admm_patience >= 0,
+            "tr_search_tol": 0 < self.tr_search_tol < 1,
+            "tr_search_evals": self.tr_search_evals >= 2,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"invalid UpdateConfig fields: {', '.join(bad)} ({self})")
+        if self.guard and self.other_heads == "copies":
+            raise ValueError(
+                "the ADMM guard backtracks network parameters only: use guard=False "
+                "(and final_line_search=True) with other_heads='copies'"
+            )
 
 
 @dataclass(frozen=True)
@@ -95,6 +142,12 @@ class CriticConfig:
     adv_scale: str = "pooled"
     """'pooled': one std over all agents (team-consistent); 'none': centre only; 'own': per-agent
     std (re-weights the team objective; kept for comparison)."""
+    history: str = "none"
+    """the critic's input (fitted, and evaluated for GAE): 'none' o_t (the paper); 'diff'
+    [o_t, o_t − o_{t−1}]; 'stack' the last `history_frames` observations; within an episode,
+    from the learner's own observations only (agent_node/features.py)."""
+    history_frames: int = 4
+    """k: observations the critic's 'stack' history concatenates (>= 2; others ignore it)."""
 
     def __post_init__(self) -> None:
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
@@ -103,6 +156,10 @@ class CriticConfig:
             raise ValueError(f"need lr > 0, epochs >= 0, minibatch >= 1 ({self})")
         if self.adv_scale not in ("pooled", "none", "own"):
             raise ValueError(f"adv_scale must be pooled, none or own, got {self.adv_scale!r}")
+        if self.history not in HISTORIES:
+            raise ValueError(f"history must be one of {HISTORIES}, got {self.history!r}")
+        if self.history_frames < 2:
+            raise ValueError(f"need history_frames >= 2, got {self.history_frames}")
 
 
 @dataclass(frozen=True)
@@ -111,3 +168,18 @@ class NetworkConfig:
 
     hidden: tuple[int, ...] = field(default=(128, 128))
     """hidden layer widths (SELU units)."""
+    policy_history: str = "none"
+    """the policy's input, kinds as CriticConfig.history. Here and not in CriticConfig: it
+    changes what the agent acts on (its rollout, a trained team's interface in matrpo-render)
+    and every quantity of the policy update, not only the advantage estimate; like `hidden`
+    it is part of the policy network's definition."""
+    policy_history_frames: int = 4
+    """k: observations the policy's 'stack' history concatenates (>= 2; others ignore it)."""
+
+    def __post_init__(self) -> None:
+        if self.policy_history not in HISTORIES:
+            raise ValueError(
+                f"policy_history must be one of {HISTORIES}, got {self.policy_history!r}"
+            )
+        if self.policy_history_frames < 2:
+            raise ValueError(f"need policy_history_frames >= 2, got {self.policy_history_frames}")

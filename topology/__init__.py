@@ -21,6 +21,7 @@ from topology.schedule import (
     activations_of,
     colour_classes,
     edge_colouring,
+    rounds_of,
     schedule,
 )
 
@@ -42,6 +43,7 @@ __all__ = [
     "neighbours",
     "other_end",
     "ring",
+    "rounds_of",
     "schedule",
     "star",
 ]

@@ -12,7 +12,7 @@ import numpy as np
 
 from topology.graph import Edge, Graph
 
-SCHEDULE_KINDS = ("cyclic", "random", "matching")
+SCHEDULE_KINDS = ("cyclic", "random", "matching", "jacobi")
 
 Schedule = list[tuple[Edge, ...]]
 
@@ -73,7 +73,9 @@ def schedule(
     - ``cyclic``: one edge per round, the graph's edges in order, wrapping;
     - ``random``: one edge per round drawn with probabilities ``psi`` (uniform by default)
       from ``numpy.random.default_rng([seed, iteration])``;
-    - ``matching``: round k is colour class ``k mod C`` of :func:`edge_colouring`.
+    - ``matching``: round k is colour class ``k mod C`` of :func:`edge_colouring`;
+    - ``jacobi``: every round activates every link: each agent takes one primal step per
+      round with all its links (the |E(q)|β of eq. 36 covers several), so none idles.
 
     ``seed`` and ``iteration`` are only used by ``random`` but are validated always.
     """
@@ -92,9 +94,17 @@ def schedule(
     if kind == "matching":
         classes = colour_classes(graph)
         return [classes[k % len(classes)] for k in range(n_activations)]
+    if kind == "jacobi":
+        return [graph.edges] * n_activations
     raise ValueError(f"unknown schedule {kind!r}; choose one of {', '.join(SCHEDULE_KINDS)}")
 
 
 def activations_of(sched: Sequence[tuple[Edge, ...]], q: int) -> list[tuple[int, Edge]]:
     """Agent q's own activations ``(k, edge)`` in schedule order."""
     return [(k, e) for k, rnd in enumerate(sched) for e in rnd if q in e]
+
+
+def rounds_of(sched: Sequence[tuple[Edge, ...]], q: int) -> list[tuple[int, tuple[Edge, ...]]]:
+    """Agent q's rounds ``(k, its links active in round k)``, rounds without one left out."""
+    mine = [(k, tuple(e for e in rnd if q in e)) for k, rnd in enumerate(sched)]
+    return [(k, edges) for k, edges in mine if edges]

@@ -15,6 +15,7 @@ from agent_node import inprocess
 from agent_node.admm import (
     LINK_SAFETY,
     UNGUARDED_KL_FACTOR,
+    copies_ratio_bound,
     implausible_link_ratios,
     link_ratio_bound,
 )
@@ -109,6 +110,35 @@ def test_honest_link_messages_stay_well_inside_the_bound_and_lies_do_not(change)
         assert implausible_link_ratios(torch.full_like(r, 1e30), bound) is not None
         assert implausible_link_ratios(100 * r, bound) is not None
         assert implausible_link_ratios(stretched(learner, edge, 100.0), bound) is not None
+
+
+@pytest.mark.parametrize("beta", [1.0, 3.0])
+def test_honest_copies_stay_inside_their_bound_and_lies_do_not(beta):
+    _, agents = prepared(3)
+    upd = UpdateConfig(
+        max_kl=0.003, beta=beta, other_heads="copies", guard=False, final_line_search=True
+    )
+    bound, copies_bound = link_ratio_bound(upd), copies_ratio_bound(upd, 3)
+    graph = build("ring", 3)
+    learners = {a.q: a.learner(incident_edges(graph, a.q), upd) for a in agents}
+    seen = []
+    for _ in range(20):  # jacobi rounds: every link, every round
+        sent = {q: lr.step(incident_edges(graph, q)) for q, lr in learners.items()}
+        for i, j in graph.edges:
+            seen += [(i, sent[i][(i, j)]), (j, sent[j][(i, j)])]
+            learners[i].complete((i, j), sent[j][(i, j)])
+            learners[j].complete((i, j), sent[i][(i, j)])
+    worst_own = max(mean_square(r[q : q + 1]) for q, r in seen) / bound
+    worst_copies = max(mean_square(torch.cat([r[:q], r[q + 1 :]])) for q, r in seen) / copies_bound
+    assert worst_own < 0.1 and worst_copies < 0.1, (worst_own, worst_copies)
+    for q, r in seen:
+        assert implausible_link_ratios(r, bound, (q, copies_bound)) is None
+        inflated = r.clone()
+        inflated[(q + 1) % 3] *= 1e3  # a copy row the size no honest step has
+        assert "(copies)" in implausible_link_ratios(inflated, bound, (q, copies_bound))
+        own = r.clone()
+        own[q] = 1e3
+        assert "(own head)" in implausible_link_ratios(own, bound, (q, copies_bound))
 
 
 # ------------------------------------------------------------------ the agent process

@@ -66,3 +66,63 @@ def test_consensus_means_the_heads_agree():
     size = max(float(r.norm()) for r in ratios)
     # independent steps would leave a spread of order the size itself (≈ 1.4×)
     assert size > 0 and spread < 0.3 * size, (spread, size)
+
+
+def residuals_by_edge(stats):
+    per_edge: dict = {}
+    for round_stats in stats:
+        for s in round_stats:
+            per_edge.setdefault(s.edge, []).append(s.residual)
+    return per_edge
+
+
+@pytest.mark.parametrize("primal", ["gauss_newton", "exact"])
+def test_copies_with_jacobi_reach_consensus_and_keep_the_acting_head_in_its_region(primal):
+    """(With primal='fisher' the closed form's H̄ ≠ G and the same run ends at 0.80.)"""
+    cfg = UpdateConfig(
+        max_kl=0.003,
+        beta=BETA,
+        cg_iters=20,
+        cg_damping=1e-3,
+        fisher_stride=1,
+        primal=primal,
+        other_heads="copies",
+        guard=False,
+        final_line_search=True,
+    )
+    learners = ring_of_learners(cfg)
+    stats = run_admm(learners, schedule(ring(N), "jacobi", 30))
+    for edge, residuals in residuals_by_edge(stats).items():
+        # both ends report the same residual, every round
+        assert residuals[0::2] == residuals[1::2], edge
+        assert len(residuals) == 60 and residuals[-1] < 0.05, (edge, residuals[-1])
+    for q, learner in learners.items():
+        assert learner.primal_steps == 30  # one per round: no agent idles
+        theta = learner.finalize()
+        assert learner.kl(theta) <= cfg.max_kl, q
+        assert not torch.equal(theta, learner.theta_old), q
+
+
+def test_links_stop_together_when_converged():
+    cfg = UpdateConfig(
+        max_kl=0.003,
+        beta=BETA,
+        cg_iters=20,
+        cg_damping=1e-3,
+        fisher_stride=1,
+        primal="gauss_newton",
+        other_heads="copies",
+        guard=False,
+        admm_tol=0.2,
+        admm_patience=5,
+    )
+    learners = ring_of_learners(cfg, seed=2)
+    stats = run_admm(learners, schedule(ring(N), "jacobi", 60))
+    per_edge = residuals_by_edge(stats)
+    for edge, residuals in per_edge.items():
+        ends = [learners[q] for q in edge]
+        assert not any(end.active(edge) for end in ends), edge  # stopped at both ends
+        last = residuals[-1]
+        assert last <= cfg.admm_tol or min(residuals[:-10]) <= min(residuals[-10:]), edge
+        assert len(residuals) < 2 * 60, edge  # stopped before the cap
+    assert sum(len(r) for r in stats[-1:]) == 0  # the last round had nothing left to do

@@ -46,7 +46,7 @@ ARGS = [
 
 
 def test_runner_writes_rows_equal_to_direct_runs_and_a_plot(tmp_path):
-    assert main([*ARGS, "--checkpoints", "--out", str(tmp_path)]) == 0
+    assert main([*ARGS, "--out", str(tmp_path)]) == 0
     with (tmp_path / "returns.csv").open() as f:
         reader = csv.DictReader(f)
         assert reader.fieldnames == FIELDS
@@ -68,7 +68,7 @@ def test_runner_writes_rows_equal_to_direct_runs_and_a_plot(tmp_path):
                 assert float(r["admm_residual"]) == pytest.approx(np.mean(res), rel=1e-6)
             else:
                 assert r["admm_residual"] == ""
-        # --checkpoints leaves a run directory with the trained parameters
+        # every run leaves a run directory with the trained parameters (matrpo-render's layout)
         saved = tmp_path / "runs" / f"{cfg.mode}_seed{cfg.seed}"
         assert RunConfig.load(saved / "config.json") == cfg
         for agent in agents:

@@ -26,6 +26,7 @@ from bus import (
     scale_total_key,
 )
 from run_contract.config import RunConfig
+from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
 from tests.procs import free_port
 from topology import build, schedule
 
@@ -99,6 +100,70 @@ def test_baseline_modes_over_processes_equal_inprocess(tmp_path, mode, chunks):
         metrics = [json.loads(x) for x in (run_dir / name / "metrics.jsonl").open()]
         assert len(metrics) == 2 and metrics[-1]["trpo/kl"] > 0
         assert "admm/activations" not in metrics[-1]
+    assert processes_mentioning(str(run_dir)) == []
+
+
+def test_observation_history_over_processes_equals_inprocess(tmp_path):
+    """Own-observation history (policy: stack of 3, critic: diff) with episodes of 8 steps
+    ending inside the 20-step iterations, over the pipelined rollout: each agent keeps every
+    episode row's history across the chunks, so it acts and learns as the reference does."""
+    start = tmp_path / "history.json"
+    RunConfig(
+        max_cycles=8,
+        critic=CriticConfig(history="diff"),
+        network=NetworkConfig(policy_history="stack", policy_history_frames=3),
+    ).save(start)
+    run_dir = tmp_path / "history"
+    code, out = run_to_end(launch(run_dir, *SMALL, "--config", str(start), "--rollout-chunks", "2"))
+    assert code == 0, out
+    cfg = RunConfig.load(run_dir / "config.json")
+    assert cfg.network.policy_history == "stack" and cfg.critic.history == "diff"
+    assert cfg.max_cycles < cfg.steps and cfg.rollout_chunks == 2
+    torch.set_num_threads(1)
+    agents = train_inprocess(cfg)
+    for q, agent in enumerate(agents):
+        theta, state = checkpoint_params(run_dir, q)
+        assert state["iteration"] == 2
+        assert torch.allclose(theta, agent.theta, atol=1e-5, rtol=0), q
+        for name, value in agent.critic.state_dict().items():
+            assert torch.allclose(state["critic"][name], value, atol=1e-5, rtol=0), (q, name)
+    assert processes_mentioning(str(run_dir)) == []
+
+
+def test_jacobi_copies_with_link_stopping_over_processes_equals_inprocess(tmp_path):
+    """Every link each round (jacobi), copies for the non-acting heads, the Gauss-Newton
+    primal, the final KL line search and links that stop when converged or stalled: both ends
+    of a link decide to stop from the same residuals, over the bus as in one process."""
+    start = tmp_path / "jacobi.json"
+    update = UpdateConfig(
+        primal="gauss_newton",
+        other_heads="copies",
+        guard=False,
+        final_line_search=True,
+        admm_tol=0.3,
+        admm_patience=2,
+    )
+    RunConfig(schedule="jacobi", update=update).save(start)
+    run_dir = tmp_path / "jacobi"
+    code, out = run_to_end(launch(run_dir, *SMALL, "--config", str(start)))
+    assert code == 0, out
+    cfg = RunConfig.load(run_dir / "config.json")
+    assert cfg.schedule == "jacobi" and cfg.update.other_heads == "copies"
+    torch.set_num_threads(1)
+    reference_metrics = []
+    agents = train_inprocess(cfg, on_iteration=lambda r: reference_metrics.append(r.agent_metrics))
+    stopped_early = False
+    for q, agent in enumerate(agents):
+        theta, state = checkpoint_params(run_dir, q)
+        assert torch.allclose(theta, agent.theta, atol=1e-5, rtol=0), q
+        metrics = [json.loads(x) for x in (run_dir / f"agent_{q}" / "metrics.jsonl").open()]
+        for k, m in enumerate(metrics):
+            ref = reference_metrics[k][q]
+            assert m["admm/activations"] == ref["admm/activations"], (q, k)
+            assert m["admm/primal_steps"] == ref["admm/primal_steps"], (q, k)
+            assert m["trpo/kl"] <= cfg.update.max_kl * (1 + 1e-6)
+            stopped_early |= m["admm/activations"] < 2 * cfg.update.admm_activations
+    assert stopped_early  # the stopping rule was exercised
     assert processes_mentioning(str(run_dir)) == []
 
 

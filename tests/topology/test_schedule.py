@@ -10,6 +10,7 @@ from topology import (
     from_edges,
     line,
     ring,
+    rounds_of,
     schedule,
     star,
 )
@@ -108,3 +109,21 @@ def test_activations_of_lists_own_rounds_in_order():
     total = sum(len(activations_of(s, q)) for q in range(4))
     assert total == 2 * sum(len(r) for r in s)
     assert activations_of(schedule(g, "cyclic", 4), 0) == [(0, (0, 1)), (1, (0, 3))]
+
+
+@pytest.mark.parametrize("g", GRAPHS)
+def test_jacobi_activates_every_link_in_every_round(g):
+    s = schedule(g, "jacobi", 5)
+    assert s == [g.edges] * 5
+    for q in range(g.n_nodes):
+        mine = rounds_of(s, q)
+        assert [k for k, _ in mine] == list(range(5))  # no agent idles
+        assert all(set(edges) == {e for e in g.edges if q in e} for _, edges in mine)
+
+
+def test_rounds_of_groups_an_agents_links_and_skips_idle_rounds():
+    g = ring(3)
+    cyclic = schedule(g, "cyclic", 3)  # (0,1), (0,2), (1,2)
+    assert rounds_of(cyclic, 0) == [(0, ((0, 1),)), (1, ((0, 2),))]
+    assert rounds_of(cyclic, 2) == [(1, ((0, 2),)), (2, ((1, 2),))]
+    assert rounds_of(schedule(g, "jacobi", 2), 1) == [(0, ((0, 1), (1, 2))), (1, ((0, 1), (1, 2)))]

@@ -1,0 +1,346 @@
+"""The directory of a `matrpo-experiment` sweep: its manifest, each run's checkpoints and rows,
+the locks, and the `--status` report. No torch here, so `--status` starts at once.
+
+Layout::
+
+    <out>/manifest.json           the command, the --set overrides, every run (method, task, N,
+                                  seed, iterations, its RunConfig) and its status; atomic writes
+    <out>/returns.csv             the rows of every finished run, in the manifest's order
+                                  (rewritten atomically each time a run finishes)
+    <out>/commands.txt            each session's command, the machine, the session's wall time
+    <out>/summary.txt, learning_curves.png   once every run is done
+    <out>/runs/sweep.lock         held (flock) by the matrpo-experiment process running the sweep
+    <out>/runs/<method>_seed<s>/  one run, the layout of a matrpo-run directory (matrpo-render
+                                  plays it):
+        config.json               the run's RunConfig
+        rows.jsonl                its returns.csv rows so far, one JSON line per iteration
+        agent_<q>/ or central/    checkpoint.pt (the newest) and checkpoints/iteration_<k>.pt
+                                  (the last two): policy, critic, optimiser, RNG state
+        run.lock                  held (flock) by the worker process training the run
+
+After each iteration a run writes every learner's checkpoint (atomically), then appends its
+row to rows.jsonl (the commit: a kill before it leaves the iteration undone), then points
+checkpoint.pt at the new checkpoints and prunes. A run resumes at :meth:`RunDir.resume_point`,
+the last iteration every learner has a checkpoint of and rows.jsonl has every row before. The
+random policy's rows are written once, when its run is complete (it has no learners; cheap to
+recompute, and deterministic).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import re
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+from run_contract import rundir
+from run_contract.config import RunConfig
+
+MANIFEST = "manifest.json"
+RUNS = "runs"
+ROWS = "rows.jsonl"
+SWEEP_LOCK = "sweep.lock"
+RUN_LOCK = "run.lock"
+FORMAT = 1
+"""the manifest's format version."""
+RANDOM = "random"
+"""the uniform-random reference policy's method name."""
+DONE, PENDING, FAILED = "done", "pending", "failed"
+_TEMPORARY = re.compile(r".+\.tmp\d+")
+
+
+class SweepError(Exception):
+    """A sweep directory that cannot be used as asked (no manifest, busy, inconsistent)."""
+
+
+def run_name(method: str, seed: int) -> str:
+    """The folder of one run under `<out>/runs/`."""
+    return f"{method}_seed{seed}"
+
+
+# ------------------------------------------------------------------------------------ manifest
+
+
+def new_manifest(
+    command: str, overrides: Sequence[str], runs: Sequence[tuple[str, RunConfig]], machine: str
+) -> dict[str, Any]:
+    """The manifest of a new sweep of `runs` ((method, RunConfig), in the order of the CSV)."""
+    return {
+        "format": FORMAT,
+        "command": command,
+        "overrides": list(overrides),
+        "machine": machine,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "jobs": None,
+        "runs": [
+            {
+                "name": run_name(method, cfg.seed),
+                "method": method,
+                "task": cfg.task,
+                "n_agents": cfg.agents,
+                "seed": cfg.seed,
+                "iterations": cfg.iterations,
+                "config": cfg.to_dict(),
+                "status": PENDING,
+            }
+            for method, cfg in runs
+        ],
+    }
+
+
+def save_manifest(out: Path, manifest: dict[str, Any]) -> None:
+    """Write `<out>/manifest.json` atomically (readable: it holds no private data)."""
+    text = json.dumps(manifest, indent=2).encode() + b"\n"
+    rundir.atomic_write(Path(out) / MANIFEST, text, mode=rundir.PUBLIC_FILE)
+
+
+def load_manifest(out: Path) -> dict[str, Any]:
+    """`<out>/manifest.json`; SweepError if there is none or it is not a sweep's."""
+    path = Path(out) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SweepError(f"{path} not found: {out} is not a matrpo-experiment sweep") from None
+    except (OSError, ValueError) as err:
+        raise SweepError(f"cannot read {path}: {err}") from err
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise SweepError(f"{path}: not a sweep manifest of format {FORMAT}")
+    return manifest
+
+
+def run_config(entry: dict[str, Any]) -> RunConfig:
+    """The RunConfig a manifest entry records."""
+    return RunConfig.from_dict(entry["config"])
+
+
+# ------------------------------------------------------------------------------------ one run
+
+
+class RunDir:
+    """`<out>/runs/<name>/`: one run's config, rows and learners' checkpoints.
+
+    `method` 'random' has no learners (its rows are written once, complete)."""
+
+    def __init__(self, path: Path, cfg: RunConfig, method: str) -> None:
+        self.path, self.cfg, self.method = Path(path), cfg, method
+        names = [] if method == RANDOM else cfg.learner_names()
+        self.learners = [self.path / name for name in names]
+        self.rows_path = self.path / ROWS
+
+    def rows(self) -> list[dict[str, Any]]:
+        """The rows of iterations 0, 1, ... as far as rows.jsonl has them all (a torn last line
+        and anything after a gap are left out)."""
+        try:
+            text = self.rows_path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return []
+        out: list[dict[str, Any]] = []
+        for line in text.splitlines(keepends=True):
+            try:
+                row = json.loads(line) if line.endswith("\n") else None
+            except ValueError:
+                row = None
+            if not isinstance(row, dict) or row.get("iteration") != len(out):
+                break
+            out.append(row)
+        return out
+
+    def check_config(self) -> None:
+        """SweepError if the folder holds another run's config.json."""
+        path = self.path / "config.json"
+        if path.exists() and RunConfig.load(path) != self.cfg:
+            raise SweepError(f"{path} is not the config the manifest records for this run")
+
+    def resume_point(self) -> int:
+        """The last iteration k that every learner has a checkpoint of and rows.jsonl has
+        iterations 0..k-1 of (0: from scratch)."""
+        rows = len(self.rows())
+        if not self.learners:
+            return rows if rows == self.cfg.iterations else 0
+        common = set.intersection(*({0, *rundir.completed(d)} for d in self.learners))
+        return max(k for k in common if k <= rows)
+
+    def prepare(self, iteration: int) -> None:
+        """Before training from `iteration`: write config.json, keep only the rows before it,
+        and leave each learner's folder as a learner process does (private, no temporaries,
+        no later checkpoints, checkpoint.pt at `iteration`)."""
+        self.check_config()
+        self.path.mkdir(parents=True, exist_ok=True)
+        remove_temporaries(self.path)
+        self.cfg.save(self.path / "config.json")
+        if iteration == 0:
+            self.rows_path.unlink(missing_ok=True)
+        else:
+            rundir.truncate_jsonl(self.rows_path, iteration)
+        for d in self.learners:
+            rundir.prepare_learner_dir(d, iteration)
+
+    def reset(self) -> None:
+        """Forget any earlier run in this folder (a new sweep reuses an old directory)."""
+        (self.path / "config.json").unlink(missing_ok=True)
+        self.rows_path.unlink(missing_ok=True)
+        if self.path.is_dir():
+            for d in self.path.iterdir():
+                if (d / rundir.CHECKPOINT_DIR).is_dir() or (d / rundir.LATEST).exists():
+                    rundir.prepare_learner_dir(d, 0)
+
+    def checkpoint_file(self, index: int, iteration: int) -> Path:
+        """Where learner number `index` (in id order) keeps its state after `iteration`."""
+        return rundir.checkpoint_path(self.learners[index], iteration)
+
+    def commit(self, row: dict[str, Any], iteration: int, rows: IO[str]) -> None:
+        """After the learners' checkpoints of `iteration` are written: append the row (the
+        commit), then point checkpoint.pt at them and prune."""
+        for d in self.learners:
+            rundir.fsync_dir(d / rundir.CHECKPOINT_DIR)
+        rows.write(json.dumps(row) + "\n")
+        rows.flush()
+        os.fsync(rows.fileno())
+        for i, d in enumerate(self.learners):
+            rundir.link_latest(self.checkpoint_file(i, iteration), d / rundir.LATEST)
+            rundir.prune(d)
+
+    def open_rows(self) -> IO[str]:
+        return rundir.open_private(self.rows_path, "a", encoding="utf-8")
+
+    def write_all_rows(self, rows: Sequence[dict[str, Any]]) -> None:
+        """All of a run's rows at once, atomically (the random policy)."""
+        text = "".join(json.dumps(r) + "\n" for r in rows).encode()
+        rundir.atomic_write(self.rows_path, text)
+
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[None]:
+        """Hold the run's lock while training it: waits for a worker of an earlier session that
+        is still finishing its iteration (it stops once it sees its sweep process gone)."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        with open(self.path / RUN_LOCK, "a+") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            try:
+                f.truncate(0)
+                f.write(f"{os.getpid()}\n")
+                f.flush()
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def remove_temporaries(folder: Path) -> None:
+    """Delete what an atomic write killed midway left in `folder` (`*.tmp<pid>` files)."""
+    if Path(folder).is_dir():
+        for p in Path(folder).iterdir():
+            if _TEMPORARY.fullmatch(p.name) and p.is_file():
+                p.unlink(missing_ok=True)
+
+
+# ------------------------------------------------------------------------------------ locks
+
+
+@contextlib.contextmanager
+def sweep_lock(out: Path) -> Iterator[None]:
+    """Hold `<out>/runs/sweep.lock` (with this process's id in it) for the whole sweep;
+    SweepError if another process holds it."""
+    path = Path(out) / RUNS / SWEEP_LOCK
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            pid = f.read().strip() or "?"
+            raise SweepError(
+                f"another matrpo-experiment process (pid {pid}) is running the sweep in {out}"
+            ) from None
+        try:
+            f.truncate(0)
+            f.write(f"{os.getpid()}\n")
+            f.flush()
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def lock_holder(path: Path) -> str | None:
+    """The content (a pid, or '') of lock file `path` if a process holds it, else None."""
+    try:
+        f = open(path)  # noqa: SIM115 (closed below, after the probe)
+    except FileNotFoundError:
+        return None
+    with f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return f.read().strip()
+        fcntl.flock(f, fcntl.LOCK_UN)
+        return None
+
+
+# ------------------------------------------------------------------------------------ status
+
+
+def status(out: Path) -> str:
+    """What `matrpo-experiment --status DIR` prints: runs done, running and unfinished, the
+    iterations left and the time they will take at the seconds per iteration each method
+    has measured so far. Reads files only; starts nothing."""
+    out = Path(out)
+    manifest = load_manifest(out)
+    entries = manifest["runs"]
+    table, left, measured = [], {}, {}
+    per_method: dict[str, list[float]] = {}
+    counts = {"done": 0, "running": 0, "unfinished": 0, "not started": 0, "failed": 0}
+    for entry in entries:
+        run = RunDir(out / RUNS / entry["name"], run_config(entry), entry["method"])
+        rows = run.rows()
+        total = entry["iterations"]
+        done = total if entry["status"] == DONE else len(rows)
+        if entry["status"] == DONE:
+            state = "done"
+        elif lock_holder(run.path / RUN_LOCK) is not None:
+            state = "running"  # a worker holds the run's lock
+        elif entry["status"] == FAILED:
+            state = "failed"
+        else:
+            state = "unfinished" if rows else "not started"
+        counts[state] += 1
+        seconds = float(rows[-1]["wall_s"]) if rows else None
+        sums = per_method.setdefault(entry["method"], [0.0, 0])
+        if rows:
+            sums[0] += seconds
+            sums[1] += len(rows)
+        left[entry["name"]] = (entry["method"], total - done)
+        per_iter = f"{seconds / len(rows):9.2f}" if rows else f"{'–':>9s}"
+        table.append(f"  {entry['name']:24s} {state:12s} {done:>6d}/{total:<6d} {per_iter}")
+    for method, (seconds, n) in per_method.items():
+        if n:
+            measured[method] = seconds / n
+    holder = lock_holder(out / RUNS / SWEEP_LOCK)
+    lines = [f"sweep {out}: {manifest['command']}"]
+    if manifest.get("overrides"):
+        lines.append(f"  overrides: {' '.join(manifest['overrides'])}")
+    summary = ", ".join(f"{n} {state}" for state, n in counts.items() if n)
+    lines.append(f"runs: {len(entries)} ({summary})")
+    if holder is not None:
+        lines.append(f"a matrpo-experiment process (pid {holder or '?'}) is running this sweep")
+    elif counts["done"] < len(entries):
+        lines.append(f"no process is running this sweep: matrpo-experiment --resume {out}")
+    lines += [f"  {'run':24s} {'status':12s} {'iterations':>13s} {'s/iter':>9s}", *table]
+    remaining = sum(n for _, n in left.values())
+    lines.append(f"iterations left: {remaining}")
+    if remaining:
+        seconds = sum(n * measured[m] for m, n in left.values() if n and m in measured)
+        unmeasured = sorted({m for m, n in left.values() if n and m not in measured})
+        unfinished = sum(1 for _, n in left.values() if n)
+        jobs = max(1, min(int(manifest.get("jobs") or 1), unfinished))
+        text = (
+            f"estimated time left: {seconds / 3600:.2f} h of run time, about "
+            f"{seconds / 3600 / jobs:.2f} h at {jobs} run(s) at a time "
+            "(from each method's measured seconds per iteration)"
+        )
+        if unmeasured:
+            text += f"; not yet measured, so not counted: {', '.join(unmeasured)}"
+        lines.append(text)
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,327 @@
+"""Sweeps that outlive a session: every run checkpoints each iteration, `--resume` continues it
+bit for bit, `--status` reports without starting anything, `--set` reaches every run."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agent_node.agent import load_checkpoint
+from env_server import BatchedEnv
+from matrpo import sweep
+from matrpo.experiments import FIELDS, main, run_one, run_random
+from matrpo.render import load_team
+from run_contract.config import RunConfig
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ["--episodes", "2", "--steps", "10", "--admm-activations", "2", "--hidden", "8"]
+
+
+def tiny(mode: str, **fields) -> RunConfig:
+    cfg = RunConfig(mode=mode, iterations=4, episodes=2, steps=10, **fields)
+    return dataclasses.replace(
+        cfg,
+        update=dataclasses.replace(cfg.update, admm_activations=2),
+        network=dataclasses.replace(cfg.network, hidden=(8,)),
+    )
+
+
+class Stop(Exception):
+    """Stands for the end of a session in the middle of a run."""
+
+
+def stop_after(n: int):
+    def hook(row: dict) -> None:
+        if row["iteration"] + 1 >= n:
+            raise Stop
+
+    return hook
+
+
+def same_state(a, b) -> bool:
+    """Checkpoint contents equal to the bit: tensors by torch.equal, the rest by ==."""
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same_state(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return len(a) == len(b) and all(same_state(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def without_wall(rows) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+def final_states(run_dir: Path, cfg: RunConfig) -> list[dict]:
+    return [load_checkpoint(run_dir / n / "checkpoint.pt") for n in cfg.learner_names()]
+
+
+@pytest.mark.parametrize(
+    ("method", "mode", "backend"),
+    [
+        ("matrpo", "matrpo", "vector"),
+        ("centralized", "centralized", "mpe2"),
+        ("team_advantage", "independent", "vector"),
+    ],
+)
+def test_a_run_stopped_after_two_iterations_and_resumed_equals_an_uninterrupted_one(
+    tmp_path, method, mode, backend
+):
+    cfg = tiny(mode, env_backend=backend)
+    whole = run_one(method, cfg, tmp_path / "whole")
+    with pytest.raises(Stop):
+        run_one(method, cfg, tmp_path / "cut", on_row=stop_after(2))
+    cut = sweep.RunDir(tmp_path / "cut", cfg, method)
+    assert len(cut.rows()) == 2 and cut.resume_point() == 2
+    at_two = final_states(cut.path, cfg)
+    assert [s["iteration"] for s in at_two] == [2] * len(at_two)
+    resumed = run_one(method, cfg, tmp_path / "cut")
+    assert len(resumed) == cfg.iterations
+    assert without_wall(resumed) == without_wall(whole)
+    assert without_wall(cut.rows()) == without_wall(whole)  # rows.jsonl holds each row once
+    walls = [r["wall_s"] for r in resumed]
+    assert walls == sorted(walls)  # the resumed session's time continues the first one's
+    for a, b in zip(
+        final_states(tmp_path / "whole", cfg), final_states(cut.path, cfg), strict=True
+    ):
+        assert a["iteration"] == cfg.iterations
+        assert same_state(a, b)
+    # the comparison can see a difference: the state at the stop is not the final one
+    assert not same_state(at_two, final_states(cut.path, cfg))
+
+
+def test_a_run_killed_between_its_learners_checkpoints_resumes_from_the_last_common_one(tmp_path):
+    cfg = tiny("matrpo")
+    whole = run_one("matrpo", cfg, tmp_path / "whole")
+    with pytest.raises(Stop):
+        run_one("matrpo", cfg, tmp_path / "cut", on_row=stop_after(3))
+    cut = sweep.RunDir(tmp_path / "cut", cfg, "matrpo")
+    # as if killed while writing iteration 3: agents 0 and 1 saved it, agent 2 did not, the
+    # row is half written, and an atomic write left its temporary
+    (cut.learners[2] / "checkpoints" / "iteration_000003.pt").unlink()
+    lines = cut.rows_path.read_text().splitlines(keepends=True)
+    cut.rows_path.write_text("".join(lines[:2]) + lines[2][:20])
+    (cut.learners[0] / "checkpoints" / "iteration_000004.pt.tmp999").write_bytes(b"torn")
+    assert cut.resume_point() == 2
+    resumed = run_one("matrpo", cfg, cut.path)
+    assert without_wall(resumed) == without_wall(whole)
+    assert not (cut.learners[0] / "checkpoints" / "iteration_000004.pt.tmp999").exists()
+    for a, b in zip(
+        final_states(tmp_path / "whole", cfg), final_states(cut.path, cfg), strict=True
+    ):
+        assert same_state(a, b)
+    assert sorted(p.name for p in (cut.learners[2] / "checkpoints").iterdir()) == [
+        "iteration_000003.pt",
+        "iteration_000004.pt",
+    ]  # the last two kept
+
+
+def test_the_random_reference_is_deterministic_and_written_once(tmp_path):
+    cfg = tiny("matrpo")
+    rows = run_random(cfg, tmp_path / "r")
+    assert [r["iteration"] for r in rows] == list(range(cfg.iterations))
+    assert without_wall(rows) == without_wall(run_random(cfg))  # same values without a folder
+    again = run_random(cfg, tmp_path / "r")
+    assert again == rows  # read back, not recomputed: even wall_s is the same
+    # a run that never completed (a torn file) is computed again, to the same values
+    run = sweep.RunDir(tmp_path / "r", cfg, "random")
+    run.rows_path.write_text(run.rows_path.read_text()[:-30])
+    assert run.resume_point() == 0
+    assert without_wall(run_random(cfg, run.path)) == without_wall(rows)
+    assert len(run.rows()) == cfg.iterations
+
+
+@pytest.mark.parametrize("backend", ["vector", "mpe2"])
+@pytest.mark.parametrize(
+    "task", [{"task": "navigation"}, {"task": "treasure", "hunters": 2, "banks": 1}]
+)
+def test_an_env_reset_with_the_iteration_seed_needs_no_saved_state(backend, task):
+    """Why a checkpoint needs no environment: after any history, reset(seed) steps exactly as
+    a new env does, also past automatic episode resets within the iteration."""
+    cfg = RunConfig(max_cycles=4, **task)
+    make = lambda: BatchedEnv(cfg.task, 3, 7, backend=backend, **cfg.env_kwargs())  # noqa: E731
+    used, fresh = make(), make()
+    rng = np.random.default_rng(0)
+    used.reset(seed=cfg.reset_seed(0))
+    for _ in range(6):  # crosses an episode end: the copies' own streams moved on
+        used.step(rng.integers(0, 5, size=(3, used.n_agents)))
+    seed = cfg.reset_seed(1)
+    for a, b in zip(used.reset(seed=seed), fresh.reset(seed=seed), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for _ in range(9):  # two automatic resets
+        actions = rng.integers(0, 5, size=(3, used.n_agents))
+        ra, rb = used.step(actions), fresh.step(actions)
+        np.testing.assert_array_equal(ra.rewards, rb.rewards)
+        for a, b in zip(ra.obs + ra.final_obs, rb.obs + rb.final_obs, strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(used.reset(seed=seed)[0], make().reset(seed=seed + 1)[0])
+
+
+def read_csv(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def status_of(out: Path, capsys) -> str:
+    capsys.readouterr()
+    assert main(["--status", str(out)]) == 0
+    return capsys.readouterr().out
+
+
+def snapshot(folder: Path) -> dict[str, tuple[int, int]]:
+    return {
+        str(p.relative_to(folder)): (p.stat().st_mtime_ns, p.stat().st_size)
+        for p in sorted(folder.rglob("*"))
+    }
+
+
+def test_a_killed_sweep_resumes_to_the_results_of_an_uninterrupted_one(tmp_path, capsys):
+    args = ["--methods", "matrpo", "independent", "--seeds", "0", "--iterations", "20", *TINY]
+    out = tmp_path / "cut"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "matrpo.experiments", *args, "--jobs", "1", "--out", str(out)],
+        cwd=ROOT,
+        start_new_session=True,  # its own process group: the kill takes the pool workers too
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    rows = out / "runs" / "matrpo_seed0" / "rows.jsonl"
+    deadline = time.monotonic() + 120
+    while not (rows.exists() and rows.read_text().count("\n") >= 2):
+        assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got going"
+        time.sleep(0.005)
+    os.killpg(proc.pid, signal.SIGKILL)  # the session ends: no handler, no clean-up
+    proc.wait()
+
+    # what the killed session left: the finished runs' rows only, and a manifest that says so
+    assert {r["method"] for r in read_csv(out / "returns.csv")} <= {"random"}
+    before = snapshot(out)
+    text = status_of(out, capsys)
+    assert snapshot(out) == before  # --status wrote nothing, started nothing
+    manifest = sweep.load_manifest(out)
+    entries = manifest["runs"]
+    assert [e["name"] for e in entries] == ["random_seed0", "matrpo_seed0", "independent_seed0"]
+    assert entries[1]["status"] == entries[2]["status"] == "pending"
+    cfgs = [sweep.run_config(e) for e in entries]
+    done = len(sweep.RunDir(out / "runs" / "matrpo_seed0", cfgs[1], "matrpo").rows())
+    assert 2 <= done < 20
+    left = sum(e["iterations"] for e in entries if e["status"] != "done") - done
+    assert f"iterations left: {left}" in text
+    assert "not started" in text and "no process is running this sweep" in text
+    assert "estimated time left" in text and "not yet measured, so not counted: independent" in text
+
+    assert main(["--resume", str(out), "--jobs", "2"]) == 0
+    # the uninterrupted runs, here in this process
+    ref = tmp_path / "ref"
+    want = run_random(cfgs[0], ref / "random")
+    want += run_one("matrpo", cfgs[1], ref / "matrpo") + run_one(
+        "independent", cfgs[2], ref / "ind"
+    )
+    got = read_csv(out / "returns.csv")
+    assert list(got[0]) == FIELDS
+    assert without_wall(got) == [{k: str(v) for k, v in r.items()} for r in without_wall(want)]
+    for name, cfg, mine in ((1, cfgs[1], "matrpo"), (2, cfgs[2], "ind")):
+        for a, b in zip(
+            final_states(ref / mine, cfg),
+            final_states(out / "runs" / entries[name]["name"], cfg),
+            strict=True,
+        ):
+            # numpy's and Python's global streams are each process's own (seeded by the OS),
+            # and no step draws from them; everything else is equal to the bit
+            for state in (a, b):
+                del state["global_rng"]["numpy"], state["global_rng"]["python"]
+            assert same_state(a, b), entries[name]["name"]
+    assert {e["status"] for e in sweep.load_manifest(out)["runs"]} == {"done"}
+    assert "resumed: matrpo-experiment --resume" in (out / "commands.txt").read_text()
+    assert (out / "summary.txt").exists() and (out / "learning_curves.png").exists()
+    after = status_of(out, capsys)
+    assert "iterations left: 0" in after and "(3 done)" in after
+    # matrpo-render plays a run of the sweep
+    cfg, team = load_team(out / "runs" / "matrpo_seed0")
+    assert cfg == cfgs[1] and team[0].iteration == 20
+
+
+def test_set_reaches_every_run_and_is_recorded_and_resume_keeps_to_the_manifest(tmp_path, capsys):
+    out = tmp_path / "s"
+    sets = ["--set", "update.beta=3", "--set", "critic.epochs=1", "--set", "schedule=random"]
+    args = ["--methods", "matrpo", "--seeds", "0", "1", "--iterations", "1", *TINY, "--jobs", "2"]
+    assert main([*args, *sets, "--out", str(out)]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["overrides"] == ["update.beta=3", "critic.epochs=1", "schedule=random"]
+    assert [e["name"] for e in manifest["runs"]] == [
+        "random_seed0",
+        "random_seed1",
+        "matrpo_seed0",
+        "matrpo_seed1",
+    ]
+    for entry in manifest["runs"]:
+        cfg = sweep.run_config(entry)
+        assert (cfg.update.beta, cfg.critic.epochs, cfg.schedule) == (3.0, 1, "random")
+        assert (cfg.update.admm_activations, cfg.network.hidden) == (2, (8,))  # flags still apply
+        assert RunConfig.load(out / "runs" / entry["name"] / "config.json") == cfg
+    assert (
+        "overrides: update.beta=3 critic.epochs=1 schedule=random"
+        in (out / "commands.txt").read_text()
+    )
+
+    def refused(argv: list[str]) -> str:
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        assert stop.value.code == 2
+        return capsys.readouterr().err
+
+    assert "already holds a sweep" in refused([*args, "--out", str(out)])
+    err = refused(["--resume", str(out), "--iterations", "5", "--set", "update.beta=1"])
+    assert "takes no arguments that define runs; given: --iterations, --set" in err
+    assert "given: --out" in refused(["--resume", str(out), "--out", str(tmp_path / "other")])
+    assert "unknown field 'update.betta'" in refused(
+        [*args, "--set", "update.betta=1", "--out", "x"]
+    )
+    assert "set by --seeds" in refused([*args, "--set", "seed=4", "--out", str(tmp_path / "x")])
+    assert "not a matrpo-experiment sweep" in refused(["--resume", str(tmp_path / "none")])
+    assert not (tmp_path / "x").exists()
+    # a second process on the same sweep is refused while the first holds it
+    with sweep.sweep_lock(out):
+        assert main(["--resume", str(out)]) == 1
+        assert "a matrpo-experiment process (pid" in status_of(out, capsys)
+    # a resume of a finished sweep trains nothing and keeps the rows
+    rows = read_csv(out / "returns.csv")
+    assert main(["--resume", str(out), "--jobs", "1"]) == 0
+    assert read_csv(out / "returns.csv") == rows and len(rows) == 4
+
+
+def test_status_estimates_the_hours_left_from_each_method_s_seconds_per_iteration(tmp_path):
+    cfg = tiny("matrpo")
+    ten = dataclasses.replace(cfg, iterations=10)
+    runs = [
+        ("matrpo", ten),
+        ("matrpo", dataclasses.replace(ten, seed=1)),
+        ("independent", dataclasses.replace(ten, mode="independent")),
+    ]
+    manifest = sweep.new_manifest("matrpo-experiment ...", [], runs, "here")
+    manifest["jobs"] = 2
+    sweep.save_manifest(tmp_path, manifest)
+    run = sweep.RunDir(tmp_path / "runs" / "matrpo_seed0", ten, "matrpo")
+    run.path.mkdir(parents=True)
+    rows = [{"iteration": k, "wall_s": 1800.0 * (k + 1)} for k in range(2)]
+    run.rows_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    text = sweep.status(tmp_path)
+    assert "runs: 3 (1 unfinished, 2 not started)" in text
+    assert "iterations left: 28" in text
+    # matrpo: 1800 s per iteration measured, 8 + 10 iterations left = 9 h; 2 runs at a time
+    assert "9.00 h of run time, about 4.50 h at 2 run(s) at a time" in text
+    assert "not yet measured, so not counted: independent" in text
+    assert "matrpo-experiment --resume" in text
