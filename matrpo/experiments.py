@@ -9,7 +9,8 @@ torch thread each), and writes
     <out>/manifest.json     the sweep: the command, the --set overrides, every run's method,
                             task, N, seed and RunConfig, and its status
     <out>/returns.csv       method,task,n_agents,seed,iteration,env_steps,team_return,wall_s,
-                            admm_residual,kl: every finished run's rows (rewritten, atomically,
+                            admm_residual,kl,acting_kl,update_s: every finished run's rows
+                            (rewritten, atomically,
                             as each run finishes, so it can be committed at any time)
     <out>/commands.txt      each session's exact command line, the machine and its wall time
     <out>/learning_curves.png  mean and 95% confidence band per method (Student t over seeds)
@@ -25,8 +26,10 @@ uninterrupted one bit for bit. `matrpo-experiment --status <out>` prints the run
 running and unfinished, the iterations left and the hours they will take, starting nothing.
 
 The CSV also carries, per iteration and averaged over the learners, `admm_residual` (the
-consensus residual at each agent's last ADMM activation, MATRPO only) and `kl` (the exact KL of
-the update), the diagnostics that explain a gap between MATRPO and centralized TRPO.
+consensus residual at each agent's last ADMM activation, MATRPO only), `kl` (the exact KL of
+the update), `acting_kl` (MATRPO: the acting head's alone) and `update_s` (seconds of the
+policy update, critic fit included), the diagnostics that explain a gap between MATRPO and
+centralized TRPO and what it costs.
 
 Hyperparameters default to the paper's Table I for the task and size (`paper_update`); the
 flags override them, and `--set SECTION.FIELD=VALUE` (repeatable; `update.beta=3`,
@@ -89,6 +92,8 @@ FIELDS = [
     "wall_s",
     "admm_residual",
     "kl",
+    "acting_kl",
+    "update_s",
 ]
 CONFIDENCE = 0.95
 #: diagnostic references, trained like a method but not decentralized: method -> RunConfig mode
@@ -119,6 +124,8 @@ def iteration_row(cfg: RunConfig, method: str, r: IterationResult, wall_offset: 
         wall_offset + r.wall_s,
         mean_metric(r.agent_metrics, "admm/residual_last"),
         mean_metric(r.agent_metrics, "trpo/kl"),
+        mean_metric(r.agent_metrics, "trpo/acting_kl"),
+        mean_metric(r.agent_metrics, "time/update_s"),
     )
 
 
@@ -268,6 +275,8 @@ def row(
     wall_s: float,
     admm_residual: float | str = "",
     kl: float | str = "",
+    acting_kl: float | str = "",
+    update_s: float | str = "",
 ) -> dict:
     return {
         "method": method,
@@ -280,6 +289,8 @@ def row(
         "wall_s": round(wall_s, 3),
         "admm_residual": admm_residual,
         "kl": kl,
+        "acting_kl": acting_kl,
+        "update_s": update_s,
     }
 
 

@@ -69,6 +69,7 @@ from run_contract.config import (
     RunConfig,
     paper_table_help,
     paper_update,
+    with_overrides,
 )
 from run_contract.plumbing import LOG_FORMAT, ExitCode, on_stop_signals, signal_exit_code
 from run_contract.rundir import open_private, private_dir, resume_point, truncate_jsonl
@@ -152,6 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"δ/N: each agent's KL bound {paper_table_help(0, u.max_kl)}")  # fmt: skip
     g.add_argument("--cg-recycle", type=int, default=None, help="CG Krylov recycling: "
                    f"directions kept per iteration, 0 = off (default: {u.cg_recycle})")  # fmt: skip
+    g.add_argument("--set", action="append", default=None, metavar="SECTION.FIELD=VALUE",
+                   help="set any field of the RunConfig after --config, Table I and the flags "
+                   "(repeatable): e.g. update.other_heads=copies, critic.history=diff, "
+                   "schedule=jacobi; parsed by the field's type "
+                   "(default: no overrides)")  # fmt: skip
     g = p.add_argument_group("faults")
     g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from "
                    "the last iteration every process completed (its config.json is the base; "
@@ -252,6 +258,7 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     if not args.config:  # a fresh run takes δ/N, K and β of Table I where it lists the task
         cfg = paper_update(cfg)
     cfg = dataclasses.replace(cfg, update=dataclasses.replace(cfg.update, **upd))
+    cfg = with_overrides(cfg, args.set or [])
     if args.resume and saved.exists():
         before, after = RunConfig.load(saved).to_dict(), cfg.to_dict()
         changed = sorted(

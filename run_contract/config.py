@@ -259,6 +259,7 @@ def with_overrides(cfg: RunConfig, assignments: Sequence[str]) -> RunConfig:
     names), a section without a field, a value of the wrong type, the same field twice, or a
     value the config refuses."""
     seen: dict[str, str] = {}
+    pending: list[tuple[str, str, str]] = []
     for text in assignments:
         name, sep, raw = text.partition("=")
         name = name.strip()
@@ -267,7 +268,22 @@ def with_overrides(cfg: RunConfig, assignments: Sequence[str]) -> RunConfig:
         if name in seen:
             raise OverrideError(f"{text!r}: {name} is already set by {seen[name]!r}")
         seen[name] = text
-        cfg = _assign(cfg, name.split("."), raw, text)
+        pending.append((name, raw, text))
+    # a value may be refused only until another assignment lands (update.other_heads=copies
+    # needs update.guard=false): apply what passes, pass after pass, until nothing is left
+    # or a pass changes nothing; then the first refusal is the error
+    while pending:
+        refused: list[tuple[str, str, str]] = []
+        first: OverrideError | None = None
+        for name, raw, text in pending:
+            try:
+                cfg = _assign(cfg, name.split("."), raw, text)
+            except OverrideError as err:
+                refused.append((name, raw, text))
+                first = first or err
+        if len(refused) == len(pending):
+            raise first
+        pending = refused
     return cfg
 
 

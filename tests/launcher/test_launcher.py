@@ -28,7 +28,7 @@ FLAGS = [
     "--task", "--agents", "--hunters", "--banks", "--iterations", "--episodes", "--steps",
     "--seed", "--run-dir", "--mode", "--schedule", "--topology", "--admm-activations", "--beta",
     "--max-kl", "--cg-recycle", "--rollout-chunks", "--env-backend", "--listen", "--connect",
-    "--run-id", "--config",
+    "--run-id", "--config", "--set",
     "--log-level",
     "--no-progress", "--timeout-s", "--grace-s",
 ]  # fmt: skip
@@ -121,6 +121,24 @@ def test_a_fresh_run_takes_table_i_for_its_task_and_flags_win(tmp_path):
     assert update(config("--task", "treasure", "--beta", "2")) == (0.001, 200, 2.0)
     RunConfig(task="treasure").save(tmp_path / "base.json")  # a config file is taken as it is
     assert update(config("--config", str(tmp_path / "base.json"))) == update(RunConfig())
+
+
+def test_set_overrides_any_field_after_table_i_and_flags(tmp_path, capsys):
+    args = launcher.build_parser().parse_args(
+        ["--run-dir", str(tmp_path), "--beta", "2", "--set", "update.beta=7",
+         "--set", "update.other_heads=copies", "--set", "update.guard=false",
+         "--set", "schedule=jacobi", "--set", "critic.history=diff"]
+    )  # fmt: skip
+    cfg = launcher.build_config(args)
+    assert cfg.update.beta == 7.0 and cfg.update.other_heads == "copies"
+    assert cfg.update.guard is False and cfg.schedule == "jacobi"
+    assert cfg.critic.history == "diff" and cfg.update.admm_activations == 100  # Table I
+    for bad, says in (("update.nope=1", "nope"), ("update.beta=x", "update.beta"),
+                      ("update.other_heads=copies", "guard")):  # fmt: skip
+        with pytest.raises(SystemExit) as exc:
+            launcher.main(["--run-dir", str(tmp_path), "--set", bad])
+        assert exc.value.code == 2
+        assert says in capsys.readouterr().err, bad
 
 
 def test_bad_flags_exit_2(tmp_path, capsys):

@@ -113,3 +113,15 @@ def test_every_settable_field_is_a_leaf_that_accepts_its_own_value():
             text = str(obj.value if hasattr(obj, "value") else obj)
         assert parse_value(text, hint) == obj, name
         assert with_overrides(cfg, [f"{name}={text}"]) == cfg, name
+
+
+def test_an_assignment_refused_until_another_lands_is_applied_after_it():
+    """update.other_heads=copies needs update.guard=false, in whichever order they come."""
+    for order in (
+        ["update.other_heads=copies", "update.guard=false"],
+        ["update.guard=false", "update.other_heads=copies"],
+    ):
+        cfg = with_overrides(RunConfig(), order)
+        assert cfg.update.other_heads == "copies" and cfg.update.guard is False
+    with pytest.raises(OverrideError, match="guard"):
+        with_overrides(RunConfig(), ["update.other_heads=copies", "update.beta=2"])
