@@ -282,11 +282,13 @@ class GuardResult:
     """Outcome of the backtracking guard."""
 
     theta: Tensor
-    """(D,) the accepted parameters (the previous ones when nothing was accepted)."""
+    """(D,) the accepted parameters (the previous ones only when no try was inside the KL)."""
     fraction: float
     """the fraction of the move from θ_prev to the proposal taken (0: θ_prev was kept)."""
     kl: float
     """mean KL of the accepted θ from θ_old."""
+    merit_ok: bool = True
+    """False when no try improved the merit and the first try inside the KL was taken."""
 
 
 def backtracking_guard(
@@ -304,10 +306,14 @@ def backtracking_guard(
 
     The proposal is θ* = θ_old + x. Tries θ = θ_prev + shrink^k · (θ* − θ_prev) for
     k = 0..max_backtracks−1 and accepts the first with kl(θ) ≤ kl_factor·max_kl and
-    merit(θ) ≤ merit(theta_prev); if none passes, keeps theta_prev. Backtracking runs from the
-    agent's current θ, not from θ_old: the merit is compared with θ_prev's, and shrinking
-    towards θ_old moves away from it once the duals have built up (measured: halving towards
-    θ_old made the merit worse, not better, in most late activations).
+    merit(θ) ≤ merit(theta_prev). If the merit rejects every try, the first try inside the KL
+    is taken all the same: the duals y integrate the link residuals at every activation, so a
+    primal held still by the merit check (measured: 100 % of activations shrunk, θ fixed from
+    activation 9 on, admm-audit.md) would let y integrate the residual of a θ that no longer
+    moves. Only when no try is inside the KL is θ_prev kept. Backtracking runs from the agent's
+    current θ, not from θ_old: the merit is compared with θ_prev's, and shrinking towards θ_old
+    moves away from it once the duals have built up (measured: halving towards θ_old made the
+    merit worse, not better, in most late activations).
 
     Args:
         theta_old: (D,) the trust region's centre; x: (D,) proposed step;
@@ -318,14 +324,16 @@ def backtracking_guard(
     reference = merit(theta_prev) if merit is not None else 0.0
     move = theta_old + x - theta_prev
     fraction = 1.0
+    inside: GuardResult | None = None
     for _ in range(max_backtracks):
         candidate = theta_prev + fraction * move
         candidate_kl = kl(candidate)
-        improves = merit is None or merit(candidate) <= reference
-        if candidate_kl <= kl_factor * max_kl and improves:
-            return GuardResult(candidate, fraction, candidate_kl)
+        if candidate_kl <= kl_factor * max_kl:
+            if merit is None or merit(candidate) <= reference:
+                return GuardResult(candidate, fraction, candidate_kl)
+            inside = inside or GuardResult(candidate, fraction, candidate_kl, merit_ok=False)
         fraction *= shrink
-    return GuardResult(theta_prev, 0.0, kl(theta_prev))
+    return inside or GuardResult(theta_prev, 0.0, kl(theta_prev))
 
 
 LINK_SAFETY = 25.0

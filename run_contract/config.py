@@ -85,7 +85,7 @@ class RunConfig:
     """communication graph: ring, line, star, complete or edges."""
     edges: tuple[tuple[int, int], ...] = ()
     """the edge list when topology == 'edges'."""
-    schedule: str = "cyclic"
+    schedule: str = "jacobi"
     """ADMM activation schedule: cyclic, random, matching or jacobi (every link each round)."""
     update: UpdateConfig = field(default_factory=UpdateConfig)
     """the policy update."""

@@ -18,6 +18,20 @@ OTHER_HEADS = ("network", "copies")
 """what carries the non-acting heads' log-ratios (UpdateConfig.other_heads)."""
 
 
+PAPER_STEP = {
+    "primal": "fisher",
+    "other_heads": "network",
+    "guard": True,
+    "final_line_search": False,
+    "cg_recycle": 0,
+    "admm_tol": 0.0,
+    "admm_patience": 0,
+}
+"""The UpdateConfig fields of the ADMM step as the paper derives it and this project's first
+default computed it (with RunConfig.schedule = 'cyclic'): `dataclasses.replace(UpdateConfig(),
+**PAPER_STEP)`; results/admm_variants/ compares it with today's defaults."""
+
+
 @dataclass(frozen=True)
 class UpdateConfig:
     """The policy update: trust region, ADMM consensus, conjugate gradient, guards."""
@@ -45,13 +59,13 @@ class UpdateConfig:
     False uses torch.func through the module (same results, slower)."""
     warm_start: bool = True
     """start each CG solve from the agent's previous solution."""
-    cg_recycle: int = 0
+    cg_recycle: int = 40
     """> 0: start each CG solve from the Galerkin projection onto the last `cg_recycle` CG
     directions and solutions of this iteration (same H̄ for every activation; supersedes
     `warm_start` once a first solve has run); 0 = off."""
     link_values: str = "exact"
     """'exact': r is the exact log-ratio at the new θ; 'linear': Jx as in eq. 17/19."""
-    guard: bool = True
+    guard: bool = False
     """backtrack the ADMM step when its exact KL or merit is worse (DESIGN §1 step 4)."""
     guard_merit: bool = True
     """the guard also requires the exact local augmented Lagrangian not to get worse. Costs a
@@ -66,25 +80,25 @@ class UpdateConfig:
     """step fraction multiplier per backtrack (ADMM guard and TRPO line search)."""
     line_search_backtracks: int = 10
     """maximum backtracks of the TRPO line search (baselines, and `final_line_search`)."""
-    primal: str = "fisher"
+    primal: str = "gauss_newton"
     """the primal step's H̄ (problem 28): 'fisher': the stride-sampled Fisher + cg_damping·I
     in the closed form of eqs. 33–37 (exact only if H̄ = G); 'gauss_newton': H̄ = G + gn_damping·I
     with G = (1/M) Σₙ JⁿᵀJⁿ (eq. 32), where the closed form is exact; 'exact': H̄ the Fisher, the
     penalty's G, (λH̄ + |E(q)|βG)x = V with λ found by a 1-D search on the KL boundary."""
     gn_damping: float = 1e-3
     """ε of H̄ = G + εI in the 'gauss_newton' and 'exact' primal steps (G is rank ≤ N·M)."""
-    other_heads: str = "network"
+    other_heads: str = "copies"
     """'network': the N heads are network heads (the paper); 'copies': only the acting head
     is a network head, the others' log-ratios are free per-sample variables (docs/algorithm.md)."""
-    final_line_search: bool = False
+    final_line_search: bool = True
     """after the last activation, backtrack θ toward θ_old until its exact KL is at most
     final_kl_factor·δ/N (TRPO's line search on the KL alone)."""
     final_kl_factor: float = 1.0
     """the final line search accepts KL ≤ final_kl_factor·δ/N."""
-    admm_tol: float = 0.0
+    admm_tol: float = 0.05
     """a link stops once its symmetric residual (`agent_node.admm.link_residual`) is at most
     this; 0 = never early."""
-    admm_patience: int = 0
+    admm_patience: int = 5
     """a link stops once its residual has not reached a new minimum for this many of its
     activations; 0 = off. Both ends compute the same residuals, so both stop together."""
     tr_search_tol: float = 0.05

@@ -145,7 +145,7 @@ def test_local_lagrangian_equals_explicit_formula_at_jx():
     assert local_lagrangian(adv, jac @ x, y, z, signs, 0.7) == pytest.approx(float(f(x)))
 
 
-def test_backtracking_guard_shrinks_then_keeps_previous():
+def test_backtracking_guard_shrinks_and_never_freezes_on_the_merit():
     theta_old, x, prev = torch.zeros(2), torch.tensor([4.0, 0.0]), torch.zeros(2)
 
     def kl(t):
@@ -158,8 +158,15 @@ def test_backtracking_guard_shrinks_then_keeps_previous():
         theta_old, x, prev, merit, kl, max_kl=1.0, kl_factor=1.5, shrink=0.5, max_backtracks=10
     )
     assert out.fraction == 0.25 and torch.equal(out.theta, torch.tensor([1.0, 0.0]))
+    assert out.merit_ok
+    # every try makes the merit worse: the first try inside the KL is still taken, so the
+    # primal moves while the duals integrate the residual
     worse = backtracking_guard(theta_old, x, prev, lambda t: float(t[0]), kl, 1.0, 1.5, 0.5, 5)
-    assert worse.fraction == 0.0 and torch.equal(worse.theta, prev)
+    assert worse.fraction == 0.25 and torch.equal(worse.theta, torch.tensor([1.0, 0.0]))
+    assert not worse.merit_ok and worse.kl == 1.0
+    # only when no try is inside the KL does θ stay where it was
+    outside = backtracking_guard(theta_old, x, prev, merit, kl, 1.0, 1.5, 0.5, 2)
+    assert outside.fraction == 0.0 and torch.equal(outside.theta, prev)
 
 
 def test_backtracking_guard_backtracks_from_the_current_iterate():

@@ -13,7 +13,7 @@ from agent_node import inprocess
 from agent_node.steps import make_learners
 from env_server import BatchedEnv
 from run_contract.config import RunConfig
-from run_contract.hyperparameters import NetworkConfig, UpdateConfig
+from run_contract.hyperparameters import PAPER_STEP, NetworkConfig, UpdateConfig
 from topology import build, incident_edges, schedule
 
 from .conftest import default_dtype
@@ -49,7 +49,8 @@ def run(agents, upd: UpdateConfig, kind: str, rounds: int):
     return residual, kls, learners
 
 
-BASE = UpdateConfig(max_kl=0.003, beta=1.0)
+# the paper's step (Fisher closed form, network heads, guard): the fast paths it has
+BASE = dataclasses.replace(UpdateConfig(max_kl=0.003, beta=1.0), **PAPER_STEP)
 
 
 @pytest.mark.parametrize(

@@ -27,7 +27,7 @@ from agent_node.steps import make_learners
 from bus import LinkMsg, ScaleMsg, all_error_keys, decode, link_key, scale_key, scale_total_key
 from env_server import BatchedEnv
 from run_contract.config import RunConfig
-from run_contract.hyperparameters import NetworkConfig, UpdateConfig
+from run_contract.hyperparameters import PAPER_STEP, NetworkConfig, UpdateConfig
 from topology import build, incidence_sign, incident_edges, schedule
 
 from .conftest import default_dtype
@@ -45,7 +45,7 @@ def mean_square(r: torch.Tensor) -> float:
 
 
 def test_bound_is_the_safety_factor_times_twice_the_kl_cap():
-    upd = UpdateConfig(max_kl=0.003)
+    upd = UpdateConfig(max_kl=0.003, **PAPER_STEP)  # the guard on
     assert link_ratio_bound(upd) == pytest.approx(LINK_SAFETY * 2 * 1.5 * 0.003)
     off = dataclasses.replace(upd, guard=False)
     assert link_ratio_bound(off) == pytest.approx(LINK_SAFETY * 2 * UNGUARDED_KL_FACTOR * 0.003)
@@ -94,11 +94,11 @@ def stretched(learner: MatrpoLearner, edge, factor: float) -> torch.Tensor:
 @pytest.mark.parametrize(
     "change",
     [{}, {"link_values": "linear"}, {"guard": False}, {"guard": False, "link_values": "linear"}],
-    ids=["default", "linear", "unguarded", "unguarded-linear"],
+    ids=["guarded", "linear", "unguarded", "unguarded-linear"],
 )
 def test_honest_link_messages_stay_well_inside_the_bound_and_lies_do_not(change):
     _, agents = prepared(3)
-    upd = dataclasses.replace(UpdateConfig(max_kl=0.003, beta=1.0), **change)
+    upd = dataclasses.replace(UpdateConfig(max_kl=0.003, beta=1.0, **PAPER_STEP), **change)
     bound = link_ratio_bound(upd)
     seen = honest_activations(agents, upd, 30)
     # measured, the largest Σr²/M over the bound: 0.032 default, 0.031 linear, 0.0012 unguarded
@@ -188,8 +188,9 @@ def process(cfg: RunConfig, tmp_path, q: int, bus: FakeBus) -> AgentProcess:
 
 CFG2 = RunConfig(
     n_agents=2, episodes=4, steps=10, seed=5, link_timeout_s=1.0,
-    network=NetworkConfig(hidden=(16, 16)), update=UpdateConfig(admm_activations=6),
-)  # fmt: skip
+    network=NetworkConfig(hidden=(16, 16)), schedule="cyclic",
+    update=UpdateConfig(admm_activations=6, **PAPER_STEP),
+)  # fmt: skip  # the lies below are the same for any step: the paper's, every activation used
 
 
 def test_lying_neighbour_is_dropped_and_the_genuine_messages_give_the_same_result(tmp_path):

@@ -16,6 +16,21 @@ N, A, M, STATE = 3, 5, 16, 4
 # spaces overlap and consensus is reachable; β is large against the unit-scale advantages
 # (ADMM is invariant to scaling Â, β and y together).
 HIDDEN, BETA = (32,), 10.0
+# N network heads (the paper's local policy) with the Gauss-Newton step, where the closed form
+# is exact; every activation used. (The paper's Fisher closed form with the guard does not
+# converge here once the guard no longer holds θ still: its gain on the disagreement exceeds 2.)
+NETWORK_HEADS = UpdateConfig(
+    max_kl=0.003,
+    beta=BETA,
+    cg_iters=20,
+    primal="gauss_newton",
+    other_heads="network",
+    guard=False,
+    final_line_search=True,
+    cg_recycle=0,
+    admm_tol=0.0,
+    admm_patience=0,
+)
 
 
 def ring_of_learners(cfg: UpdateConfig, seed: int = 0) -> dict[int, MatrpoLearner]:
@@ -39,7 +54,7 @@ def ring_of_learners(cfg: UpdateConfig, seed: int = 0) -> dict[int, MatrpoLearne
 
 @pytest.mark.parametrize("kind", ["cyclic", "matching"])
 def test_ring_reaches_consensus_within_trust_region(kind):
-    cfg = UpdateConfig(max_kl=0.003, beta=BETA, cg_iters=20, cg_damping=1e-3, fisher_stride=1)
+    cfg = NETWORK_HEADS
     learners = ring_of_learners(cfg)
     rounds = schedule(ring(N), kind, 90)
     stats = run_admm(learners, rounds)
@@ -50,13 +65,14 @@ def test_ring_reaches_consensus_within_trust_region(kind):
     for edge, residuals in per_edge.items():
         assert residuals[-1] < 0.1 * residuals[0], (edge, residuals[0], residuals[-1])
     for q, learner in learners.items():
-        assert learner.kl(learner.theta) <= cfg.guard_kl_factor * cfg.max_kl, q
-        assert not torch.equal(learner.theta, learner.theta_old), q
+        theta = learner.finalize()
+        assert learner.kl(theta) <= cfg.max_kl, q
+        assert not torch.equal(theta, learner.theta_old), q
 
 
 def test_consensus_means_the_heads_agree():
     """After ADMM every agent's head-n log-ratio is close to every other agent's."""
-    cfg = UpdateConfig(max_kl=0.003, beta=BETA, cg_iters=20, cg_damping=1e-3, fisher_stride=1)
+    cfg = NETWORK_HEADS
     learners = ring_of_learners(cfg, seed=1)
     run_admm(learners, schedule(ring(N), "cyclic", 90))
     ratios = [
@@ -89,6 +105,9 @@ def test_copies_with_jacobi_reach_consensus_and_keep_the_acting_head_in_its_regi
         other_heads="copies",
         guard=False,
         final_line_search=True,
+        cg_recycle=0,
+        admm_tol=0.0,  # every round, for the residual curve
+        admm_patience=0,
     )
     learners = ring_of_learners(cfg)
     stats = run_admm(learners, schedule(ring(N), "jacobi", 30))

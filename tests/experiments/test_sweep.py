@@ -60,8 +60,12 @@ def same_state(a, b) -> bool:
     return a == b
 
 
+TIMINGS = {"wall_s", "update_s"}
+"""the row fields that are clock readings, different in every run."""
+
+
 def without_wall(rows) -> list[dict]:
-    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in TIMINGS} for r in rows]
 
 
 def final_states(run_dir: Path, cfg: RunConfig) -> list[dict]:

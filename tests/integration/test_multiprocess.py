@@ -219,7 +219,13 @@ def test_agents_publish_only_actions_link_ratios_and_masked_sums(tmp_path):
         else:
             assert rel.startswith(("ctl/", "alive/")), rel
     assert len(by_kind["action"]) == 2 * cfg.steps * N
-    assert len(by_kind["link"]) == 2 * 2 * cfg.update.admm_activations
+    # one message per link activation and endpoint: every agent's completed activations
+    completed = sum(
+        json.loads(line)["admm/activations"]
+        for q in range(N)
+        for line in (run_dir / f"agent_{q}" / "metrics.jsonl").open()
+    )
+    assert len(by_kind["link"]) == completed > 0
     assert len(by_kind["scale"]) == 2 * (N + 1)
     # no agent payload carries private bytes: observations, rewards, parameters, critic values
     for q in range(N):

@@ -134,7 +134,7 @@ def test_set_overrides_any_field_after_table_i_and_flags(tmp_path, capsys):
     assert cfg.update.guard is False and cfg.schedule == "jacobi"
     assert cfg.critic.history == "diff" and cfg.update.admm_activations == 100  # Table I
     for bad, says in (("update.nope=1", "nope"), ("update.beta=x", "update.beta"),
-                      ("update.other_heads=copies", "guard")):  # fmt: skip
+                      ("update.guard=true", "guard")):  # fmt: skip
         with pytest.raises(SystemExit) as exc:
             launcher.main(["--run-dir", str(tmp_path), "--set", bad])
         assert exc.value.code == 2

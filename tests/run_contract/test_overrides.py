@@ -22,7 +22,7 @@ def test_values_are_parsed_by_the_field_type_and_land_in_their_section():
         [
             "update.beta=3",  # float from an int literal
             "critic.epochs=10",
-            "update.guard=false",
+            "update.guard_merit=false",
             "update.warm_start=On",
             "update.link_values=linear",
             "schedule=random",
@@ -35,7 +35,7 @@ def test_values_are_parsed_by_the_field_type_and_land_in_their_section():
     )
     assert cfg.update.beta == 3.0 and isinstance(cfg.update.beta, float)
     assert cfg.critic.epochs == 10 and isinstance(cfg.critic.epochs, int)
-    assert cfg.update.guard is False and cfg.update.warm_start is True
+    assert cfg.update.guard_merit is False and cfg.update.warm_start is True
     assert cfg.update.link_values == "linear" and cfg.schedule == "random"
     assert cfg.network.hidden == (64, 32)
     assert cfg.mode is Mode.INDEPENDENT
@@ -45,7 +45,7 @@ def test_values_are_parsed_by_the_field_type_and_land_in_their_section():
     untouched = dataclasses.replace(
         cfg,
         update=dataclasses.replace(
-            cfg.update, beta=1.0, guard=True, warm_start=True, link_values="exact"
+            cfg.update, beta=1.0, guard_merit=True, warm_start=True, link_values="exact"
         ),
     )
     assert untouched.update == RunConfig().update
@@ -116,12 +116,13 @@ def test_every_settable_field_is_a_leaf_that_accepts_its_own_value():
 
 
 def test_an_assignment_refused_until_another_lands_is_applied_after_it():
-    """update.other_heads=copies needs update.guard=false, in whichever order they come."""
+    """update.guard=true needs update.other_heads=network (the default is copies, which the
+    guard refuses), in whichever order they come."""
     for order in (
-        ["update.other_heads=copies", "update.guard=false"],
-        ["update.guard=false", "update.other_heads=copies"],
+        ["update.guard=true", "update.other_heads=network"],
+        ["update.other_heads=network", "update.guard=true"],
     ):
         cfg = with_overrides(RunConfig(), order)
-        assert cfg.update.other_heads == "copies" and cfg.update.guard is False
+        assert cfg.update.other_heads == "network" and cfg.update.guard is True
     with pytest.raises(OverrideError, match="guard"):
-        with_overrides(RunConfig(), ["update.other_heads=copies", "update.beta=2"])
+        with_overrides(RunConfig(), ["update.guard=true", "update.beta=2"])
