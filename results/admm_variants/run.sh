@@ -23,4 +23,4 @@ TODAY="--set schedule=cyclic --set update.primal=fisher --set update.other_heads
 sweep today --methods matrpo centralized independent $TODAY
 sweep gn_copies_jacobi_b1_stop --methods matrpo $NEW --admm-activations 100 --beta 1 $STOP
 sweep gn_copies_jacobi_b3_stop_critic_diff --methods matrpo $NEW --admm-activations 100 --beta 3 $STOP --set critic.history=diff
-sweep gn_copies_jacobi_b3_stop_both_diff --methods matrpo $NEW --admm-activations 100 --beta 3 $STOP --set critic.history=diff --set network.policy_history=diff
+sweep gn_copies_jacobi_b1_stop_critic_diff --methods matrpo $NEW --admm-activations 100 --beta 1 $STOP --set critic.history=diff
