@@ -301,6 +301,7 @@ def backtracking_guard(
     kl_factor: float,
     shrink: float,
     max_backtracks: int,
+    keep_previous: bool = False,
 ) -> GuardResult:
     """Shrink the ADMM step until the exact KL and merit are acceptable (DESIGN §1 step 4).
 
@@ -320,6 +321,8 @@ def backtracking_guard(
         theta_prev: (D,) the agent's parameters before this activation.
         merit: θ → local augmented Lagrangian with exact log-ratios; None checks the KL only.
         kl: θ → mean KL from θ_old.
+        keep_previous: keep θ_prev whenever the merit rejects every try (the first default,
+            `UpdateConfig.guard_keeps_previous`).
     """
     reference = merit(theta_prev) if merit is not None else 0.0
     move = theta_old + x - theta_prev
@@ -331,7 +334,8 @@ def backtracking_guard(
         if candidate_kl <= kl_factor * max_kl:
             if merit is None or merit(candidate) <= reference:
                 return GuardResult(candidate, fraction, candidate_kl)
-            inside = inside or GuardResult(candidate, fraction, candidate_kl, merit_ok=False)
+            if not keep_previous:
+                inside = inside or GuardResult(candidate, fraction, candidate_kl, merit_ok=False)
         fraction *= shrink
     return inside or GuardResult(theta_prev, 0.0, kl(theta_prev))
 

@@ -299,6 +299,7 @@ class MatrpoLearner:
                 kl_factor=cfg.guard_kl_factor,
                 shrink=cfg.line_search_shrink,
                 max_backtracks=cfg.guard_backtracks,
+                keep_previous=cfg.guard_keeps_previous,
             )
             self.theta, fraction, kl = guarded.theta, guarded.fraction, guarded.kl
         else:

@@ -75,6 +75,10 @@ class UpdateConfig:
     guard_kl_factor: float = 1.5
     """the guard accepts KL ≤ guard_kl_factor·δ/N."""
     guard_backtracks: int = 3
+    guard_keeps_previous: bool = False
+    """True: when the merit rejects every try, the guard keeps the previous θ (the first
+    default's behaviour, which froze ADMM while y integrated; for reproducing results made
+    with it). False: it takes the first try inside the KL."""
     """maximum backtracks of the ADMM guard before it keeps the previous θ."""
     line_search_shrink: float = 0.5
     """step fraction multiplier per backtrack (ADMM guard and TRPO line search)."""

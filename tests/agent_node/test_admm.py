@@ -164,6 +164,9 @@ def test_backtracking_guard_shrinks_and_never_freezes_on_the_merit():
     worse = backtracking_guard(theta_old, x, prev, lambda t: float(t[0]), kl, 1.0, 1.5, 0.5, 5)
     assert worse.fraction == 0.25 and torch.equal(worse.theta, torch.tensor([1.0, 0.0]))
     assert not worse.merit_ok and worse.kl == 1.0
+    # the first default kept θ_prev then (guard_keeps_previous)
+    kept = backtracking_guard(theta_old, x, prev, lambda t: float(t[0]), kl, 1.0, 1.5, 0.5, 5, True)
+    assert kept.fraction == 0.0 and torch.equal(kept.theta, prev)
     # only when no try is inside the KL does θ stay where it was
     outside = backtracking_guard(theta_old, x, prev, merit, kl, 1.0, 1.5, 0.5, 2)
     assert outside.fraction == 0.0 and torch.equal(outside.theta, prev)
