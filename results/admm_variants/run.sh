@@ -5,6 +5,7 @@
 # new step (Gauss-Newton H = G + eps*I, copies of the non-acting heads, jacobi rounds, no
 # guard, the final KL line search, Krylov recycling) at two betas and with history features.
 # Each sweep resumes where a session stopped it (matrpo-experiment --resume); rerun this file.
+# To regenerate a finished sweep from scratch, move its directory away first.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=results/admm_variants
@@ -19,7 +20,7 @@ sweep gn_copies_jacobi_b3 --methods matrpo $NEW --beta 3
 STOP="--set update.admm_tol=0.05 --set update.admm_patience=5"  # K of Table I (100) is the cap
 sweep gn_copies_jacobi_b3_stop --methods matrpo $NEW --admm-activations 100 --beta 3 $STOP
 # today's default spelled out, so that this line still runs it after the defaults change
-TODAY="--set schedule=cyclic --set update.primal=fisher --set update.other_heads=network --set update.guard=true --set update.final_line_search=false --set update.cg_recycle=0 --set update.admm_tol=0 --set update.admm_patience=0 --set critic.history=none --set network.policy_history=none"
+TODAY="--set schedule=cyclic --set update.primal=fisher --set update.other_heads=network --set update.guard=true --set update.final_line_search=false --set update.cg_recycle=0 --set update.admm_tol=0 --set update.admm_patience=0 --set critic.history=none --set network.policy_history=none --set update.guard_keeps_previous=true"
 sweep today --methods matrpo centralized independent $TODAY
 sweep gn_copies_jacobi_b1_stop --methods matrpo $NEW --admm-activations 100 --beta 1 $STOP
 sweep gn_copies_jacobi_b3_stop_critic_diff --methods matrpo $NEW --admm-activations 100 --beta 3 $STOP --set critic.history=diff
