@@ -71,33 +71,10 @@ def common_scale(total_sum_squares: float, n_values: int, eps: float = 1e-8) -> 
     dividing each agent by its own std would re-weight the agents.
 
     Args:
-        total_sum_squares: Σ_q Σ_m (Âᵠ_m − mean_q)², e.g. from a masked ring sum.
+        total_sum_squares: Σ_q Σ_m (Âᵠ_m − mean_q)², e.g. from the secure sum
+            (`agent_node.secure_sum`).
         n_values: N·M, the number of advantages pooled.
     """
     if n_values < 1 or total_sum_squares < 0 or not math.isfinite(total_sum_squares):
         raise ValueError(f"bad pooled statistics: sum={total_sum_squares}, n={n_values}")
     return math.sqrt(total_sum_squares / n_values) + eps
-
-
-SCALE_TOLERANCE = 1e-6
-"""relative slack of `implausible_scale_sum`: the masked ring sum adds and removes a mask of
-up to 1.5e3·(Σ₀ + 1) in float64, which rounds the total by ~1e-11·(Σ₀ + 1) (Σ₀: agent 0's
-share, itself part of the total)."""
-
-
-def implausible_scale_sum(value: float, own_sum_squares: float) -> str | None:
-    """None if `value`, a pooled total Σ_q Σ_m (Âᵠ_m − mean_q)² received on the wire, is one that
-    honest shares can produce given this agent's own share `own_sum_squares`, else why not.
-
-    Every share is a sum of squares (≥ 0), so the total is at least the agent's own share:
-    a total below it, a negative or a non-finite one is a lie. (An inflated total is
-    consistent with honest shares and cannot be detected here: it only shrinks every agent's
-    advantages, see docs/security.md.) With own_sum_squares = 0 it checks a masked running
-    sum, whose mask is positive: value ≥ 0.
-    """
-    if not math.isfinite(value):
-        return f"sum {value} is not finite"
-    floor = own_sum_squares * (1.0 - SCALE_TOLERANCE) - SCALE_TOLERANCE
-    if value < 0 or value < floor:
-        return f"sum {value:.6g} is below this agent's own share {own_sum_squares:.6g}"
-    return None

@@ -2,8 +2,9 @@
 
 `python -m agent_node.process --id Q --config RUN/config.json --run-dir RUN --connect ENDPOINT`
 (console script `matrpo-agent`). Agent q subscribes only to its own observation key, its
-links' keys, the scale ring and control errors; it publishes only its action, its link
-messages (signed log-ratios r) and masked scale sums. The centralized baseline learner runs the
+links' keys, the other agents' public keys and masked shares of the secure sum, and control
+errors; it publishes only its action, its link messages (signed log-ratios r), its public key
+(once) and its masked shares (`agent_node.secure_sum`). The centralized baseline learner runs the
 same loop with role 'centralized' (`agent_node.central`): it reads every observation key and
 answers for every agent.
 
@@ -17,7 +18,6 @@ import argparse
 import json
 import logging
 import math
-import secrets
 import sys
 import threading
 import time
@@ -30,14 +30,16 @@ import numpy as np
 import torch
 
 from agent_node.admm import copies_ratio_bound, implausible_link_ratios, link_ratio_bound
-from agent_node.advantages import common_scale, implausible_scale_sum
+from agent_node.advantages import common_scale
 from agent_node.agent import Agent, load_checkpoint, timed
+from agent_node.secure_sum import InvalidKey, SecureSum, from_fixed, implausible_total
 from agent_node.steps import act_on, make_learner, record_step, scale_mode
 from bus import (
     ActionMsg,
     Bus,
     CtlMsg,
     DropCounter,
+    KxMsg,
     LinkMsg,
     ObsMsg,
     ScaleMsg,
@@ -45,14 +47,14 @@ from bus import (
     alive_key,
     all_error_keys,
     error_key,
+    kx_key,
     link_key,
     obs_key,
     scale_key,
-    scale_total_key,
 )
 from bus.access import credentials_from_env
 from bus.control import peer_error
-from bus.schemas import VALUE, DecodeError, Message, decode
+from bus.schemas import TAG_BYTES, VALUE, DecodeError, Message, decode
 from run_contract import rundir
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import RunConfig
@@ -97,6 +99,11 @@ def join_chunks(msgs: Sequence[ObsMsg]) -> ObsMsg:
     )
 
 
+def _octets(data: bytes) -> np.ndarray:
+    """Bytes as the uint8 array a message field holds."""
+    return np.frombuffer(data, dtype=np.uint8).copy()
+
+
 class PeerFailure(RuntimeError):
     """A peer died, reported an error, or stayed silent past its timeout."""
 
@@ -124,6 +131,8 @@ class AgentProcess:
         """peers (process names: "agent_1", "env_server") whose liveliness token disappeared."""
         self._lost_lock = threading.Lock()
         self.agent: Agent | None = None
+        self.secure: SecureSum | None = None
+        """this process's end of the secure sum, from its first `scale` on."""
         # which agents' observations this process reads and whose actions it sends
         self.views = self.role.views(agent_id, cfg.agents)
 
@@ -211,13 +220,12 @@ class AgentProcess:
                 other = other_end(e, self.q)
                 bus.subscribe(link_key(run, e[0], e[1], other))
                 peers.append(alive_key(run, "agent", other))
-            if cfg.critic.adv_scale == "pooled" and cfg.agents > 1:
-                left = (self.q - 1) % cfg.agents
-                bus.subscribe(scale_key(run, left))
-                peers.append(alive_key(run, "agent", left))
-                if self.q != 0:
-                    bus.subscribe(scale_total_key(run))
-                    peers.append(alive_key(run, "agent", 0))
+            if cfg.critic.adv_scale == "pooled" and cfg.agents > 1:  # the secure sum
+                for p in range(cfg.agents):
+                    if p != self.q:
+                        bus.subscribe(kx_key(run, p))
+                        bus.subscribe(scale_key(run, p))
+                        peers.append(alive_key(run, "agent", p))
         peers = sorted(set(peers))
         for key in peers:
             # history on: a token must be seen present before its loss is reported (Bus
@@ -296,57 +304,77 @@ class AgentProcess:
         )
 
     def scale(self, k: int, sum_squares: float) -> float:
-        """The advantage scale; for 'pooled', a masked sum around the ring of agent ids."""
+        """The advantage scale; for 'pooled', the secure sum of every agent's Σ(centred Â)²
+        (`agent_node.secure_sum`): one masked share to all, every other agent's share in, and
+        only the total is known (docs/protocol.md)."""
         cfg, run, n = self.cfg, self.cfg.run_id, self.cfg.agents
         mode = scale_mode(cfg)
         if mode == "none":
             return 1.0
         if mode == "own" or n == 1:
             return common_scale(sum_squares, cfg.samples)
-        left = scale_key(run, (self.q - 1) % n)
-        wait = cfg.link_timeout_s
-        if self.q == 0:
-            mask = (secrets.randbits(52) / 2**52 + 0.5) * 1e3 * (sum_squares + 1.0)
-            self.bus.put(scale_key(run, 0), ScaleMsg(k, 0, mask + sum_squares, 0).encode())
-            back = self.wait(
-                left,
-                ScaleMsg,
-                wait,
-                "masked scale sum",
-                f"agent_{n - 1}",
-                # the sum back, unmasked, holds this agent's own share
-                accept=lambda m: implausible_scale_sum(m.value - mask, sum_squares),
-                match={"iteration": k, "hop": n - 1},
-                senders={n - 1},
-            )
-            total = back.value - mask
-            self.bus.put(scale_total_key(run), ScaleMsg(k, 0, total, n).encode())
-        else:
+        secure = self.secure_sum(k)
+        own, share, tags = secure.share(k, sum_squares)
+        msg = ScaleMsg(k, self.q, _octets(share), _octets(b"".join(tags)).reshape(n, TAG_BYTES))
+        self.bus.put(scale_key(run, self.q), msg.encode())
+        shares = [share]
+        for p in secure.peers:
             got = self.wait(
-                left,
+                scale_key(run, p),
                 ScaleMsg,
-                wait,
-                "masked scale sum",
-                f"agent_{self.q - 1}",
-                accept=lambda m: implausible_scale_sum(m.value, 0.0),  # the mask is positive
-                match={"iteration": k, "hop": self.q - 1},
-                senders={self.q - 1},
+                cfg.link_timeout_s,
+                f"masked scale share of iteration {k}",
+                f"agent_{p}",
+                # nothing can be checked on a share itself (uniformly random): only that it is
+                # agent p's, of this iteration, for this receiver
+                accept=lambda m, p=p: secure.check(
+                    k, p, m.share.tobytes(), m.tags[self.q].tobytes()
+                ),
+                match={"iteration": k},
+                senders={p},
+                shape={"tags": (n, TAG_BYTES)},
             )
-            self.bus.put(
-                scale_key(run, self.q),
-                ScaleMsg(k, self.q, got.value + sum_squares, self.q).encode(),
+            shares.append(got.share.tobytes())
+        total = secure.total(shares)
+        why = implausible_total(total, own, n)
+        if why is not None:  # every share was authentic: one of the senders lied about its own
+            raise PeerFailure(
+                f"{self.name}: implausible secure sum of iteration {k}: {why} (an agent sent a "
+                "share its masks do not explain)"
             )
-            total = self.wait(
-                scale_total_key(run),
-                ScaleMsg,
-                wait,
-                "scale total",
-                "agent_0",
-                accept=lambda m: implausible_scale_sum(m.value, sum_squares),
-                match={"iteration": k, "hop": n},
-                senders={0},
-            ).value
-        return common_scale(max(total, 0.0), n * cfg.samples)
+        return common_scale(from_fixed(total), n * cfg.samples)
+
+    def secure_sum(self, k: int) -> SecureSum:
+        """This process's end of the secure sum. At the first call (iteration k, the first this
+        process runs) the key exchange: a fresh X25519 key pair, its public key on `kx/<q>`,
+        every other agent's public key in (a key that gives no usable secret is a `value`
+        drop)."""
+        if self.secure is not None:
+            return self.secure
+        cfg, run = self.cfg, self.cfg.run_id
+        secure = SecureSum(run, self.q, cfg.agents)
+        self.bus.put(kx_key(run, self.q), KxMsg(k, self.q, _octets(secure.public_key)).encode())
+        for p in secure.peers:
+
+            def usable(msg: KxMsg, p: int = p) -> str | None:
+                try:
+                    secure.add_peer(p, msg.public_key.tobytes())
+                except InvalidKey as err:
+                    return str(err)
+                return None
+
+            self.wait(
+                kx_key(run, p),
+                KxMsg,
+                cfg.link_timeout_s,
+                f"secure-sum public key (iteration {k})",
+                f"agent_{p}",
+                accept=usable,
+                match={"iteration": k},
+                senders={p},
+            )
+        self.secure = secure
+        return secure
 
     def admm(self, k: int) -> None:
         cfg, run, agent = self.cfg, self.cfg.run_id, self.agent

@@ -13,6 +13,7 @@ import numpy as np
 
 from agent_node.advantages import common_scale
 from agent_node.agent import Agent
+from agent_node.secure_sum import pooled_total
 from run_contract.config import RunConfig
 from run_contract.sizes import obs_dims
 
@@ -102,9 +103,10 @@ def scale_mode(cfg: RunConfig) -> str:
 
 
 def pooled_scale(sums: Sequence[float], n_samples: int) -> float:
-    """One scale for all agents from every agent's Σ(centred Â)² over n_samples each."""
-    total = sum(sums)  # left to right: the order of the masked ring sum, agent 0 first
-    return common_scale(total, n_samples * len(sums))
+    """One scale for all agents from every agent's Σ(centred Â)² over n_samples each: the
+    total of the secure sum (the exact sum of the fixed-point values, back to float64 once),
+    as every agent process gets it."""
+    return common_scale(pooled_total(sums), n_samples * len(sums))
 
 
 def advantage_scales(cfg: RunConfig, sums: Sequence[float], n_samples: int) -> list[float]:

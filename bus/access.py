@@ -12,11 +12,10 @@ process (user)    may put / declare a token          may subscribe / watch
                   ``ctl/done``, ``ctl/error/env``;    tokens ``alive/agent/*`` (centralized:
                   token ``alive/env/0``               ``alive/central/*``)
 ``agent_<q>``     ``agent/<q>/action``,              ``env/obs/<q>``, ``link/<i>-<j>/<other>``
-                  ``link/<i>-<j>/<q>`` on its links,  on its links, ``scale/<q-1>``,
-                  ``scale/<q>`` (q = 0: also          ``scale/total`` (q > 0), ``ctl/error/*``;
-                  ``scale/total``),                   tokens of ``env/0``, its neighbours,
-                  ``ctl/error/agent_<q>``;            ``agent/<q-1>`` and ``agent/0``
-                  token ``alive/agent/<q>``
+                  ``link/<i>-<j>/<q>`` on its links,  on its links, ``kx/<p>`` and
+                  ``kx/<q>``, ``scale/<q>``,          ``scale/<p>`` of every other agent p,
+                  ``ctl/error/agent_<q>``;            ``ctl/error/*``; tokens of ``env/0``,
+                  token ``alive/agent/<q>``           its neighbours and every other agent
 ``central``       ``agent/<q>/action`` for every q,  ``env/obs/<q>`` for every q,
                   ``ctl/error/central``; token        ``ctl/error/*``; token ``alive/env/0``
                   ``alive/central/0``
@@ -25,7 +24,8 @@ process (user)    may put / declare a token          may subscribe / watch
 Each process reports a fatal error only on its own ``ctl/error/<source>`` key, so the router,
 not the message, vouches for who reported it.
 
-(``scale/*`` and link keys only in ``matrpo`` mode; the independent baseline has no links.)
+(Link keys only in ``matrpo`` mode, ``kx/*`` and ``scale/*`` there with N > 1; the independent
+baseline has no links and sums nothing.)
 
 How the grants become zenoh 1.x rules (``messages`` x ``flows`` seen from the router): a put
 is allowed *into* the router (``ingress``) only from its publisher and *out* of it
@@ -60,10 +60,10 @@ from bus.keys import (
     all_error_keys,
     ctl_key,
     error_key,
+    kx_key,
     link_key,
     obs_key,
     scale_key,
-    scale_total_key,
     validate_run,
 )
 from run_contract.roles import AGENT, CENTRAL, Mode, agent_name
@@ -140,16 +140,12 @@ def grants(run: str, graph: Graph, mode: Mode | str) -> dict[str, Grants]:
                 pub.add(link_key(run, i, j, q))
                 sub.add(link_key(run, i, j, other))
                 watch.add(alive_key(run, AGENT, other))
-            if n > 1:  # the masked ring sum of the pooled advantage scale
-                left = (q - 1) % n
-                pub.add(scale_key(run, q))
-                sub.add(scale_key(run, left))
-                watch.add(alive_key(run, AGENT, left))
-                if q == 0:
-                    pub.add(scale_total_key(run))
-                else:
-                    sub.add(scale_total_key(run))
-                    watch.add(alive_key(run, AGENT, 0))
+            if n > 1:  # the secure sum of the pooled advantage scale: all-to-all
+                pub |= {kx_key(run, q), scale_key(run, q)}
+                for p in range(n):
+                    if p != q:
+                        sub |= {kx_key(run, p), scale_key(run, p)}
+                        watch.add(alive_key(run, AGENT, p))
         out[agent_user(q)] = Grants(
             agent_user(q),
             publish=frozenset(pub),

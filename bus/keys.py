@@ -6,7 +6,8 @@ key                                        traffic
 ``matrpo/<run>/env/obs/<q>``               env server -> agent q (ObsMsg)
 ``matrpo/<run>/agent/<q>/action``          agent q -> env server (ActionMsg)
 ``matrpo/<run>/link/<i>-<j>/<sender>``     agent sender -> its neighbour on (i, j)
-``matrpo/<run>/scale/<sender>``            masked running sum (ScaleMsg)
+``matrpo/<run>/kx/<sender>``               public key of the secure sum (KxMsg)
+``matrpo/<run>/scale/<sender>``            masked share of the secure sum (ScaleMsg)
 ``matrpo/<run>/ctl/<name>``                control (CtlMsg), no private data
 ``matrpo/<run>/alive/<role>/<id>``         liveliness tokens
 =========================================  ======================================
@@ -85,14 +86,15 @@ def link_key(run: str, i: int, j: int, sender: int) -> str:
     return f"{prefix(run)}/link/{i}-{j}/{sender}"
 
 
+def kx_key(run: str, sender: int) -> str:
+    """``matrpo/<run>/kx/<sender>``: agent sender's public key for the secure sum (once a run)."""
+    return f"{prefix(run)}/kx/{_check_index('agent id', sender)}"
+
+
 def scale_key(run: str, sender: int) -> str:
-    """``matrpo/<run>/scale/<sender>``: masked running sum for the common advantage scale."""
+    """``matrpo/<run>/scale/<sender>``: agent sender's masked share of the secure sum (common
+    advantage scale), read by every other agent."""
     return f"{prefix(run)}/scale/{_check_index('agent id', sender)}"
-
-
-def scale_total_key(run: str) -> str:
-    """``matrpo/<run>/scale/total``: agent 0's broadcast of the unmasked total."""
-    return f"{prefix(run)}/scale/total"
 
 
 def ctl_key(run: str, name: str) -> str:

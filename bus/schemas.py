@@ -26,8 +26,9 @@ import numpy as np
 
 log = logging.getLogger("bus")
 
-SCHEMA_VERSION = 2
-"""2: ObsMsg and ActionMsg carry `chunk` (the pipelined rollout)."""
+SCHEMA_VERSION = 3
+"""2: ObsMsg and ActionMsg carry `chunk` (the pipelined rollout). 3: the secure sum of the
+advantage scale: KxMsg, and ScaleMsg carries a masked share and its tags (no running sum)."""
 
 # Stable drop reasons (DecodeError.reason).
 GARBAGE = "garbage"  # not msgpack, or not a map
@@ -383,22 +384,60 @@ class LinkMsg(Message):
             raise DecodeError(SENDER, f"sender {self.sender} is not on edge {self.edge}")
 
 
+SHARE_BYTES = 16
+"""a masked share of the secure sum: an integer mod 2^128, little-endian (agent_node.secure_sum)."""
+TAG_BYTES = 16
+"""one receiver's authentication tag of a share."""
+KEY_BYTES = 32
+"""an X25519 public key."""
+
+
 @dataclass(frozen=True, eq=False)
-class ScaleMsg(Message):
-    """A masked running sum travelling ``hop`` hops around the ring (common advantage scale)."""
+class KxMsg(Message):
+    """Agent ``sender``'s X25519 public key for the secure sum, sent once per run (before the
+    first share, of ``iteration``: the first iteration the process runs). Not secret."""
 
     iteration: int
     sender: int
-    value: float
-    hop: int
+    public_key: np.ndarray  # uint8 (32,)
+
+    KIND: ClassVar[str] = "kx"
+    SPEC: ClassVar[dict[str, _Spec]] = {
+        "iteration": _Int(),
+        "sender": _Int(),
+        "public_key": _Array("|u1", 1),
+    }
+
+    def _check(self) -> None:
+        _check_shape("public_key", self.public_key, (KEY_BYTES,))
+
+
+@dataclass(frozen=True, eq=False)
+class ScaleMsg(Message):
+    """Agent ``sender``'s masked share of the secure sum of iteration ``iteration`` (common
+    advantage scale): a uniformly random-looking integer mod 2^128, and per receiver r an
+    authentication tag ``tags[r]`` (row ``sender`` unused, zeros)."""
+
+    iteration: int
+    sender: int
+    share: np.ndarray  # uint8 (16,)
+    tags: np.ndarray  # uint8 (N, 16)
 
     KIND: ClassVar[str] = "scale"
     SPEC: ClassVar[dict[str, _Spec]] = {
         "iteration": _Int(),
         "sender": _Int(),
-        "value": _Float(),
-        "hop": _Int(),
+        "share": _Array("|u1", 1),
+        "tags": _Array("|u1", 2),
     }
+
+    def _check(self) -> None:
+        _check_shape("share", self.share, (SHARE_BYTES,))
+        _check_shape("tags", self.tags, (None, TAG_BYTES))
+        if self.sender >= self.tags.shape[0]:
+            raise DecodeError(
+                SENDER, f"sender {self.sender} has no row in {self.tags.shape[0]} tags"
+            )
 
 
 CTL_OPS: dict[str, dict[str, _Spec]] = {
@@ -454,7 +493,7 @@ class CtlMsg(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    t.KIND: t for t in (ObsMsg, ActionMsg, LinkMsg, ScaleMsg, CtlMsg)
+    t.KIND: t for t in (ObsMsg, ActionMsg, LinkMsg, KxMsg, ScaleMsg, CtlMsg)
 }
 
 

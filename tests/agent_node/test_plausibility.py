@@ -19,12 +19,12 @@ from agent_node.admm import (
     implausible_link_ratios,
     link_ratio_bound,
 )
-from agent_node.advantages import common_scale, implausible_scale_sum
 from agent_node.learner import MatrpoLearner, run_admm
 from agent_node.log_ratio import log_ratios
 from agent_node.process import AgentProcess, PeerFailure
-from agent_node.steps import make_learners
-from bus import LinkMsg, ScaleMsg, all_error_keys, decode, link_key, scale_key, scale_total_key
+from agent_node.secure_sum import MODULUS, SecureSum, to_fixed
+from agent_node.steps import make_learners, pooled_scale
+from bus import KxMsg, LinkMsg, ScaleMsg, all_error_keys, decode, kx_key, link_key, scale_key
 from env_server import BatchedEnv
 from run_contract.config import RunConfig
 from run_contract.hyperparameters import PAPER_STEP, NetworkConfig, UpdateConfig
@@ -58,15 +58,6 @@ def test_bound_is_the_safety_factor_times_twice_the_kl_cap():
     assert implausible_link_ratios(one, 0.1) is not None
     one[1, 7] = np.sqrt(100 * 0.1) * 0.99
     assert implausible_link_ratios(one, 0.1) is None
-
-
-def test_scale_sum_must_hold_the_agents_own_share():
-    assert implausible_scale_sum(10.0, 10.0) is None
-    assert implausible_scale_sum(1e6, 10.0) is None  # inflated: consistent, not detectable
-    assert implausible_scale_sum(10.0 * (1 - 1e-9), 10.0) is None  # float rounding of the mask
-    for lie in (9.9, 0.0, -1.0, float("inf"), float("nan")):
-        assert implausible_scale_sum(lie, 10.0) is not None, lie
-    assert implausible_scale_sum(0.0, 0.0) is None and implausible_scale_sum(-1.0, 0.0)
 
 
 def honest_activations(agents, upd: UpdateConfig, rounds: int):
@@ -252,36 +243,104 @@ def test_a_neighbour_that_only_lies_ends_in_a_timeout_naming_it(tmp_path):
     assert "(timeout; agent_1 still alive); dropped on" in text and "3 value" in text
 
 
-def test_scale_sums_below_the_agents_own_share_are_dropped(tmp_path):
-    cfg = RunConfig(n_agents=3, episodes=4, steps=10, link_timeout_s=1.0)
-    run, own, k = cfg.run_id, 7.5, 0
+def octets(data: bytes) -> np.ndarray:
+    return np.frombuffer(data, dtype=np.uint8).copy()
+
+
+def share_msg(k: int, end: SecureSum, share: bytes, tags: list[bytes]) -> ScaleMsg:
+    return ScaleMsg(k, end.q, octets(share), octets(b"".join(tags)).reshape(end.n, 16))
+
+
+def play_the_others(cfg: RunConfig, bus: FakeBus, me: int, values: dict[int, float], lie=None):
+    """Answer agent `me`'s public key and share over `bus` as the other agents (real ends of
+    the secure sum), each genuine message after forged and out-of-place ones. `lie(k, q, y)`
+    may replace agent q's share y (an int), which it then authenticates as its own."""
+    run, n = cfg.run_id, cfg.agents
+    ends = {q: SecureSum(run, q, n) for q in values}
+    for a in ends.values():
+        for b in ends.values():
+            if a is not b:
+                a.add_peer(b.q, b.public_key)
+
+    def answer(key: str, payload: bytes) -> None:
+        if key == kx_key(run, me):
+            mine = decode(payload, KxMsg)
+            for q, end in ends.items():
+                end.add_peer(me, mine.public_key.tobytes())
+                back = kx_key(run, q)
+                bus.send(back, KxMsg(mine.iteration, q, octets(bytes(32))))  # low order: value
+                bus.send(back, KxMsg(mine.iteration + 1, q, octets(end.public_key)))  # stale
+                bus.send(back, KxMsg(mine.iteration, q, octets(end.public_key)))
+        elif key == scale_key(run, me):
+            k = decode(payload, ScaleMsg).iteration
+            for q, end in ends.items():
+                _, share, tags = end.share(k, values[q])
+                back = scale_key(run, q)
+                bus.send(back, share_msg(k, end, bytes(16), tags))  # forged: its tag fails
+                _, later, later_tags = end.share(k + 1, values[q])
+                bus.send(back, share_msg(k, end, later, later_tags))  # a replay: tag fails
+                bus.send(back, share_msg(k + 1, end, later, later_tags))  # stale
+                if lie is not None:
+                    y = lie(k, q, int.from_bytes(share, "little")).to_bytes(16, "little")
+                    tags = [end.keys[p].tag(k, q, p, y) if p in end.keys else t
+                            for p, t in enumerate(tags)]  # fmt: skip
+                    share = y
+                bus.send(back, share_msg(k, end, share, tags))
+
+    bus.on_put = answer
+    return ends
+
+
+SCALE_CFG = RunConfig(n_agents=3, episodes=4, steps=10, link_timeout_s=1.0)
+
+
+@pytest.mark.parametrize("me", [0, 1, 2])
+def test_the_secure_sum_drops_forged_keys_and_shares_and_equals_the_reference(tmp_path, me):
+    """Agent `me`'s process over an in-memory bus, the others played by the test: a low-order
+    public key, a share with a bad tag and a replayed share of another iteration are `value`
+    drops, other iterations `stale`; the scale is the in-process reference's bit for bit, in
+    two iterations with one key exchange; its share is uniformly random bytes, not its value."""
+    cfg, bus = SCALE_CFG, FakeBus()
+    values = {0: 7.5, 1: 1234.0625, 2: 0.1}
+    own = values.pop(me)
+    play_the_others(cfg, bus, me, values)
+    proc = process(cfg, tmp_path, me, bus)
+    for k in (0, 1):
+        expected = pooled_scale([own if q == me else values[q] for q in range(3)], cfg.samples)
+        assert proc.scale(k, own) == expected
+    puts = [key for key, _ in bus.puts]
+    assert puts == [kx_key(cfg.run_id, me), scale_key(cfg.run_id, me), scale_key(cfg.run_id, me)]
+    assert proc.drops.counts == {"value": 2 + 2 * 2 * 2, "stale": 2 + 2 * 2}
+    for q in values:
+        assert proc.drops.by_key[("value", scale_key(cfg.run_id, q))] == 2 * 2
+        assert proc.drops.by_key[("value", kx_key(cfg.run_id, q))] == 1
+    sent = decode(bus.puts[1][1], ScaleMsg)
+    assert int.from_bytes(sent.share.tobytes(), "little") != to_fixed(own)
+
+
+def test_a_share_that_its_masks_do_not_explain_stops_the_agent_and_inflation_is_not_seen(tmp_path):
+    """An authorised agent that lies about its own share (authenticated, so not droppable):
+    a total below the receiver's own value ends in a PeerFailure naming the secure sum; an
+    inflated total cannot be told from the truth and only shrinks the scale."""
+    cfg, own = SCALE_CFG, 50.0
+    values = {0: 7.5, 2: 3.0}
     bus = FakeBus()
+    play_the_others(cfg, bus, 1, values, lie=lambda k, q, y: (y - to_fixed(100.0)) % MODULUS)
+    with pytest.raises(PeerFailure, match="implausible secure sum of iteration 0: total .* below"):
+        process(cfg, tmp_path, 1, bus).scale(0, own)
+    bus = FakeBus()
+    play_the_others(cfg, bus, 1, values,
+                    lie=lambda k, q, y: (y + to_fixed(40.0) * (q == 0)) % MODULUS)  # fmt: skip
+    inflated = process(cfg, tmp_path, 1, bus).scale(0, own)
+    assert inflated == pooled_scale([7.5 + 40.0, own, 3.0], cfg.samples)
+
+
+def test_an_agent_that_never_sends_its_public_key_ends_in_a_timeout_naming_it(tmp_path):
+    cfg, bus = SCALE_CFG, FakeBus()
     proc = process(cfg, tmp_path, 1, bus)
-    for lie in (-1.0,):  # a masked running sum is positive
-        bus.send(scale_key(run, 0), ScaleMsg(k, 0, lie, 0))
-    bus.send(scale_key(run, 0), ScaleMsg(k, 0, 1000.0, 0))
-    for lie in (0.0, own / 2, -3.0):
-        bus.send(scale_total_key(run), ScaleMsg(k, 0, lie, 3))
-    bus.send(scale_total_key(run), ScaleMsg(k, 0, own + 2.0, 3))
-    assert proc.scale(k, own) == common_scale(own + 2.0, 3 * cfg.samples)
-    assert bus.puts == [(scale_key(run, 1), ScaleMsg(k, 1, 1000.0 + own, 1).encode())]
-    assert proc.drops.counts == {"value": 4}
-
-    # agent 0: the sum coming back, once unmasked, must hold agent 0's own share
-    bus0 = FakeBus()
-    proc0 = process(cfg, tmp_path, 0, bus0)
-
-    def back(key, payload):
-        if key == scale_key(run, 0):
-            sent = decode(payload, ScaleMsg).value  # mask + own
-            bus0.send(scale_key(run, 2), ScaleMsg(k, 2, sent - own - 1.0, 2))  # total −1
-            bus0.send(scale_key(run, 2), ScaleMsg(k, 2, sent - own / 2, 2))  # below own
-            bus0.send(scale_key(run, 2), ScaleMsg(k, 2, sent + 4.0, 2))
-
-    bus0.on_put = back
-    scale = proc0.scale(k, own)
-    total = decode(bus0.puts[-1][1], ScaleMsg)
-    assert bus0.puts[-1][0] == scale_total_key(run) and total.hop == 3
-    assert total.value == pytest.approx(own + 4.0, rel=1e-9)
-    assert scale == common_scale(total.value, 3 * cfg.samples)
-    assert proc0.drops.counts == {"value": 2}
+    bus.send(kx_key(cfg.run_id, 0), KxMsg(0, 0, octets(bytes([1]) + bytes(31))))  # low order
+    with pytest.raises(PeerFailure) as err:
+        proc.scale(0, 1.0)
+    text = str(err.value)
+    assert "no secure-sum public key (iteration 0) from agent_0 within 1 s" in text
+    assert "1 value" in text

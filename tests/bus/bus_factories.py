@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from bus import ActionMsg, CtlMsg, LinkMsg, ObsMsg, ScaleMsg
+from bus import ActionMsg, CtlMsg, KxMsg, LinkMsg, ObsMsg, ScaleMsg
 
 B, D, N, M = 4, 14, 3, 10
 
@@ -37,8 +37,19 @@ def make_link(seed: int = 0, sender: int = 0, n: int = N, m: int = M) -> LinkMsg
     )
 
 
-def make_scale() -> ScaleMsg:
-    return ScaleMsg(iteration=2, sender=1, value=123.456789012345, hop=2)
+def make_kx(seed: int = 0, sender: int = 1) -> KxMsg:
+    rng = np.random.default_rng(seed)
+    return KxMsg(iteration=2, sender=sender, public_key=rng.integers(0, 256, 32, dtype=np.uint8))
+
+
+def make_scale(seed: int = 0, sender: int = 1, n: int = N) -> ScaleMsg:
+    rng = np.random.default_rng(seed)
+    return ScaleMsg(
+        iteration=2,
+        sender=sender,
+        share=rng.integers(0, 256, 16, dtype=np.uint8),
+        tags=rng.integers(0, 256, (n, 16), dtype=np.uint8),
+    )
 
 
 def make_ctl() -> CtlMsg:
@@ -47,4 +58,4 @@ def make_ctl() -> CtlMsg:
 
 def all_samples() -> list:
     """One message of each type."""
-    return [make_obs(), make_action(), make_link(), make_scale(), make_ctl()]
+    return [make_obs(), make_action(), make_link(), make_kx(), make_scale(), make_ctl()]

@@ -25,7 +25,9 @@ from bus import (
     all_alive_keys,
     all_error_keys,
     error_key,
+    kx_key,
     obs_key,
+    scale_key,
 )
 from bus.access import (
     CREDENTIALS_ENV,
@@ -79,20 +81,19 @@ def test_ring_of_4_agent_gets_exactly_its_links_keys():
         assert links["put"] == sends, q
         assert links["subscribe"] == hears, q
         assert links["receive"] == hears, q
-        left = (q - 1) % 4
+        others = set(range(4)) - {q}
         own_error = f"{p}/ctl/error/agent_{q}"  # its own error key only
-        expected_put = {f"{p}/agent/{q}/action", own_error, f"{p}/scale/{q}", *sends}
-        expected_sub = {f"{p}/env/obs/{q}", f"{p}/ctl/error/*", f"{p}/scale/{left}", *hears}
-        if q == 0:
-            expected_put.add(f"{p}/scale/total")
-        else:
-            expected_sub.add(f"{p}/scale/total")
+        # the secure sum: its own public key and share; every other agent's
+        expected_put = {f"{p}/agent/{q}/action", own_error, f"{p}/kx/{q}", f"{p}/scale/{q}",
+                        *sends}  # fmt: skip
+        expected_sub = {f"{p}/env/obs/{q}", f"{p}/ctl/error/*", *hears}
+        expected_sub |= {f"{p}/{kind}/{o}" for kind in ("kx", "scale") for o in others}
         assert rules["put"] == expected_put, q
         assert rules["subscribe"] == expected_sub, q
+        assert rules["receive"] >= {f"{p}/{kind}/{o}" for kind in ("kx", "scale") for o in others}
+        assert not {f"{p}/kx/{q}", f"{p}/scale/{q}"} & rules["receive"], q
         assert rules["token"] == {f"{p}/alive/agent/{q}"}
-        watched = {f"{p}/alive/env/0", *(f"{p}/alive/agent/{o}" for o in nbrs | {left})}
-        if q:
-            watched.add(f"{p}/alive/agent/0")
+        watched = {f"{p}/alive/env/0", *(f"{p}/alive/agent/{o}" for o in nbrs | others)}
         assert rules["watch"] == watched, q
         # no other agent's observation, anywhere in agent q's grants
         every = set().union(*rules.values())
@@ -114,7 +115,9 @@ def test_env_server_and_baselines():
     # a publisher must learn of the wildcard subscription of the env server
     assert f"{p}/agent/*/action" in _rules(acl, "agent_1")["learn-subscribers"]
     indep = _rules(access_control(RUN, ring(3), "independent"), "agent_1")
-    assert not any("/link/" in k or "/scale/" in k for k in set().union(*indep.values()))
+    assert not any(
+        part in k for part in ("/link/", "/scale/", "/kx/") for k in set().union(*indep.values())
+    )
     central = access_control(RUN, ring(3), "centralized")
     assert [s["id"] for s in central["subjects"]] == ["env_server", "central"]
     rules = _rules(central, "central")
@@ -334,6 +337,38 @@ def test_agent_can_report_an_error_only_in_its_own_name(acl_router):
         time.sleep(0.5)  # time for the forged ones to arrive, if they could
         assert env.pending(errors) == 0
         assert a0.pending(errors) == 0
+
+
+def test_agent_can_put_only_its_own_public_key_and_share(acl_router):
+    """agent_1's credentials: its own kx/1 and scale/1 reach agent_0 (positive control);
+    agent_2's kx/2 and scale/2, which would let it stand in the middle of agent 2's key
+    exchange or replace agent 2's share, never reach agent_0 or agent_3. An intruder (valid
+    user, no policy) cannot read the shares either."""
+    endpoint, creds = acl_router
+    mine = [kx_key(RUN, 1), scale_key(RUN, 1)]
+    theirs = [kx_key(RUN, 2), scale_key(RUN, 2)]
+    with (
+        _client(endpoint, creds, "agent_1") as a1,
+        _client(endpoint, creds, "agent_0") as a0,
+        _client(endpoint, creds, "agent_3") as a3,
+        _client(endpoint, creds, "intruder") as intruder,
+    ):
+        for key in theirs:
+            a1.publisher(key)  # declared before the subscriptions: it must not learn of them
+        for key in mine + theirs:
+            for rx in (a0, a3, intruder):
+                rx.subscribe(key)
+        for key in mine:
+            deliver(a1, key, a0, key)
+            assert wait_until(lambda key=key: a3.pending(key) >= 5, 5), key
+        for _ in range(5):
+            for key in theirs:
+                a1.put(key, b"forged")
+        time.sleep(0.5)  # time for the forged ones to arrive, if they could
+        for key in theirs:
+            assert a0.pending(key) == 0 and a3.pending(key) == 0, key
+        for key in mine + theirs:
+            assert intruder.pending(key) == 0, key
 
 
 @pytest.mark.parametrize(

@@ -12,6 +12,7 @@ from bus import (
     all_keys,
     client_config,
     ctl_key,
+    kx_key,
     link_key,
     obs_key,
     prefix,
@@ -28,6 +29,7 @@ def test_keys_under_run_prefix():
     assert all_action_keys("r1") == "matrpo/r1/agent/*/action"
     assert link_key("r1", 0, 2, 2) == "matrpo/r1/link/0-2/2"
     assert scale_key("r1", 1) == "matrpo/r1/scale/1"
+    assert kx_key("r1", 2) == "matrpo/r1/kx/2"
     assert ctl_key("r1", "start") == "matrpo/r1/ctl/start"
     assert alive_key("r1", "agent", 3) == "matrpo/r1/alive/agent/3"
     assert alive_key("r-2.x_y", "env", "server") == "matrpo/r-2.x_y/alive/env/server"
@@ -49,6 +51,8 @@ def test_bad_run_ids(run):
         lambda: obs_key("r", -1),
         lambda: obs_key("r", "1"),
         lambda: obs_key("r", True),
+        lambda: kx_key("r", -1),
+        lambda: scale_key("r", "total"),
         lambda: link_key("r", 1, 0, 1),
         lambda: link_key("r", 0, 1, 2),
         lambda: ctl_key("r", "a/b"),

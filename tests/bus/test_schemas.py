@@ -5,7 +5,18 @@ import logging
 import msgpack
 import numpy as np
 import pytest
-from bus_factories import B, D, M, N, all_samples, make_action, make_link, make_obs
+from bus_factories import (
+    B,
+    D,
+    M,
+    N,
+    all_samples,
+    make_action,
+    make_kx,
+    make_link,
+    make_obs,
+    make_scale,
+)
 
 from bus import (
     SCHEMA_VERSION,
@@ -13,6 +24,7 @@ from bus import (
     CtlMsg,
     DecodeError,
     DropCounter,
+    KxMsg,
     LinkMsg,
     ObsMsg,
     ScaleMsg,
@@ -61,10 +73,41 @@ def test_wire_format_is_versioned_and_raw_little_endian():
     assert raw["edge"] == [0, 1]
 
 
-def test_scale_value_is_float64_exact():
-    v = 0.1 + 0.2
-    out = decode(encode(ScaleMsg(iteration=0, sender=0, value=v, hop=0)), ScaleMsg)
-    assert out.value == v
+def test_secure_sum_messages_carry_raw_bytes_of_fixed_sizes():
+    msg = make_scale()
+    raw = _raw(msg)
+    assert raw["share"] == {"dtype": "|u1", "shape": [16], "data": msg.share.tobytes()}
+    assert raw["tags"]["shape"] == [N, 16] and set(raw) == {"v", "kind", "iteration", "sender",
+                                                             "share", "tags"}  # fmt: skip
+    assert decode(encode(msg), ScaleMsg, shape={"tags": (N, 16)}) == msg
+    assert _reason(encode(msg), ScaleMsg, shape={"tags": (N + 1, 16)}) == "shape"
+    assert _raw(make_kx())["public_key"]["shape"] == [32]
+    for field, bad in (("share", np.zeros(15, np.uint8)), ("share", np.zeros(17, np.uint8)),
+                       ("tags", np.zeros((N, 15), np.uint8))):  # fmt: skip
+        raw = _raw(msg)
+        raw[field] = {"dtype": "|u1", "shape": list(bad.shape), "data": bad.tobytes()}
+        assert _reason(_pack(raw), ScaleMsg) == "shape", field
+    raw = _raw(make_kx())
+    raw["public_key"] = {"dtype": "|u1", "shape": [31], "data": bytes(31)}
+    assert _reason(_pack(raw), KxMsg) == "shape"
+    raw = _raw(make_kx())
+    raw["public_key"]["dtype"] = "<u2"
+    assert _reason(_pack(raw), KxMsg) == "dtype"
+    # a sender without a row in the tags
+    assert decode(encode(make_scale(sender=N - 1)), ScaleMsg).sender == N - 1
+    with pytest.raises(DecodeError) as info:
+        make_scale(sender=N, n=N)
+    assert info.value.reason == "sender"
+    # the old running sum (schema 2) is not a share
+    old = {
+        "v": SCHEMA_VERSION,
+        "kind": "scale",
+        "iteration": 0,
+        "sender": 0,
+        "value": 1.0,
+        "hop": 0,
+    }
+    assert _reason(_pack(old), ScaleMsg) == "missing_field"
 
 
 @pytest.mark.parametrize(
@@ -183,15 +226,12 @@ def test_non_finite_array(bad):
     assert _reason(_pack(raw), LinkMsg) == "non_finite"
 
 
-def test_non_finite_in_obs_final_obs_and_scale():
+def test_non_finite_in_obs_and_final_obs():
     raw = _raw(make_obs())
     fo = make_obs().final_obs.copy()
     fo[0, 0] = np.nan
     raw["final_obs"]["data"] = fo.tobytes()
     assert _reason(_pack(raw), ObsMsg) == "non_finite"
-    raw = _raw(ScaleMsg(iteration=0, sender=0, value=1.0, hop=0))
-    raw["value"] = float("nan")
-    assert _reason(_pack(raw), ScaleMsg) == "non_finite"
 
 
 def test_unknown_sender():

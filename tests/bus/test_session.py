@@ -18,6 +18,7 @@ from bus import (
     Bus,
     CtlMsg,
     DropCounter,
+    KxMsg,
     LinkMsg,
     ObsMsg,
     ScaleMsg,
@@ -28,6 +29,7 @@ from bus import (
     ctl_key,
     decode,
     encode,
+    kx_key,
     link_key,
     obs_key,
     scale_key,
@@ -68,12 +70,15 @@ def _key_of(msg) -> str:
         return link_key(RUN, *msg.edge, msg.sender)
     if isinstance(msg, ScaleMsg):
         return scale_key(RUN, msg.sender)
+    if isinstance(msg, KxMsg):
+        return kx_key(RUN, msg.sender)
     return ctl_key(RUN, "start")
 
 
 def _type_of(key: str) -> type:
     part = key.split("/")[2]
-    return {"env": ObsMsg, "agent": ActionMsg, "link": LinkMsg, "scale": ScaleMsg}.get(part, CtlMsg)
+    kinds = {"env": ObsMsg, "agent": ActionMsg, "link": LinkMsg, "kx": KxMsg, "scale": ScaleMsg}
+    return kinds.get(part, CtlMsg)
 
 
 def test_roundtrip_of_every_message_type(pair):

@@ -3,6 +3,7 @@ run, privacy of what agents publish, robustness to malformed messages, clean shu
 
 from __future__ import annotations
 
+import itertools
 import json
 import re
 import threading
@@ -13,17 +14,20 @@ import pytest
 import torch
 
 from agent_node.inprocess import train_inprocess
+from agent_node.secure_sum import MODULUS, fixed_total, from_fixed
+from agent_node.steps import make_learners
 from bus import (
     ActionMsg,
     Bus,
+    KxMsg,
     LinkMsg,
     ObsMsg,
     ScaleMsg,
     all_keys,
     decode,
+    kx_key,
     link_key,
     scale_key,
-    scale_total_key,
 )
 from run_contract.config import RunConfig
 from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
@@ -181,7 +185,28 @@ class Recorder:
             self.samples.append(got)
 
 
-def test_agents_publish_only_actions_link_ratios_and_masked_sums(tmp_path):
+def inprocess_sums(cfg: RunConfig) -> list[list[float]]:
+    """Per iteration, every agent's Σ(centred Â)² in the in-process reference run."""
+    torch.set_num_threads(1)
+    agents, sums = make_learners(cfg), []
+    for agent in agents:
+
+        def prepare(original=agent.prepare, q=agent.q):
+            value = original()
+            if q == 0:
+                sums.append([])
+            sums[-1].append(value)
+            return value
+
+        agent.prepare = prepare
+    train_inprocess(cfg, agents=agents)
+    return sums
+
+
+def test_agents_publish_only_actions_link_ratios_and_masked_shares(tmp_path):
+    """A listener on the whole key space sees the public keys and the masked shares: their sum
+    is the total, but no share and no sum of a proper subset of shares (the old attack:
+    differencing running sums) is near any agent's value or sum of values."""
     run_dir, port = tmp_path / "privacy", free_port()
     with router(port) as endpoint:
         rec = Recorder(endpoint, "privacy")
@@ -214,7 +239,14 @@ def test_agents_publish_only_actions_link_ratios_and_masked_sums(tmp_path):
             by_kind.setdefault("link", []).append(msg)
             agent_payloads.append(payload)
         elif rel.startswith("scale/"):
-            by_kind.setdefault("scale", []).append(decode(payload, ScaleMsg))
+            msg = decode(payload, ScaleMsg, shape={"tags": (N, 16)})
+            assert rel == f"scale/{msg.sender}"
+            by_kind.setdefault("scale", []).append(msg)
+            agent_payloads.append(payload)
+        elif rel.startswith("kx/"):
+            msg = decode(payload, KxMsg)
+            assert rel == f"kx/{msg.sender}" and msg.iteration == 0
+            by_kind.setdefault("kx", []).append(msg)
             agent_payloads.append(payload)
         else:
             assert rel.startswith(("ctl/", "alive/")), rel
@@ -226,7 +258,21 @@ def test_agents_publish_only_actions_link_ratios_and_masked_sums(tmp_path):
         for line in (run_dir / f"agent_{q}" / "metrics.jsonl").open()
     )
     assert len(by_kind["link"]) == completed > 0
-    assert len(by_kind["scale"]) == 2 * (N + 1)
+    # the secure sum: one public key per agent, one share per agent and iteration
+    assert sorted(m.sender for m in by_kind["kx"]) == list(range(N))
+    assert len(by_kind["scale"]) == cfg.iterations * N
+    sums = inprocess_sums(cfg)
+    for k, values in enumerate(sums):
+        shares = {m.sender: int.from_bytes(m.share.tobytes(), "little")
+                  for m in by_kind["scale"] if m.iteration == k}  # fmt: skip
+        assert sorted(shares) == list(range(N))
+        total = sum(shares.values()) % MODULUS
+        assert total == fixed_total(values)  # what is public: the in-process run's total
+        for size in range(1, N):
+            for subset in itertools.combinations(range(N), size):
+                seen = from_fixed(sum(shares[q] for q in subset) % MODULUS)
+                for guess in itertools.combinations(values, size):  # any agents' values
+                    assert abs(seen - sum(guess)) > 1e-3 * sum(guess) + 1.0, (k, subset)
     # no agent payload carries private bytes: observations, rewards, parameters, critic values
     for q in range(N):
         _, state = checkpoint_params(run_dir, q)
@@ -296,7 +342,20 @@ def forged_messages(cfg: RunConfig) -> dict[str, list[bytes]]:
             LinkMsg(0, 0, 0, (0, 1), np.zeros((N, m + 1), np.float32)).encode(),
         ],
         "dtype": [msgpack.packb(link_raw | {"r": link_raw["r"] | {"dtype": "<f8"}})],
-        "scale": [*base, ScaleMsg(99, 0, 1.0, 0).encode()],
+        "scale": [
+            *base,
+            ScaleMsg(99, 0, np.zeros(16, np.uint8), np.zeros((N, 16), np.uint8)).encode(),
+            ScaleMsg(0, 0, np.zeros(16, np.uint8), np.zeros((N + 1, 16), np.uint8)).encode(),
+            msgpack.packb(bad_version | {"kind": "scale"}),
+        ],
+        "kx": [
+            *base,
+            KxMsg(99, 0, np.zeros(32, np.uint8)).encode(),
+            msgpack.packb(
+                KxMsg(0, 0, np.zeros(32, np.uint8)).to_dict()
+                | {"public_key": {"dtype": "|u1", "shape": [31], "data": bytes(31)}}
+            ),
+        ],  # fmt: skip
         "ctl": base,
     }
 
@@ -304,8 +363,10 @@ def forged_messages(cfg: RunConfig) -> dict[str, list[bytes]]:
 def implausible_messages(cfg: RunConfig) -> dict[str, list[bytes]]:
     """Well-formed messages in place (right iteration, activation, edge, sender, key) whose
     values no honest peer can send, by key: r = 1e30 and r = 10 (Σr²/M = 300, the bound is
-    0.225) for every activation of every link and sender, and masked scale sums and totals
-    below every agent's own share. Without the plausibility checks they would be used."""
+    0.225) for every activation of every link and sender; public keys that give no usable
+    secret (all zero, a point of order 8) and shares of every iteration and sender whose tags
+    do not verify (the forger has no pair key). Without the checks they would be used (a share
+    or key that arrived first would give a wrong total; a key, a wrong mask)."""
     n, m, run = cfg.agents, cfg.samples, cfg.run_id
     out: dict[str, list[bytes]] = {}
     for k in range(cfg.iterations):
@@ -319,9 +380,14 @@ def implausible_messages(cfg: RunConfig) -> dict[str, list[bytes]]:
                         for v in (1e30, 10.0)
                     )
         for q in range(n):
-            out.setdefault(scale_key(run, q), []).append(ScaleMsg(k, q, -1.0, q).encode())
-        out.setdefault(scale_total_key(run), []).extend(
-            ScaleMsg(k, 0, v, n).encode() for v in (-1.0, 0.0)
+            share = np.arange(16, dtype=np.uint8)
+            out.setdefault(scale_key(run, q), []).append(
+                ScaleMsg(k, q, share, np.full((n, 16), 7, np.uint8)).encode()
+            )
+    for q in range(n):
+        out.setdefault(kx_key(run, q), []).extend(
+            KxMsg(0, q, np.frombuffer(key, np.uint8).copy()).encode()
+            for key in (bytes(32), bytes([1]) + bytes(31))
         )
     return out
 
@@ -340,7 +406,7 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
                 time.sleep(0.05)
             forged = forged_messages(RunConfig.load(run_dir / "config.json"))
             implausible = implausible_messages(RunConfig.load(run_dir / "config.json"))
-            from bus import action_key, alive_key, ctl_key, error_key, link_key, obs_key, scale_key
+            from bus import action_key, alive_key, ctl_key, error_key, obs_key
 
             keys = {
                 "obs": [obs_key("forged", q) for q in range(N)],
@@ -353,6 +419,7 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
                 ],
                 "dtype": [link_key("forged", 0, 1, 0)],
                 "scale": [scale_key("forged", q) for q in range(N)],
+                "kx": [kx_key("forged", q) for q in range(N)],
                 "ctl": [
                     *(error_key("forged", f"agent_{q}") for q in range(N)),
                     error_key("forged", "env"),
@@ -398,7 +465,8 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
         log = (run_dir / "logs" / f"agent_{q}.log").read_text()
         assert re.search(r"dropped message on '\S+/link/\S+': implausible link .* from agent_", log)
         assert "exceeds the trust-region bound" in log
-        assert re.search(r"dropped message on '\S+/scale/\S+': implausible .*below", log)
+        assert re.search(r"dropped message on '\S+/scale/\S+': implausible .*tag does not", log)
+        assert re.search(r"dropped message on '\S+/kx/\S+': implausible .*not a usable", log)
     env_drops = json.loads((run_dir / "env_server" / "returns.jsonl").read_text().splitlines()[-1])[
         "drops"
     ]

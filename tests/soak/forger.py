@@ -8,12 +8,13 @@ starts one per launcher run). It
    unknown user with agent_1's password;
 2. with agent_1's *valid* credentials, every ``--period`` seconds until SIGTERM (bounded by
    ``--max-s`` and ``--max-rounds``):
-   - on keys agent_1 may put (its link keys, its masked scale sum, its action, ``ctl/error``):
+   - on keys agent_1 may put (its link keys, its public key and masked share of the secure sum,
+     its action, ``ctl/error``):
      only malformed or out-of-place payloads (``forged_messages`` of the integration tests:
      garbage, wrong version, NaN, wrong dtype/shape/sender, an iteration or activation the run
      never reaches). The receivers must drop and count them; none can change the result;
    - on keys it may not put (other agents' actions and link keys, observations, the others'
-     scale sums, ``scale/total``, ``ctl/done``): the same malformed payloads *and* plausible
+     public keys and shares, ``ctl/done``): the same malformed payloads *and* plausible
      well-formed lies for the iteration and step in progress (tracked from agent_1's own
      observations, which it may read). The router must deny them: had one got through, it
      would have been logged as a drop on that key or changed the parameters;
@@ -39,11 +40,14 @@ from pathlib import Path
 
 import numpy as np
 import zenoh  # only for the exception type of a refused open
+from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey
 
+from agent_node.secure_sum import public_bytes
 from bus import (
     ActionMsg,
     Bus,
     DecodeError,
+    KxMsg,
     LinkMsg,
     ObsMsg,
     ScaleMsg,
@@ -51,10 +55,10 @@ from bus import (
     ctl_key,
     decode,
     error_key,
+    kx_key,
     link_key,
     obs_key,
     scale_key,
-    scale_total_key,
 )
 from bus.access import credentials_file, load_credentials
 from run_contract.config import RunConfig
@@ -73,6 +77,7 @@ def allowed_targets(run: str) -> dict[str, str]:
         link_key(run, 1, 2, 1): "link",
         link_key(run, 0, 1, 1) + "#dtype": "dtype",  # same key, the wrong-dtype payload
         scale_key(run, 1): "scale",
+        kx_key(run, 1): "kx",
         action_key(run, 1): "action",
         error_key(run, "agent_1"): "ctl",
     }
@@ -92,7 +97,8 @@ def denied_targets(run: str) -> dict[str, str]:
         obs_key(run, 2): "obs",
         scale_key(run, 0): "scale",
         scale_key(run, 2): "scale",
-        scale_total_key(run): "scale",
+        kx_key(run, 0): "kx",
+        kx_key(run, 2): "kx",
         ctl_key(run, "done"): "ctl",
         error_key(run, "agent_0"): "ctl",
         error_key(run, "env"): "ctl",
@@ -124,9 +130,16 @@ def plausible_lies(cfg: RunConfig, k: int, t: int) -> list[tuple[str, bytes]]:
     for a in range(cfg.update.admm_activations):
         out.append((link_key(run, 0, 1, 0), LinkMsg(k, a, 0, (0, 1), r).encode()))
         out.append((link_key(run, 1, 2, 2), LinkMsg(k, a, 2, (1, 2), r).encode()))
-    for kk in (k, k + 1):
-        out.append((scale_key(run, 0), ScaleMsg(kk, 0, 1.0, 1).encode()))
-        out.append((scale_total_key(run), ScaleMsg(kk, 0, 1.0, n).encode()))
+    rng = np.random.default_rng(k)
+    for q in (0, 2):
+        # a valid curve point: had the router let it in before the genuine key, the forger
+        # would stand in the middle of agent q's key exchange (and the run would change)
+        key = np.frombuffer(public_bytes(X25519PrivateKey.generate()), np.uint8)
+        for kk in (k, k + 1):
+            share = rng.integers(0, 256, 16, dtype=np.uint8)
+            tags = rng.integers(0, 256, (n, 16), dtype=np.uint8)
+            out.append((scale_key(run, q), ScaleMsg(kk, q, share, tags).encode()))
+            out.append((kx_key(run, q), KxMsg(kk, q, key.copy()).encode()))
     return out
 
 
