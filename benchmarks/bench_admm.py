@@ -2,7 +2,7 @@
 
 Prints, as markdown tables:
 1. ms per primal step (one agent's update in one round, whatever its number of links) ÷ one
-   full-batch VJP, for the new candidate ADMM step (jacobi rounds), today's paper-faithful
+   full-batch VJP, for the new default ADMM step (jacobi rounds), today's paper-faithful
    step (cyclic rounds) and single-change variants of the new one (nav N=3, Table I's K as
    the cap, M = B·T samples of a real rollout, one thread);
 2. rollout throughput over the bus ÷ in-process rollout (same envs, policies and seeds);
@@ -12,7 +12,7 @@ Prints, as markdown tables:
    and the rest of the update, with the primal steps per iteration;
 5. how one agent's per-iteration ADMM cost grows with N and M.
 
-Every configuration is spelled out below (NEW_CANDIDATE, TODAY), not taken from RunConfig's
+Every configuration is spelled out below (NEW_DEFAULT, TODAY), not taken from RunConfig's
 defaults, so the script measures the same things before and after the defaults change.
 
     .venv/bin/python benchmarks/bench_admm.py            # everything (about 15 minutes idle)
@@ -56,7 +56,7 @@ Spec = dict[str, Any]
 PINNED: Spec = {"critic.history": "none", "network.policy_history": "none"}
 """fields both configurations share, pinned in case their defaults change too."""
 
-NEW_CANDIDATE: Spec = {
+NEW_DEFAULT: Spec = {
     **PINNED,
     "schedule": "jacobi",
     "update.primal": "gauss_newton",
@@ -66,9 +66,9 @@ NEW_CANDIDATE: Spec = {
     "update.cg_recycle": 40,
     "update.admm_tol": 0.05,
     "update.admm_patience": 5,
-    "update.beta": 3.0,
 }
-"""the candidate new default (issue 14); K of Table I stays the cap on the rounds."""
+"""the default since issue 14 (results/admm_variants: `gn_copies_jacobi_b1_stop`), spelled out;
+δ/N, K (the cap on the rounds) and β are Table I's, as for today's."""
 
 TODAY: Spec = {
     **PINNED,
@@ -81,20 +81,21 @@ TODAY: Spec = {
     "update.cg_recycle": 0,
     "update.admm_tol": 0.0,
     "update.admm_patience": 0,
+    "update.guard_keeps_previous": True,
 }
 """today's paper-faithful default; β is Table I's for the task (PAPER)."""
 
-CONFIGS: dict[str, Spec] = {"new": NEW_CANDIDATE, "today": TODAY}
-"""what --configs chooses from (parts 4 and 5; part 2 runs the new candidate)."""
+CONFIGS: dict[str, Spec] = {"new": NEW_DEFAULT, "today": TODAY}
+"""what --configs chooses from (parts 4 and 5; part 2 runs the new default)."""
 
 VARIANTS: dict[str, Spec] = {
-    "new candidate": NEW_CANDIDATE,
+    "new default": NEW_DEFAULT,
     "today (paper-faithful)": TODAY,
-    "new, no recycling": {**NEW_CANDIDATE, "update.cg_recycle": 0},
-    "new, primal fisher": {**NEW_CANDIDATE, "update.primal": "fisher"},
-    "new, other_heads network": {**NEW_CANDIDATE, "update.other_heads": "network"},
-    "new, final line search off": {**NEW_CANDIDATE, "update.final_line_search": False},
-    "new, exact primal": {**NEW_CANDIDATE, "update.primal": "exact"},
+    "new, no recycling": {**NEW_DEFAULT, "update.cg_recycle": 0},
+    "new, primal fisher": {**NEW_DEFAULT, "update.primal": "fisher"},
+    "new, other_heads network": {**NEW_DEFAULT, "update.other_heads": "network"},
+    "new, final line search off": {**NEW_DEFAULT, "update.final_line_search": False},
+    "new, exact primal": {**NEW_DEFAULT, "update.primal": "exact"},
 }
 """part 1: the two configurations and single changes of the new one."""
 
@@ -216,7 +217,7 @@ def activation_ratios(
     print(
         f"\n1. ms per primal step (one agent, one round, all its links) ÷ one full-batch VJP "
         f"({case}, M={episodes * 100}, K={k} rounds at most; target ≤ 2.5 for the new "
-        "candidate)"
+        "default)"
     )
     base = paper_config(case, PINNED, episodes=episodes, steps=100)
     base = dataclasses.replace(base, update=dataclasses.replace(base.update, admm_activations=k))
@@ -311,7 +312,7 @@ def read_metrics(run_dir: Path, n: int) -> list[list[dict]]:
 def rollout_ratio(episodes: int, tmp: Path, chunks: tuple[int, ...] = (1, 2, 4)) -> None:
     print(
         f"\n2. rollout throughput over the bus ÷ in-process (nav N=3, B={episodes}, T=100; "
-        "C = rollout chunks pipelined over the bus; new candidate config, K=3)"
+        "C = rollout chunks pipelined over the bus; new default config, K=3)"
     )
     iterations = 4
     bus_s: dict[int, float] = {}
@@ -321,7 +322,7 @@ def rollout_ratio(episodes: int, tmp: Path, chunks: tuple[int, ...] = (1, 2, 4))
             run_dir,
             [
                 *paper_flags("navigation N=3", activations=3),
-                *set_flags(NEW_CANDIDATE),
+                *set_flags(NEW_DEFAULT),
                 "--episodes",
                 str(episodes),
                 "--steps",
@@ -378,7 +379,7 @@ def iteration_breakdown(
         f"\n4. one policy iteration over the real processes (matrpo-run, B={episodes}, T=100, "
         f"Table I's δ/N and K; {iterations} iterations), seconds: mean over iterations "
         f"1..{iterations - 1} (0 includes start-up) and over agents; target nav N=3 ≤ 3 s "
-        "with the new candidate"
+        "with the new default"
     )
     rows = []
     for config in configs:
@@ -565,7 +566,7 @@ def main() -> None:
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}, torch {torch.__version__}, 1 torch thread"
     )
-    print(f"new candidate: {' '.join(set_flags(NEW_CANDIDATE))}")
+    print(f"new default: {' '.join(set_flags(NEW_DEFAULT))}")
     print(f"today: {' '.join(set_flags(TODAY))} (β: Table I's)")
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name) if args.keep is None else args.keep
