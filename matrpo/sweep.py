@@ -220,13 +220,8 @@ class RunDir:
         self.path.mkdir(parents=True, exist_ok=True)
         with open(self.path / RUN_LOCK, "a+") as f:
             fcntl.flock(f, fcntl.LOCK_EX)
-            try:
-                f.truncate(0)
-                f.write(f"{os.getpid()}\n")
-                f.flush()
+            with _holding(f):
                 yield
-            finally:
-                fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def remove_temporaries(folder: Path) -> None:
@@ -255,13 +250,20 @@ def sweep_lock(out: Path) -> Iterator[None]:
             raise SweepError(
                 f"another matrpo-experiment process (pid {pid}) is running the sweep in {out}"
             ) from None
-        try:
-            f.truncate(0)
-            f.write(f"{os.getpid()}\n")
-            f.flush()
+        with _holding(f):
             yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def _holding(f: IO[str]) -> Iterator[None]:
+    """With the lock on `f` taken: write this process's id into it, release it on exit."""
+    try:
+        f.truncate(0)
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        yield
+    finally:
+        fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def lock_holder(path: Path) -> str | None:

@@ -38,3 +38,22 @@ def tiny_problem(seed: int = 0, n_samples: int = 24, hidden: tuple[int, ...] = (
     obs = torch.randn(n_samples, OBS_DIM, generator=gen)
     actions = torch.randint(0, N_ACTIONS, (n_samples, N_HEADS), generator=gen)
     return policy, flat_params(policy), obs, actions
+
+
+def bisect_multiplier(x_of, h, max_kl):
+    """The dense reference for problem (28): the λ ≥ 0 with ½x(λ)ᵀHx(λ) = δ' by bisection (or 0
+    when x(0) is inside), for a callable x(λ) that solves the KKT system densely: (x, λ)."""
+
+    def kl_of(lam):
+        x = x_of(lam)
+        return float(0.5 * x @ h @ x)
+
+    if kl_of(0.0) <= max_kl:
+        return x_of(0.0), 0.0
+    lo, hi = 0.0, 1.0
+    while kl_of(hi) > max_kl:
+        hi *= 2
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if kl_of(mid) > max_kl else (lo, mid)
+    return x_of(hi), hi

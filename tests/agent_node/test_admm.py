@@ -15,6 +15,8 @@ from agent_node.admm import (
     local_lagrangian,
 )
 
+from .conftest import bisect_multiplier
+
 N, M, D, L = 3, 40, 30, 2
 
 
@@ -52,22 +54,7 @@ def reference_step(jac, adv, y, z, signs, beta, max_kl):
     g = jacobian(f, zero)
     q = hessian(f, zero)
 
-    def x_of(lam):
-        return torch.linalg.solve(q + lam * h, -g)
-
-    def kl_of(lam):
-        x = x_of(lam)
-        return float(0.5 * x @ h @ x)
-
-    if kl_of(0.0) <= max_kl:
-        return x_of(0.0), 0.0
-    lo, hi = 0.0, 1.0
-    while kl_of(hi) > max_kl:
-        hi *= 2
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if kl_of(mid) > max_kl else (lo, mid)
-    return x_of(hi), hi
+    return bisect_multiplier(lambda lam: torch.linalg.solve(q + lam * h, -g), h, max_kl)
 
 
 def closed_form(jac, adv, y, z, signs, beta, max_kl):

@@ -15,30 +15,14 @@ from agent_node.learner import MatrpoLearner
 from agent_node.policy import head_log_probs, head_logits
 from run_contract.hyperparameters import UpdateConfig
 
-from .conftest import N_HEADS, tiny_problem
+from .conftest import N_HEADS, bisect_multiplier, tiny_problem
 
 # ----------------------------------------------------------------- dense references
 
 
 def dense_tr_solution(v, q, h, max_kl):
     """argmin −vᵀx + ½xᵀQx s.t. ½xᵀHx ≤ δ' by bisection on λ (Q + λH)x = v: (x, λ)."""
-
-    def x_of(lam):
-        return torch.linalg.solve(q + lam * h, v)
-
-    def kl_of(lam):
-        x = x_of(lam)
-        return float(0.5 * x @ h @ x)
-
-    if kl_of(0.0) <= max_kl:
-        return x_of(0.0), 0.0
-    lo, hi = 0.0, 1.0
-    while kl_of(hi) > max_kl:
-        hi *= 2
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if kl_of(mid) > max_kl else (lo, mid)
-    return x_of(hi), hi
+    return bisect_multiplier(lambda lam: torch.linalg.solve(q + lam * h, v), h, max_kl)
 
 
 def random_spd(d, seed, scale=1.0, floor=0.05):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -19,6 +21,19 @@ HIDDEN, BETA = (32,), 10.0
 # N network heads (the paper's local policy) with the Gauss-Newton step, where the closed form
 # is exact; every activation used. (The paper's Fisher closed form with the guard does not
 # converge here once the guard no longer holds θ still: its gain on the disagreement exceeds 2.)
+# the default's copies of the non-acting heads, with the tiny problem's exact CG
+COPIES = UpdateConfig(
+    max_kl=0.003,
+    beta=BETA,
+    cg_iters=20,
+    cg_damping=1e-3,
+    fisher_stride=1,
+    primal="gauss_newton",
+    other_heads="copies",
+    guard=False,
+    final_line_search=True,
+    cg_recycle=0,
+)
 NETWORK_HEADS = UpdateConfig(
     max_kl=0.003,
     beta=BETA,
@@ -95,20 +110,8 @@ def residuals_by_edge(stats):
 @pytest.mark.parametrize("primal", ["gauss_newton", "exact"])
 def test_copies_with_jacobi_reach_consensus_and_keep_the_acting_head_in_its_region(primal):
     """(With primal='fisher' the closed form's H̄ ≠ G and the same run ends at 0.80.)"""
-    cfg = UpdateConfig(
-        max_kl=0.003,
-        beta=BETA,
-        cg_iters=20,
-        cg_damping=1e-3,
-        fisher_stride=1,
-        primal=primal,
-        other_heads="copies",
-        guard=False,
-        final_line_search=True,
-        cg_recycle=0,
-        admm_tol=0.0,  # every round, for the residual curve
-        admm_patience=0,
-    )
+    # every round (no stopping), for the residual curve
+    cfg = dataclasses.replace(COPIES, primal=primal, admm_tol=0.0, admm_patience=0)
     learners = ring_of_learners(cfg)
     stats = run_admm(learners, schedule(ring(N), "jacobi", 30))
     for edge, residuals in residuals_by_edge(stats).items():
@@ -123,18 +126,7 @@ def test_copies_with_jacobi_reach_consensus_and_keep_the_acting_head_in_its_regi
 
 
 def test_links_stop_together_when_converged():
-    cfg = UpdateConfig(
-        max_kl=0.003,
-        beta=BETA,
-        cg_iters=20,
-        cg_damping=1e-3,
-        fisher_stride=1,
-        primal="gauss_newton",
-        other_heads="copies",
-        guard=False,
-        admm_tol=0.2,
-        admm_patience=5,
-    )
+    cfg = dataclasses.replace(COPIES, admm_tol=0.2, admm_patience=5)
     learners = ring_of_learners(cfg, seed=2)
     stats = run_admm(learners, schedule(ring(N), "jacobi", 60))
     per_edge = residuals_by_edge(stats)
