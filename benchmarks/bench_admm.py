@@ -123,6 +123,11 @@ def set_flags(spec: Spec) -> list[str]:
     return out
 
 
+def size_flags(episodes: int, iterations: int) -> list[str]:
+    """matrpo-run flags for B = `episodes` episodes of T = 100 steps, `iterations` iterations."""
+    return ["--episodes", str(episodes), "--steps", "100", "--iterations", str(iterations)]
+
+
 def paper_flags(case: str, activations: int | None = None) -> list[str]:
     """matrpo-run flags of a paper case: the task, and Table I's δ/N, K (or `activations`)
     and β, given explicitly."""
@@ -323,12 +328,7 @@ def rollout_ratio(episodes: int, tmp: Path, chunks: tuple[int, ...] = (1, 2, 4))
             [
                 *paper_flags("navigation N=3", activations=3),
                 *set_flags(NEW_DEFAULT),
-                "--episodes",
-                str(episodes),
-                "--steps",
-                "100",
-                "--iterations",
-                str(iterations),
+                *size_flags(episodes, iterations),
                 "--seed",
                 "1",
                 "--rollout-chunks",
@@ -392,12 +392,7 @@ def iteration_breakdown(
                     [
                         *paper_flags(case),
                         *set_flags(CONFIGS[config]),
-                        "--episodes",
-                        str(episodes),
-                        "--steps",
-                        "100",
-                        "--iterations",
-                        str(iterations),
+                        *size_flags(episodes, iterations),
                     ],
                 )
             except subprocess.CalledProcessError as err:
