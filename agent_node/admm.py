@@ -252,13 +252,6 @@ def kl_line_search(
     return theta_old.clone(), 0.0, 0.0
 
 
-def consensus_residual(r_own: Tensor, r_other: Tensor) -> float:
-    """‖r^i + r^j‖ / ‖r^i‖: how far two neighbours' signed log-ratios are from agreement."""
-    denom = float(torch.linalg.vector_norm(r_own))
-    num = float(torch.linalg.vector_norm(r_own + r_other))
-    return num / denom if denom > 0 else (0.0 if num == 0 else math.inf)
-
-
 def local_lagrangian(
     adv: Tensor, lr: Tensor, y: Tensor, z: Tensor, signs: Tensor, beta: float
 ) -> float:

@@ -165,8 +165,8 @@ class MatrpoLearner:
         self.final_fraction = 1.0
         """the fraction of θ − θ_old that `finalize` kept (1: the final θ was inside δ/N)."""
 
-    def _evaluate(self, theta: Tensor) -> tuple[Tensor, float]:
-        """Exact log-ratios (N, M) and mean KL at θ from one forward pass.
+    def _evaluate(self, theta: Tensor) -> tuple[Tensor, float, float]:
+        """Exact log-ratios (N, M), mean KL and the acting head's KL at θ, one forward pass.
 
         The guard asks for the KL and the merit of the same candidate, and the previous θ's
         merit, then the accepted θ's log-ratios are sent: the last two θ are remembered
@@ -174,9 +174,9 @@ class MatrpoLearner:
         head's (the network's other heads are never used) and rows n ≠ q of the log-ratios
         are the copies u.
         """
-        for seen, lr, kl, _ in self._evaluated:
+        for seen, *evaluation in self._evaluated:
             if seen is theta:
-                return lr, kl
+                return tuple(evaluation)
         with torch.no_grad():
             logp = torch.log_softmax(head_logits(self.policy, theta, self.obs), dim=-1)
             lr = logp.gather(-1, self._action_index).squeeze(-1).T - self.logp_old
@@ -188,12 +188,11 @@ class MatrpoLearner:
             else:
                 kl = float(per_head.sum(-1).mean())
         self._evaluated = [*self._evaluated[-1:], (theta, lr, kl, acting)]
-        return lr, kl
+        return lr, kl, acting
 
     def acting_kl(self, theta: Tensor) -> float:
         """Exact mean KL at θ from θ_old of the acting head q alone (the policy that acts)."""
-        self._evaluate(theta)
-        return next(a for seen, _, _, a in self._evaluated if seen is theta)
+        return self._evaluate(theta)[2]
 
     def _with_copies(self, lr: Tensor) -> Tensor:
         """The network's row q, the copies u elsewhere."""
@@ -229,16 +228,17 @@ class MatrpoLearner:
         cfg = self.cfg
         penalty = len(self.links) * cfg.beta
         if self.copies:
-            w_net, w_cp = w * self._net_mask, w * (1.0 - self._net_mask)
+            w_net = w * self._net_mask
+            # the copies' part of (18), outside the trust region: minimised by wⁿ/c
+            u = w * (1.0 - self._net_mask) / penalty
         else:
-            w_net, w_cp = w, torch.zeros_like(w)
+            w_net, u = w, self.u  # no copies: u stays zero
         v = self._jt(w_net)
         if cfg.primal != "exact":
             solve = self._solve(v)
             self.solution = solve.x
-            # one problem over [x, u]: H̄ = G = I/M on the copies, so s_u = M·(w_cp/M) = w_cp
             step = admm_primal_step(v, solve.x, len(self.links), cfg.beta, cfg.max_kl)
-            return step.x, w_cp / penalty, solve, step.on_boundary, 1
+            return step.x, u, solve, step.on_boundary, 1
         solves: list[CGResult] = []
 
         def solve_at(lam: float) -> tuple[Tensor, Tensor]:
@@ -249,7 +249,7 @@ class MatrpoLearner:
             res = conjugate_gradient(matvec, v, cfg.cg_iters, cfg.cg_tol, x0=x0)
             solves.append(res)
             self.solution = res.x
-            return res.x, w_cp / penalty
+            return res.x, u
 
         def model_kl(xu: tuple[Tensor, Tensor]) -> float:
             return 0.5 * float(torch.dot(xu[0], self._fvp(xu[0])))

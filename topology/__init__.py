@@ -18,7 +18,6 @@ from topology.graph import (
 from topology.schedule import (
     SCHEDULE_KINDS,
     Schedule,
-    activations_of,
     colour_classes,
     edge_colouring,
     rounds_of,
@@ -31,7 +30,6 @@ __all__ = [
     "Edge",
     "Graph",
     "Schedule",
-    "activations_of",
     "build",
     "colour_classes",
     "complete",

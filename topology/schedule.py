@@ -99,11 +99,6 @@ def schedule(
     raise ValueError(f"unknown schedule {kind!r}; choose one of {', '.join(SCHEDULE_KINDS)}")
 
 
-def activations_of(sched: Sequence[tuple[Edge, ...]], q: int) -> list[tuple[int, Edge]]:
-    """Agent q's own activations ``(k, edge)`` in schedule order."""
-    return [(k, e) for k, rnd in enumerate(sched) for e in rnd if q in e]
-
-
 def rounds_of(sched: Sequence[tuple[Edge, ...]], q: int) -> list[tuple[int, tuple[Edge, ...]]]:
     """Agent q's rounds ``(k, its links active in round k)``, rounds without one left out."""
     mine = [(k, tuple(e for e in rnd if q in e)) for k, rnd in enumerate(sched)]

@@ -10,7 +10,6 @@ from agent_node.admm import (
     admm_primal_step,
     admm_weights,
     backtracking_guard,
-    consensus_residual,
     link_update,
     local_lagrangian,
 )
@@ -116,13 +115,6 @@ def test_link_update_keeps_z_antisymmetric_and_y_identical_exactly():
     # and bit for bit what the two-dual form gave with y_own = y_other (the earlier code)
     assert torch.equal(y_i, 0.5 * (y + y) + (0.5 * beta) * (r_i + r_j))
     assert torch.equal(z_i, 0.5 * ((y - y) / beta + (r_i - r_j)))
-
-
-def test_consensus_residual():
-    r = torch.tensor([3.0, 4.0])
-    assert consensus_residual(r, -r) == 0.0
-    assert consensus_residual(r, torch.zeros(2)) == pytest.approx(1.0)
-    assert consensus_residual(r, -0.5 * r) == pytest.approx(0.5)
 
 
 def test_local_lagrangian_equals_explicit_formula_at_jx():

@@ -3,7 +3,6 @@
 import pytest
 
 from topology import (
-    activations_of,
     colour_classes,
     complete,
     edge_colouring,
@@ -96,19 +95,19 @@ def test_schedule_errors():
     assert schedule(ring(3), "cyclic", 0) == []
 
 
-def test_activations_of_lists_own_rounds_in_order():
+def test_rounds_of_lists_own_rounds_in_order():
     g = from_edges(4, [(0, 1), (1, 2), (2, 3), (0, 3)])
     s = schedule(g, "matching", 4)
     for q in range(4):
-        acts = activations_of(s, q)
-        assert [k for k, _ in acts] == sorted(k for k, _ in acts)
-        assert all(q in e and e in s[k] for k, e in acts)
+        mine = rounds_of(s, q)
+        assert [k for k, _ in mine] == sorted(k for k, _ in mine)
+        assert all(q in e and e in s[k] for k, edges in mine for e in edges)
         # in a matching round q touches at most one edge
-        assert len(acts) == len({k for k, _ in acts})
+        assert all(len(edges) == 1 for _, edges in mine)
     # every active (round, edge) belongs to exactly its two endpoints
-    total = sum(len(activations_of(s, q)) for q in range(4))
+    total = sum(len(edges) for q in range(4) for _, edges in rounds_of(s, q))
     assert total == 2 * sum(len(r) for r in s)
-    assert activations_of(schedule(g, "cyclic", 4), 0) == [(0, (0, 1)), (1, (0, 3))]
+    assert rounds_of(schedule(g, "cyclic", 4), 0) == [(0, ((0, 1),)), (1, ((0, 3),))]
 
 
 @pytest.mark.parametrize("g", GRAPHS)
