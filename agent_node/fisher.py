@@ -15,8 +15,7 @@ import torch
 from torch import Tensor
 from torch.func import jvp, vjp
 
-from agent_node.linearised import LinearisedMLP, fisher_cotangent, score_weights
-from agent_node.log_ratio import log_ratio_jvp
+from agent_node.linearised import LinearisedMLP, ScoreJacobian, fisher_cotangent
 from agent_node.policy import FactoredPolicy, head_log_probs, head_logits
 
 
@@ -116,7 +115,8 @@ def make_gauss_newton_product(
     Jⁿ (M, D) is the Jacobian at θ_old of head n's log-probabilities of the sampled actions.
     G is the quadratic form of the linearised consensus penalty (‖Jⁿx‖²/M) and an unbiased
     sample estimate of the Fisher (E over a ∼ π_old of (∇log π(a)·x)²), of rank ≤ N·M.
-    One JVP and one VJP per product, on all M samples.
+    One Jacobian product each way per product, on all M samples (`ScoreJacobian`: one matrix
+    product per layer each; through autograd, a JVP and a VJP).
 
     Args:
         obs: (M, obs_dim); actions: (M, N) int64; damping: ε ≥ 0;
@@ -126,18 +126,12 @@ def make_gauss_newton_product(
     """
     if damping < 0:
         raise ValueError(f"damping must be >= 0, got {damping}")
+    if closed_form:
+        return gauss_newton_product(
+            ScoreJacobian(LinearisedMLP(policy, theta_old, obs), actions, heads), damping
+        )
     mask = head_mask(policy.n_heads, heads)
     n_samples = obs.shape[0]
-    if closed_form:
-        lin = LinearisedMLP(policy, theta_old, obs)
-
-        def gvp_closed(v: Tensor) -> Tensor:
-            jv = log_ratio_jvp(lin, actions, v)
-            if mask is not None:
-                jv = jv * mask
-            return lin.vjp(score_weights(lin.logits, actions, jv)) / n_samples + damping * v
-
-        return gvp_closed
 
     def logp_of(th: Tensor) -> Tensor:
         return head_log_probs(policy, th, obs, actions)
@@ -148,6 +142,17 @@ def make_gauss_newton_product(
         _, jv = jvp(logp_of, (theta_old,), (v,))
         (gv,) = vjp_fn((jv if mask is None else jv * mask) / n_samples)
         return gv + damping * v
+
+    return gvp
+
+
+def gauss_newton_product(jac: ScoreJacobian, damping: float) -> Callable[[Tensor], Tensor]:
+    """v ↦ (G + damping·I) v, G = (1/M) Σ_{n ∈ jac.heads} JⁿᵀJⁿ (eq. 32); v (D,) → (D,)."""
+    if damping < 0:
+        raise ValueError(f"damping must be >= 0, got {damping}")
+
+    def gvp(v: Tensor) -> Tensor:
+        return jac.vjp(jac.jvp(v)) / jac.n_samples + damping * v
 
     return gvp
 

@@ -29,10 +29,15 @@ from agent_node.admm import (
     solve_trust_region,
 )
 from agent_node.cg import CGResult, KrylovRecycler, conjugate_gradient
-from agent_node.fisher import head_mask, make_fisher_vector_product, make_gauss_newton_product
-from agent_node.linearised import LinearisedMLP
-from agent_node.log_ratio import log_ratio_jvp, make_weighted_jacobian_transpose
-from agent_node.policy import FactoredPolicy, head_logits
+from agent_node.fisher import (
+    gauss_newton_product,
+    head_mask,
+    make_fisher_vector_product,
+    make_gauss_newton_product,
+)
+from agent_node.linearised import LinearisedMLP, ScoreJacobian
+from agent_node.log_ratio import linearised_log_ratios, make_weighted_jacobian_transpose
+from agent_node.policy import FactoredPolicy, head_logits, log_probs_of_actions
 from run_contract.hyperparameters import UpdateConfig
 from topology import Edge, incidence_sign
 
@@ -112,10 +117,36 @@ class MatrpoLearner:
         self._net_mask = head_mask(n_heads, net_heads)
         if self._net_mask is not None:
             self._net_mask = self._net_mask.to(adv.dtype)
-        self.logp_old, self._jt = make_weighted_jacobian_transpose(
-            policy, self.theta_old, obs, actions, cfg.closed_form_jacobians
-        )
         fisher = cfg.primal in ("fisher", "exact")
+        gauss_newton = cfg.primal in ("gauss_newton", "exact")
+        self._jac: ScoreJacobian | None = None
+        if cfg.closed_form_jacobians:
+            # one forward pass at θ_old serves V, Jx and G: the heads' scores δ_k per layer
+            lin = LinearisedMLP(policy, self.theta_old, obs)
+            self._jac = ScoreJacobian(lin, actions, net_heads)
+            self.logp_old = log_probs_of_actions(lin.logits, actions)
+            self._jt = self._net_transpose
+            self._gvp = gauss_newton_product(self._jac, cfg.gn_damping) if gauss_newton else None
+            self._logp_old_all = torch.log_softmax(lin.logits, -1)
+        else:
+            self.logp_old, self._jt = make_weighted_jacobian_transpose(
+                policy, self.theta_old, obs, actions, closed_form=False
+            )
+            self._gvp = (
+                make_gauss_newton_product(
+                    policy,
+                    self.theta_old,
+                    obs,
+                    actions,
+                    damping=cfg.gn_damping,
+                    closed_form=False,
+                    heads=net_heads,
+                )
+                if gauss_newton
+                else None
+            )
+            with torch.no_grad():
+                self._logp_old_all = torch.log_softmax(head_logits(policy, self.theta_old, obs), -1)
         self._fvp = (
             make_fisher_vector_product(
                 policy,
@@ -129,22 +160,7 @@ class MatrpoLearner:
             if fisher
             else None
         )
-        self._gvp = (
-            make_gauss_newton_product(
-                policy,
-                self.theta_old,
-                obs,
-                actions,
-                damping=cfg.gn_damping,
-                closed_form=cfg.closed_form_jacobians,
-                heads=net_heads,
-            )
-            if cfg.primal in ("gauss_newton", "exact")
-            else None
-        )
-        with torch.no_grad():
-            self._logp_old_all = torch.log_softmax(head_logits(policy, self.theta_old, obs), -1)
-            self._probs_old = self._logp_old_all.exp()
+        self._probs_old = self._logp_old_all.exp()
         self._action_index = actions.unsqueeze(-1)
         shape = (len(self.links), n_heads, n_samples)
         self.z = torch.zeros(shape, dtype=adv.dtype)
@@ -157,7 +173,6 @@ class MatrpoLearner:
         )
         self._pending: dict[Edge, tuple[Tensor, ActivationStats]] = {}
         self._evaluated: list[tuple[Tensor, Tensor, float, float]] = []
-        self._lin: LinearisedMLP | None = None
         self._stops = {e: LinkStop(cfg.admm_tol, cfg.admm_patience) for e in self.links}
         self.history: list[ActivationStats] = []
         self.primal_steps = 0
@@ -198,6 +213,22 @@ class MatrpoLearner:
         """The network's row q, the copies u elsewhere."""
         mask = self._net_mask
         return lr * mask + self.u * (1.0 - mask)
+
+    def _net_transpose(self, w: Tensor) -> Tensor:
+        """V = (1/M) Σₙ Jⁿᵀwⁿ over the network's heads; w (N, M), rows of other heads ignored."""
+        jac = self._jac
+        return jac.vjp(w[list(jac.heads)]) / jac.n_samples
+
+    def _linear_log_ratios(self, x: Tensor) -> Tensor:
+        """Jⁿx (N, M) of the network's heads (rows of other heads 0: the copies fill them)."""
+        if self._jac is None:
+            return linearised_log_ratios(
+                self.policy, self.theta_old, self.obs, self.actions, x, closed_form=False
+            )
+        lr = torch.zeros_like(self.logp_old)
+        with torch.no_grad():
+            lr[list(self._jac.heads)] = self._jac.jvp(x)
+        return lr
 
     def kl(self, theta: Tensor) -> float:
         """Exact mean KL at θ from θ_old of the factored policy (with copies: its acting head)."""
@@ -309,10 +340,7 @@ class MatrpoLearner:
         if cfg.link_values == "exact":
             lr = self._evaluate(self.theta)[0]
         else:
-            with torch.no_grad():
-                if self._lin is None:  # built once: the linearisation point is fixed
-                    self._lin = LinearisedMLP(self.policy, self.theta_old, self.obs)
-                lr = log_ratio_jvp(self._lin, self.actions, self.theta - self.theta_old)
+            lr = self._linear_log_ratios(self.theta - self.theta_old)
             if self.copies:
                 lr = self._with_copies(lr)
         out = {}

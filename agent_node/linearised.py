@@ -11,6 +11,8 @@ are equal; `tests/agent_node/test_linearised.py` checks them against autograd).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import Tensor, nn
 
@@ -95,16 +97,74 @@ class LinearisedMLP:
         return dws, dbs
 
 
-def score_weights(logits: Tensor, actions: Tensor, w: Tensor) -> Tensor:
-    """The logit-space cotangent of Σₙ Σ_m wⁿ_m log π(aⁿ_m|o_m): wⁿ_m (onehot(aⁿ_m) − pₘₙ).
-
-    logits (M, N, A), actions (M, N), w (N, M) → (M, N, A).
-    """
-    probs = torch.softmax(logits, dim=-1)
-    onehot = torch.zeros_like(probs).scatter_(-1, actions.unsqueeze(-1), 1.0)
-    return w.T.unsqueeze(-1) * (onehot - probs)
-
-
 def fisher_cotangent(probs: Tensor, u: Tensor) -> Tensor:
     """(diag p − ppᵀ) u per sample and head: the categorical Fisher in logit space."""
     return probs * (u - (probs * u).sum(dim=-1, keepdim=True))
+
+
+class ScoreJacobian:
+    """Jⁿ (M, D) for heads n ∈ `heads`: the Jacobian at θ_old of log π(aⁿ_m|o_m), by layers.
+
+    For a layer k with input h_k (M, d_in) and pre-activation z_k = h_k W_kᵀ + b_k, the chain
+    rule at the fixed point gives d log π(aⁿ|o) = Σ_k δⁿ_k · (dW_k h_k + db_k), with
+    δⁿ_k = ∂ log π(aⁿ|o) / ∂z_k (M, d_out) one backward pass of the scores (onehot(aⁿ) − pⁿ)
+    at θ_old, stored here once per iteration. Jx and Jᵀw then cost one matrix product per layer
+    each, where a JVP or VJP through the network costs two (the tangent or cotangent also
+    crosses every layer). Memory: |heads| · M · (sum of layer widths) floats.
+
+    Args:
+        lin: the network linearised at θ_old on the iteration's samples.
+        actions: (M, N) int64 sampled actions.
+        heads: the heads whose log-probabilities J differentiates (None: all N, in order).
+    """
+
+    def __init__(
+        self, lin: LinearisedMLP, actions: Tensor, heads: Sequence[int] | None = None
+    ) -> None:
+        n_samples, n_heads, n_actions = lin.logits.shape
+        self.heads = tuple(range(n_heads)) if heads is None else tuple(heads)
+        if not self.heads or any(not 0 <= n < n_heads for n in self.heads):
+            raise ValueError(
+                f"heads {list(self.heads)} must be a non-empty subset of 0..{n_heads - 1}"
+            )
+        if actions.shape != (n_samples, n_heads):
+            raise ValueError(f"actions must be {(n_samples, n_heads)}, got {tuple(actions.shape)}")
+        self.lin, self.n_samples = lin, n_samples
+        index = torch.tensor(self.heads)
+        probs = torch.softmax(lin.logits[:, index], dim=-1)  # (M, H, A)
+        onehot = torch.zeros_like(probs).scatter_(-1, actions[:, index].unsqueeze(-1), 1.0)
+        # the logit-space score of head heads[h] for sample m, placed in its own block
+        upstream = lin.logits.new_zeros(len(self.heads), n_samples, n_heads, n_actions)
+        for h, n in enumerate(self.heads):
+            upstream[h, :, n] = onehot[:, h] - probs[:, h]
+        upstream = upstream.view(len(self.heads), n_samples, n_heads * n_actions)
+        deltas: list[Tensor] = []
+        for k in range(len(lin.weights) - 1, -1, -1):
+            if k < len(lin.slopes):
+                upstream = upstream * lin.slopes[k]
+            deltas.append(upstream)
+            if k > 0:
+                upstream = upstream @ lin.weights[k]
+        self.deltas = deltas[::-1]
+        """per layer k, δ_k (H, M, d_out_k)."""
+
+    def jvp(self, x: Tensor) -> Tensor:
+        """Jⁿx for the heads: x (D,) → (H, M)."""
+        dws, dbs = self.lin._split(x)
+        out: Tensor | None = None
+        for h_in, dw, db, delta in zip(self.lin.inputs, dws, dbs, self.deltas, strict=True):
+            part = torch.einsum("md,hmd->hm", torch.addmm(db, h_in, dw.T), delta)
+            out = part if out is None else out + part
+        return out
+
+    def vjp(self, w: Tensor) -> Tensor:
+        """Σₙ Jⁿᵀwⁿ (unscaled) for w (H, M) → (D,), in `policy.parameters()` order."""
+        if w.shape != (len(self.heads), self.n_samples):
+            raise ValueError(
+                f"weights must be {(len(self.heads), self.n_samples)}, got {tuple(w.shape)}"
+            )
+        parts: list[Tensor] = []
+        for h_in, delta in zip(self.lin.inputs, self.deltas, strict=True):
+            u = torch.einsum("hm,hmd->md", w, delta)
+            parts += [(u.T @ h_in).reshape(-1), u.sum(0)]
+        return torch.cat(parts)

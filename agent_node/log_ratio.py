@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 from torch.func import jvp, vjp
 
-from agent_node.linearised import LinearisedMLP, score_weights
+from agent_node.linearised import LinearisedMLP, ScoreJacobian
 from agent_node.policy import FactoredPolicy, head_log_probs, log_probs_of_actions
 
 
@@ -49,16 +49,10 @@ def linearised_log_ratios(
         (N, M): row n is Jⁿx.
     """
     if closed_form:
-        return log_ratio_jvp(LinearisedMLP(policy, theta_old, obs), actions, x)
+        with torch.no_grad():
+            return ScoreJacobian(LinearisedMLP(policy, theta_old, obs), actions).jvp(x)
     _, jx = jvp(lambda th: head_log_probs(policy, th, obs, actions), (theta_old,), (x,))
     return jx
-
-
-def log_ratio_jvp(lin: LinearisedMLP, actions: Tensor, x: Tensor) -> Tensor:
-    """Jⁿx from a network linearised at θ_old: x (D,) → (N, M), d log π(aⁿ|o) = du_a − p·du."""
-    u = lin.jvp(x)
-    probs = torch.softmax(lin.logits, dim=-1)
-    return (u.gather(-1, actions.unsqueeze(-1)).squeeze(-1) - (probs * u).sum(-1)).T
 
 
 def make_weighted_jacobian_transpose(
@@ -80,11 +74,12 @@ def make_weighted_jacobian_transpose(
     if closed_form:
         lin = LinearisedMLP(policy, theta_old, obs)
         logp_old = log_probs_of_actions(lin.logits, actions)
+        jac = ScoreJacobian(lin, actions)
 
         def apply_closed(w: Tensor) -> Tensor:
             if w.shape != logp_old.shape:
                 raise ValueError(f"weights must be {tuple(logp_old.shape)}, got {tuple(w.shape)}")
-            return lin.vjp(score_weights(lin.logits, actions, w)) / n_samples
+            return jac.vjp(w) / n_samples
 
         return logp_old, apply_closed
     logp_old, vjp_fn = vjp(lambda th: head_log_probs(policy, th, obs, actions), theta_old)

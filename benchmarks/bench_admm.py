@@ -41,7 +41,7 @@ import torch
 
 from agent_node import inprocess
 from agent_node.learner import ActivationStats, MatrpoLearner
-from agent_node.log_ratio import make_weighted_jacobian_transpose
+from agent_node.linearised import LinearisedMLP
 from agent_node.policy import FactoredPolicy, flat_params
 from agent_node.steps import make_learners
 from bus import LinkMsg
@@ -186,6 +186,21 @@ def timed(fn, repeat: int) -> float:
     return (time.perf_counter() - start) / repeat
 
 
+def network_vjp(policy: FactoredPolicy, theta: torch.Tensor, obs: torch.Tensor, actions):
+    """w (N, M) ↦ (1/M) Σₙ Jⁿᵀwⁿ by one backward pass through the network at θ_old: the unit
+    of the ÷ VJP columns. It is the closed form of autograd's VJP (`LinearisedMLP.vjp`, which
+    the first ADMM step used for V); the step now gets V and Jx from per-layer scores stored
+    once per iteration (`ScoreJacobian`), a product that costs about half of this one."""
+    lin = LinearisedMLP(policy, theta, obs)
+    probs = torch.softmax(lin.logits, dim=-1)
+    score = torch.zeros_like(probs).scatter_(-1, actions.unsqueeze(-1), 1.0) - probs
+
+    def vjp(w: torch.Tensor) -> torch.Tensor:
+        return lin.vjp(w.T.unsqueeze(-1) * score) / obs.shape[0]
+
+    return vjp
+
+
 def prepared_agents(cfg: RunConfig) -> list:
     """Agents after one real rollout, with scaled advantages (ready for ADMM)."""
     env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
@@ -230,7 +245,7 @@ def activation_ratios(
     graph = ring(base.agents)
     a0 = agents[0]
     b = a0._batch
-    _, jt = make_weighted_jacobian_transpose(a0.policy, a0.theta, b["obs"], b["actions"])
+    jt = network_vjp(a0.policy, a0.theta, b["obs"], b["actions"])
     w = torch.randn(base.agents, b["obs"].shape[0])
 
     def vjp_ms() -> float:
@@ -467,7 +482,7 @@ def scaling(
                 actions = torch.randint(0, 5, (m, n), generator=gen)
                 adv = torch.randn(m, generator=gen)
                 theta = flat_params(policy)
-                _, jt = make_weighted_jacobian_transpose(policy, theta, obs, actions)
+                jt = network_vjp(policy, theta, obs, actions)
                 vjp_s = timed(lambda jt=jt, m=m, n=n: jt(torch.ones(n, m)), 3)
                 learner = MatrpoLearner(
                     0, policy, theta, obs, actions, adv, incident_edges(graph, 0), upd

@@ -111,3 +111,32 @@ def test_linearised_mlp_logits_and_layer_check():
     with pytest.raises(TypeError, match="SELU"):
         LinearisedMLP(policy, theta, obs)
     assert isinstance(FactoredPolicy(2, 1, 2, ()).body[0], torch.nn.Linear)
+
+
+@pytest.mark.parametrize("heads", [None, [1], [2, 0]])
+def test_score_jacobian_products_equal_the_explicit_jacobian_of_its_heads(heads):
+    from agent_node.linearised import LinearisedMLP, ScoreJacobian
+
+    policy, theta, obs, actions = tiny_problem(5, hidden=(6, 5))
+    rows = list(range(N_HEADS)) if heads is None else heads
+    dense = explicit_jacobian(policy, theta, obs, actions)[rows]  # (H, M, D)
+    jac = ScoreJacobian(LinearisedMLP(policy, theta, obs), actions, heads)
+    assert jac.heads == tuple(rows)
+    x = torch.randn_like(theta)
+    w = torch.randn(len(rows), obs.shape[0])
+    assert torch.allclose(jac.jvp(x), dense @ x, atol=1e-12, rtol=1e-10)
+    assert torch.allclose(jac.vjp(w), torch.einsum("hmd,hm->d", dense, w), atol=1e-12)
+
+
+def test_score_jacobian_refuses_bad_heads_and_shapes():
+    from agent_node.linearised import LinearisedMLP, ScoreJacobian
+
+    policy, theta, obs, actions = tiny_problem(6)
+    lin = LinearisedMLP(policy, theta, obs)
+    for heads in ([], [N_HEADS], [-1]):
+        with pytest.raises(ValueError, match="subset"):
+            ScoreJacobian(lin, actions, heads)
+    with pytest.raises(ValueError, match="actions"):
+        ScoreJacobian(lin, actions[:, :1])
+    with pytest.raises(ValueError, match="weights"):
+        ScoreJacobian(lin, actions, [0]).vjp(torch.zeros(N_HEADS, obs.shape[0]))
