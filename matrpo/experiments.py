@@ -360,29 +360,36 @@ def plot(rows: Sequence[dict], out_png: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    methods = sorted({r["method"] for r in rows})
-    for method in methods:
-        mine = [r for r in rows if r["method"] == method]
+    plot_methods(ax, rows, title)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def plot_methods(ax: Any, rows: Sequence[dict], title: str, label_of: Any = None) -> None:
+    """Draw on matplotlib axes `ax`: per method (or per `label_of(row)`) the mean team return
+    over seeds with its 95% Student-t band against environment steps, each seed cut to the
+    shortest; the random policy as a dashed line at its mean."""
+    label_of = label_of or (lambda r: r["method"])
+    for label in sorted({label_of(r) for r in rows}):
+        mine = [r for r in rows if label_of(r) == label]
         seeds = sorted({int(r["seed"]) for r in mine})
         length = min(sum(1 for r in mine if int(r["seed"]) == s) for s in seeds)
         curves = np.array(
             [[float(r["team_return"]) for r in mine if int(r["seed"]) == s][:length] for s in seeds]
         )
         steps = np.array([int(r["env_steps"]) for r in mine if int(r["seed"]) == seeds[0]][:length])
-        if method == "random":
+        if mine[0]["method"] == "random":
             ax.axhline(curves.mean(), color="grey", linestyle="--", label="random policy")
             continue
         mean, half = confidence_band(curves)
-        ax.plot(steps, mean, label=f"{method} ({len(seeds)} seeds)")
+        ax.plot(steps, mean, label=f"{label} ({len(seeds)} seeds)")
         ax.fill_between(steps, mean - half, mean + half, alpha=0.25)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("team return")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
 
 
 RESUME_KEEPS = {"resume", "jobs", "log_level", "checkpoints"}

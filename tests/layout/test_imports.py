@@ -31,7 +31,7 @@ WIRE_OWNER = "bus"
 WIRE_LIBRARIES = ("zenoh", "msgpack")
 # Scripts outside the packages that must not touch the wire either (tests are exempt: they play
 # the hostile client and listen on the bus with raw zenoh on purpose).
-SCRIPT_GLOBS = ("benchmarks/*.py", "results/*.py")
+SCRIPT_GLOBS = ("benchmarks/*.py", "results/**/*.py")
 
 LIBRARY_IMPORTS_APP = "library imports the application"
 GROUND_FLOOR_IMPORTS_UP = "run_contract imports a project package"

@@ -1,0 +1,192 @@
+"""The paper's Fig. 2 and its tables, recomputed from the committed sweeps' returns.csv.
+
+    .venv/bin/python results/fig2/fig2.py          # writes fig2.png and tables.md here
+
+Each setting of Table I is a folder here (`nav3`, `nav6`, `treasure8`, `treasure12`) holding one
+or more `matrpo-experiment` sweeps (`run.sh` starts or resumes them). Only finished runs are
+in a sweep's returns.csv, so only they are drawn and tabled; the runs a manifest plans and has
+not finished are listed, with the iterations of a run in progress where its checkpoints are
+on this machine (`runs/` is not committed).
+
+Per setting: the mean team return over seeds with its 95% Student-t band against environment
+steps, the random policy as a dashed line (one panel each); and a table of the final return
+(per seed the mean of the last 10% of iterations, then mean ± 95% half-width over seeds), the
+share of the random → centralized gap, and whether the MATRPO and independent intervals are
+separated. A run's label is its method, with its sweep's folder name when that is not
+`matrpo` or `baselines` (e.g. a paper-faithful MATRPO row). Below, every run: seeds,
+iterations, final return, wall time and the machine.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from matrpo.experiments import confidence_band, plot_methods
+
+HERE = Path(__file__).resolve().parent
+SETTINGS = {
+    "nav3": "navigation N = 3",
+    "nav6": "navigation N = 6",
+    "treasure8": "treasure collection N = 8 (6 hunters + 2 banks)",
+    "treasure12": "treasure collection N = 12 (9 hunters + 3 banks)",
+}
+PLAIN_SWEEPS = {"matrpo", "baselines"}
+"""sweep folders whose runs are labelled by their method alone."""
+FINAL_FRACTION = 0.1
+
+
+def label(sweep: str, method: str) -> str:
+    return method if sweep in PLAIN_SWEEPS or method == "random" else f"{method} [{sweep}]"
+
+
+def read_setting(folder: Path) -> tuple[list[dict], list[dict]]:
+    """(rows of every finished run, one record per planned run), from each sweep in `folder`.
+
+    The random policy is in every sweep of a setting; its rows must agree (it is
+    deterministic per seed) and are kept once."""
+    rows: list[dict] = []
+    planned: list[dict] = []
+    seen: dict[tuple[str, str], list[float]] = {}
+    for manifest_path in sorted(folder.glob("*/manifest.json")):
+        sweep = manifest_path.parent.name
+        manifest = json.loads(manifest_path.read_text())
+        returns = manifest_path.parent / "returns.csv"
+        finished = list(csv.DictReader(returns.open())) if returns.exists() else []
+        by_run: dict[tuple[str, str], list[dict]] = {}
+        for r in finished:
+            by_run.setdefault((r["method"], r["seed"]), []).append(r)
+        for run in manifest["runs"]:
+            key = (run["method"], str(run["seed"]))
+            mine = sorted(by_run.get(key, []), key=lambda r: int(r["iteration"]))
+            local = manifest_path.parent / "runs" / run["name"] / "rows.jsonl"
+            in_progress = sum(1 for _ in local.open()) if not mine and local.exists() else 0
+            record = {
+                "setting": folder.name,
+                "sweep": sweep,
+                "label": label(sweep, run["method"]),
+                "method": run["method"],
+                "seed": run["seed"],
+                "planned": run["iterations"],
+                "iterations": len(mine),
+                "in_progress": in_progress,
+                "status": run["status"],
+                "machine": manifest.get("machine", "?"),
+                "wall_h": float(mine[-1]["wall_s"]) / 3600 if mine else math.nan,
+                "env_steps": int(mine[-1]["env_steps"]) if mine else 0,
+                "final": final_of(mine) if mine else math.nan,
+            }
+            if run["method"] == "random" and key in seen:
+                returns_here = [float(r["team_return"]) for r in mine]
+                if mine and returns_here != seen[key]:
+                    raise ValueError(f"{folder}: random seed {key[1]} differs between sweeps")
+                continue
+            if run["method"] == "random" and mine:
+                seen[key] = [float(r["team_return"]) for r in mine]
+            planned.append(record)
+            rows += [{**r, "label": record["label"]} for r in mine]
+    return rows, planned
+
+
+def final_of(rows: Sequence[dict]) -> float:
+    """The mean team return over the last 10% of a run's iterations."""
+    first = len(rows) - max(1, round(len(rows) * FINAL_FRACTION))
+    return float(np.mean([float(r["team_return"]) for r in rows[first:]]))
+
+
+def interval(values: Sequence[float]) -> tuple[float, float, int]:
+    """(mean, 95% Student-t half-width, n) over seeds; NaN half-width below two seeds."""
+    if not values:
+        return math.nan, math.nan, 0
+    mean, half = confidence_band(np.array(values)[:, None])
+    return float(mean[0]), (float(half[0]) if len(values) > 1 else math.nan), len(values)
+
+
+def fmt(x: float, digits: int = 1) -> str:
+    return "–" if math.isnan(x) else f"{x:.{digits}f}"
+
+
+def setting_table(planned: Sequence[dict]) -> list[str]:
+    done = [p for p in planned if p["status"] == "done" and p["iterations"] == p["planned"]]
+    finals = {}
+    for lab in sorted({p["label"] for p in planned}):
+        finals[lab] = interval([p["final"] for p in done if p["label"] == lab])
+    rnd, cen = finals.get("random", (math.nan,))[0], finals.get("centralized", (math.nan,))[0]
+    lines = [
+        "| method | seeds done / planned | final team return (± 95%) | gap closed |",
+        "|---|---|---|---|",
+    ]
+    for lab, (mean, half, n) in finals.items():
+        total = sum(1 for p in planned if p["label"] == lab)
+        gap = (mean - rnd) / (cen - rnd) if lab not in ("random", "centralized") else math.nan
+        share = "–" if math.isnan(gap) else f"{gap:.0%}"
+        lines.append(f"| {lab} | {n} / {total} | {fmt(mean)} ± {fmt(half)} | {share} |")
+    mat, ind = finals.get("matrpo"), finals.get("independent")
+    if mat and ind and mat[2] > 1 and ind[2] > 1:
+        apart = mat[0] - mat[1] > ind[0] + ind[1] or mat[0] + mat[1] < ind[0] - ind[1]
+        lines.append("")
+        lines.append(
+            f"MATRPO vs independent: intervals {'separated' if apart else 'overlap'} "
+            f"({fmt(mat[0])} ± {fmt(mat[1])} against {fmt(ind[0])} ± {fmt(ind[1])})."
+        )
+    return lines
+
+
+def run_table(planned: Sequence[dict]) -> list[str]:
+    lines = [
+        "| sweep | method | seed | iterations | env steps | final return | wall h | machine |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for p in planned:
+        done = f"{p['iterations']} / {p['planned']}"
+        if p["in_progress"]:
+            done = f"0 / {p['planned']} ({p['in_progress']} in progress)"
+        lines.append(
+            f"| {p['sweep']} | {p['method']} | {p['seed']} | {done}"
+            f" | {p['env_steps']:,} | {fmt(p['final'])} | {fmt(p['wall_h'], 2)} | {p['machine']} |"
+        )
+    return lines
+
+
+def main() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
+    text = [
+        "# Fig. 2 tables (generated by `results/fig2/fig2.py`; do not edit)",
+        "",
+        "Final team return: per seed the mean over the last 10% of iterations, then mean ± 95%",
+        "Student-t half-width over the finished seeds. Gap closed: (method − random) /",
+        "(centralized − random). Only runs that finished every planned iteration count.",
+    ]
+    for ax, (name, title) in zip(axes.flat, SETTINGS.items(), strict=True):
+        folder = HERE / name
+        rows, planned = read_setting(folder) if folder.is_dir() else ([], [])
+        text += ["", f"## {title}", ""]
+        if not planned:
+            ax.set_title(f"{title}: not run yet")
+            ax.set_axis_off()
+            text.append("Not run yet.")
+            continue
+        if rows:
+            plot_methods(ax, rows, title, label_of=lambda r: r["label"])
+        else:
+            ax.set_title(f"{title}: no run finished yet")
+        text += setting_table(planned) + ["", "Every run:", ""] + run_table(planned)
+    fig.tight_layout()
+    fig.savefig(HERE / "fig2.png", dpi=100)
+    plt.close(fig)
+    (HERE / "tables.md").write_text("\n".join(text) + "\n")
+    print("\n".join(text))
+
+
+if __name__ == "__main__":
+    main()

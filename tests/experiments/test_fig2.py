@@ -1,0 +1,98 @@
+"""results/fig2/fig2.py: the Fig. 2 tables from sweep folders, on a tiny fake sweep."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+FIELDS = ["method", "task", "n_agents", "seed", "iteration", "env_steps", "team_return", "wall_s"]
+
+
+def load_fig2():
+    spec = importlib.util.spec_from_file_location("fig2", ROOT / "results" / "fig2" / "fig2.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def write_sweep(folder: Path, runs: dict[tuple[str, int], list[float] | None], total: int = 10):
+    """A sweep folder: manifest with every run, returns.csv with the finished ones' rows."""
+    folder.mkdir(parents=True)
+    manifest = {"machine": "test machine", "runs": []}
+    rows = []
+    for (method, seed), returns in runs.items():
+        done = returns is not None and len(returns) == total
+        manifest["runs"].append(
+            {
+                "name": f"{method}_seed{seed}",
+                "method": method,
+                "seed": seed,
+                "iterations": total,
+                "status": "done" if done else "pending",
+            }
+        )
+        for k, value in enumerate(returns if done else []):
+            rows.append([method, "navigation", 3, seed, k, 100 * (k + 1), value, 2.0 * (k + 1)])
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with (folder / "returns.csv").open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(FIELDS)
+        writer.writerows(rows)
+
+
+def test_final_returns_gap_and_separation_from_the_sweeps(tmp_path):
+    fig2 = load_fig2()
+    flat = [0.0] * 9
+    write_sweep(
+        tmp_path / "nav3" / "baselines",
+        {
+            ("random", 0): flat + [-100.0],
+            ("random", 1): flat + [-100.0],
+            ("centralized", 0): flat + [0.0],
+            ("centralized", 1): flat + [0.0],
+            ("independent", 0): flat + [-90.0],
+            ("independent", 1): flat + [-92.0],
+        },
+    )
+    write_sweep(
+        tmp_path / "nav3" / "matrpo",
+        {
+            ("random", 0): flat + [-100.0],
+            ("random", 1): flat + [-100.0],
+            ("matrpo", 0): flat + [-10.0],
+            ("matrpo", 1): flat + [-12.0],
+            ("matrpo", 2): None,
+        },
+    )
+    rows, planned = fig2.read_setting(tmp_path / "nav3")
+    # the random policy is kept once although both sweeps have it
+    assert sum(1 for p in planned if p["method"] == "random") == 2
+    final = {(p["method"], p["seed"]): p["final"] for p in planned}
+    assert final[("matrpo", 0)] == -10.0  # the last 10% of 10 iterations is the last one
+    assert math.isnan(final[("matrpo", 2)])
+    table = "\n".join(fig2.setting_table(planned))
+    assert "| matrpo | 2 / 3 | -11.0 ± 12.7 | 89% |" in table  # t(0.975, 1) · 1 = 12.7
+    assert "intervals separated" in table
+    assert {r["label"] for r in rows} == {"random", "centralized", "independent", "matrpo"}
+
+
+def test_random_rows_that_differ_between_sweeps_are_an_error(tmp_path):
+    fig2 = load_fig2()
+    write_sweep(tmp_path / "s" / "a", {("random", 0): [1.0] * 10})
+    write_sweep(tmp_path / "s" / "b", {("random", 0): [2.0] * 10})
+    with pytest.raises(ValueError, match="random seed 0 differs"):
+        fig2.read_setting(tmp_path / "s")
+
+
+def test_a_sweep_other_than_matrpo_or_baselines_labels_its_rows(tmp_path):
+    fig2 = load_fig2()
+    write_sweep(tmp_path / "s" / "matrpo_paper", {("matrpo", 0): [1.0] * 10})
+    rows, planned = fig2.read_setting(tmp_path / "s")
+    assert planned[0]["label"] == "matrpo [matrpo_paper]"
+    assert rows[0]["label"] == "matrpo [matrpo_paper]"
