@@ -219,29 +219,12 @@ def run_random(cfg: RunConfig, run_dir: Path | None = None) -> list[dict]:
 
 
 def random_rows(cfg: RunConfig) -> list[dict]:
-    from env_server import BatchedEnv
+    from env_server.random_policy import random_team_returns
 
-    env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs())
-    rng = np.random.default_rng(cfg.seed)
-    rows, start = [], time.perf_counter()
-    for k in range(cfg.iterations):
-        env.reset(seed=cfg.reset_seed(k))
-        totals = np.zeros(cfg.episodes)
-        for _ in range(cfg.steps):
-            actions = rng.integers(0, 5, size=(cfg.episodes, env.n_agents))
-            totals += env.step(actions).rewards.sum(1)
-        rows.append(
-            row(
-                cfg,
-                RANDOM,
-                k,
-                cfg.samples * (k + 1),
-                float(totals.mean()),
-                time.perf_counter() - start,
-            )
-        )
-    env.close()
-    return rows
+    return [
+        row(cfg, RANDOM, k, cfg.samples * (k + 1), team, wall)
+        for k, (team, wall) in enumerate(random_team_returns(cfg))
+    ]
 
 
 def run_job(job: tuple[int, str, RunConfig, Path]) -> tuple[int, list[dict] | None, str | None]:

@@ -72,7 +72,14 @@ from run_contract.config import (
     with_overrides,
 )
 from run_contract.plumbing import LOG_FORMAT, ExitCode, on_stop_signals, signal_exit_code
-from run_contract.rundir import open_private, private_dir, resume_point, truncate_jsonl
+from run_contract.rundir import (
+    PUBLIC_FILE,
+    atomic_write,
+    open_private,
+    private_dir,
+    resume_point,
+    truncate_jsonl,
+)
 
 log = logging.getLogger("matrpo.launcher")
 
@@ -689,13 +696,59 @@ def launch(cfg: RunConfig, args: argparse.Namespace) -> int:
         stop_children(children, args.grace_s)
         if router is not None:
             stop_children([router], args.grace_s)
-    out = plot_learning_curve(returns, run_dir / "learning_curve.png", title=cfg.run_id)
+    out = plot_learning_curve(
+        returns,
+        run_dir / "learning_curve.png",
+        title=cfg.run_id,
+        random_returns=random_reference(cfg, run_dir),
+        metrics=learner_metrics(cfg, run_dir),
+        max_kl=cfg.update.max_kl,
+    )
     rows = read_returns(returns)
     last = rows[-1]["team_return"] if rows else float("nan")
     log.info("run complete: %d iterations, last team return %.4f, %s", len(rows), last, out)
     tqdm.write(f"matrpo-run: done: {len(rows)} iterations, last team return {last:.4f} | "
                f"learning curve {out} | logs {run_dir / 'logs'}", file=sys.stdout)  # fmt: skip
     return ExitCode.OK
+
+
+RANDOM_FILE = "random_returns.json"
+"""the random policy's team return per iteration, computed once per run (task, size, seed)."""
+
+
+def random_reference(cfg: RunConfig, run_dir: Path) -> list[float]:
+    """The uniform-random policy's team return per iteration of ``cfg`` (the plot's reference
+    line), from ``run_dir/random_returns.json`` when it was computed for the same task, size
+    and seed, else computed now (about 0.02 s per 10k steps) and stored there."""
+    from env_server.random_policy import random_team_returns
+
+    key = {
+        "task": cfg.task,
+        "env": cfg.env_kwargs(),
+        "backend": cfg.env_backend,
+        "seed": cfg.seed,
+        "episodes": cfg.episodes,
+        "steps": cfg.steps,
+        "iterations": cfg.iterations,
+    }
+    path = run_dir / RANDOM_FILE
+    with contextlib.suppress(OSError, ValueError, KeyError):
+        stored = json.loads(path.read_text())
+        if stored["key"] == key:
+            return [float(v) for v in stored["team_return"]]
+    returns = [team for team, _ in random_team_returns(cfg)]
+    atomic_write(path, json.dumps({"key": key, "team_return": returns}).encode(), mode=PUBLIC_FILE)
+    return returns
+
+
+def learner_metrics(cfg: RunConfig, run_dir: Path) -> dict[str, list[dict]]:
+    """Each learner's metrics.jsonl rows that this host has (a learner elsewhere: none)."""
+    out = {}
+    for name in cfg.learner_names():
+        path = run_dir / name / "metrics.jsonl"
+        with contextlib.suppress(OSError):
+            out[name] = read_returns(path)
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:

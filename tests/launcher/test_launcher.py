@@ -169,6 +169,12 @@ def test_run_completes_and_leaves_the_run_directory(tmp_path):
     ]
     assert [r["env_steps"] for r in rows] == [24, 48]
     assert (run_dir / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the plot's random reference: computed once for this task, size and seed, and stored
+    from env_server.random_policy import random_team_returns
+
+    stored = json.loads((run_dir / "random_returns.json").read_text())
+    assert stored["team_return"] == [team for team, _ in random_team_returns(cfg)]
+    assert len(stored["team_return"]) == 2
     for name in ("router", "env_server", "agent_0", "agent_1", "agent_2"):
         assert (run_dir / "logs" / f"{name}.log").exists(), name
     assert "iterations" in err  # the progress bar

@@ -1,0 +1,37 @@
+"""The uniform-random joint policy's team return: the reference line of every learning curve."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from env_server.batched import BatchedEnv
+from run_contract.config import RunConfig
+
+
+def random_team_returns(cfg: RunConfig) -> list[tuple[float, float]]:
+    """Per iteration of `cfg`: (mean team return over its B episodes, seconds since the start).
+
+    Every agent draws its action uniformly from its own action set, from one generator seeded
+    by the run seed; the env is reset at every iteration with the run's reset seeds, as the
+    learners' rollouts are, so the result is deterministic per task, size and seed.
+    """
+    env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs())
+    rng = np.random.default_rng(cfg.seed)
+    counts = np.array(env.n_actions)
+    out, start = [], time.perf_counter()
+    try:
+        for k in range(cfg.iterations):
+            env.reset(seed=cfg.reset_seed(k))
+            totals = np.zeros(cfg.episodes)
+            for _ in range(cfg.steps):
+                if (counts == counts[0]).all():  # one draw for all: the stream of earlier runs
+                    actions = rng.integers(0, counts[0], size=(cfg.episodes, env.n_agents))
+                else:
+                    actions = rng.integers(0, counts, size=(cfg.episodes, env.n_agents))
+                totals += env.step(actions).rewards.sum(1)
+            out.append((float(totals.mean()), time.perf_counter() - start))
+    finally:
+        env.close()
+    return out
