@@ -8,18 +8,24 @@ Public interface:
 * :class:`BatchedEnv` -- B copies stepped in lockstep (``backend="vector"`` or ``"mpe2"``),
   returning :class:`StepResult`.
 * :func:`save_png`, :func:`save_gif` -- write frames from :meth:`BatchedEnv.render_rgb`.
+* PettingZoo >= 1.28: both tasks are in its registry on import (:data:`TASK_IDS`),
+  ``pettingzoo.make("parallel", "matrpo/Navigation-v0", n_agents=3)``.
 
 See ``docs/environments.md`` for observation layouts, sizes and reward definitions.
 """
 
 from env_server.batched import BACKENDS, BatchedEnv, StepResult, copy_seed
 from env_server.factory import TASKS, make_aec_env, make_env, make_raw_env
+from env_server.registry import TASK_IDS, register_tasks
 from env_server.render import save_gif, save_png
 from run_contract.sizes import navigation_obs_dim, treasure_obs_dims
+
+register_tasks()
 
 __all__ = [
     "BACKENDS",
     "TASKS",
+    "TASK_IDS",
     "BatchedEnv",
     "StepResult",
     "copy_seed",
@@ -27,6 +33,7 @@ __all__ = [
     "make_env",
     "make_raw_env",
     "navigation_obs_dim",
+    "register_tasks",
     "save_gif",
     "save_png",
     "treasure_obs_dims",
