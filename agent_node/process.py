@@ -66,6 +66,7 @@ from run_contract.plumbing import (
     setup_logging,
 )
 from run_contract.roles import CENTRAL, Mode
+from run_contract.tensorboard import ScalarWriter
 from topology import build, incident_edges, other_end, rounds_of, schedule
 
 POLL_S = 0.05
@@ -445,15 +446,24 @@ class AgentProcess:
         self.agent = agent
         self.setup()
         metrics_path = self.out_dir / "metrics.jsonl"
-        with rundir.open_private(metrics_path, "a") as out:
-            for k in range(agent.iteration, self.cfg.iterations):
-                metrics = self.iteration(k)
-                # the line first, then the checkpoint: a kill in between leaves a line that a
-                # resume from this checkpoint's predecessor removes, never a missing line
-                out.write(json.dumps(metrics) + "\n")
-                out.flush()
-                self.checkpoint()
-                self.log.info("iteration %d done: kl %.5f", k, metrics.get("trpo/kl", 0.0))
+        tb = (
+            ScalarWriter(self.run_dir, self.name, agent.iteration) if self.cfg.tensorboard else None
+        )
+        try:
+            with rundir.open_private(metrics_path, "a") as out:
+                for k in range(agent.iteration, self.cfg.iterations):
+                    metrics = self.iteration(k)
+                    # the line first, then the checkpoint: a kill in between leaves a line that
+                    # a resume from this checkpoint's predecessor removes, never a missing line
+                    out.write(json.dumps(metrics) + "\n")
+                    out.flush()
+                    self.checkpoint()
+                    if tb is not None:
+                        tb.write(k, metrics)
+                    self.log.info("iteration %d done: kl %.5f", k, metrics.get("trpo/kl", 0.0))
+        finally:
+            if tb is not None:
+                tb.close()
 
     def checkpoint(self) -> None:
         """Save the state after this iteration (atomically) as checkpoints/iteration_<k>.pt,

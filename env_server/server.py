@@ -59,10 +59,13 @@ from run_contract.plumbing import (
 )
 from run_contract.roles import agent_name
 from run_contract.rundir import open_private, private_dir, truncate_jsonl
+from run_contract.tensorboard import ScalarWriter
 
 log = logging.getLogger("env_server")
 
 SOURCE = "env"
+PROCESS = "env_server"
+"""the process's folder, log and TensorBoard name."""
 """``source`` of the control messages this process publishes."""
 POLL_S = 0.1
 """Longest uninterrupted wait: every blocking wait is sliced so signals act promptly."""
@@ -145,7 +148,7 @@ class EnvServer:
         self.stop = stop
         # one counter with the bus's own (queue overflows), so the drop counts have them all
         self.drops = DropCounter("env_server") if drops is None else drops
-        self.out_dir = run_dir / "env_server"
+        self.run_dir, self.out_dir = run_dir, run_dir / PROCESS
         # chunk c holds copies c·B/C .. (c+1)·B/C − 1 of the one batch, with their own seeds
         self.envs = [
             BatchedEnv(
@@ -398,13 +401,27 @@ class EnvServer:
         truncate_jsonl(path, self.first)
         # a resumed run's wall_s continues from the last recorded line
         self.t0 = time.monotonic() - self._recorded_wall_s(path)
-        with open_private(path, "a", encoding="utf-8") as out:
-            for k in range(self.first, self.cfg.iterations):
-                self.iteration(k, out)
-                line = self.last_line
-                self.bus.put(ctl_key(self.run, "done"), CtlMsg.done(k, SOURCE).encode())
-                log.info("iteration %d: team_return %.4f, env_steps %d, drops %d",
-                         k, line["team_return"], line["env_steps"], self.drops.total)  # fmt: skip
+        # the team's return only: each agent's own return stays in its own (private) scalars
+        tb = ScalarWriter(self.run_dir, PROCESS, self.first) if self.cfg.tensorboard else None
+        try:
+            with open_private(path, "a", encoding="utf-8") as out:
+                for k in range(self.first, self.cfg.iterations):
+                    self.iteration(k, out)
+                    line = self.last_line
+                    self.bus.put(ctl_key(self.run, "done"), CtlMsg.done(k, SOURCE).encode())
+                    if tb is not None:
+                        team = {"rollout/team_return": line["team_return"]}
+                        tb.write(k, {**team, "env/drops": float(self.drops.total)})
+                    log.info(
+                        "iteration %d: team_return %.4f, env_steps %d, drops %d",
+                        k,
+                        line["team_return"],
+                        line["env_steps"],
+                        self.drops.total,
+                    )
+        finally:
+            if tb is not None:
+                tb.close()
 
     def linger(self) -> None:
         """Wait (at most LINGER_S) until the peers have left, so the last messages drain."""

@@ -60,6 +60,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 from bus.access import CREDENTIALS_ENV, credentials_file
 from matrpo.access import write_run_access
 from matrpo.plots import plot_learning_curve, read_returns
+from run_contract import tensorboard
 from run_contract.config import (
     BACKENDS,
     MODES,
@@ -209,6 +210,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "each process's private folder <run-dir>/<name>/, and exit (start the "
                    "processes yourself, e.g. docker-compose)")  # fmt: skip
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--tensorboard", action="store_const", const=True, default=None,
+                   help="every process also writes its metrics as TensorBoard scalars under "
+                   "<run-dir>/tb/<process>/ (needs the tensorboard extra; "
+                   f"default: {'on' if d.tensorboard else 'off'})")  # fmt: skip
     g.add_argument("-v", "--verbose", action="store_true", help="print every log line of the "
                    "launcher on the terminal too, not only warnings and errors")  # fmt: skip
     return p
@@ -237,8 +242,15 @@ TOP_FLAGS = {
     "step_timeout_s": "step_timeout_s",
     "link_timeout_s": "link_timeout_s",
     "start_timeout_s": "start_timeout_s",
+    "tensorboard": "tensorboard",
 }
-RESUMABLE_CHANGES = {"iterations", "step_timeout_s", "link_timeout_s", "start_timeout_s"}
+RESUMABLE_CHANGES = {
+    "iterations",
+    "step_timeout_s",
+    "link_timeout_s",
+    "start_timeout_s",
+    "tensorboard",
+}
 """RunConfig fields a resumed run may change: the others define what is computed."""
 UPDATE_FLAGS = {
     "admm_activations": "admm_activations",
@@ -273,6 +285,11 @@ def build_config(args: argparse.Namespace) -> RunConfig:
         )
         if changed:
             raise ValueError(f"--resume cannot change {', '.join(changed)} of {saved}")
+    if cfg.tensorboard:
+        try:
+            tensorboard.check_available()
+        except RuntimeError as exc:
+            raise ValueError(str(exc)) from None
     return cfg
 
 

@@ -95,6 +95,9 @@ class RunConfig:
     """network sizes."""
     torch_threads: int = 1
     """torch intra-op threads per process (N processes share the machine's cores)."""
+    tensorboard: bool = False
+    """every process also writes its metrics as TensorBoard scalars under <run-dir>/tb/<process>/
+    (run_contract/tensorboard.py; needs the tensorboard extra)."""
     step_timeout_s: float = 60.0
     """how long the env server waits for all actions of one step (see step_budget_s; agents
     wait for an observation a little longer than the env server waits for the step before)."""

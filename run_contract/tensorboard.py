@@ -1,0 +1,60 @@
+"""Each process's metrics as TensorBoard scalars (`RunConfig.tensorboard`, `--tensorboard`).
+
+A process writes its own event files under ``<run-dir>/tb/<process>/`` (0700, like its own
+folder: an agent's scalars include its own return), with the documented metric names as tags
+(docs/metrics.md) and the iteration as the step, so ``tensorboard --logdir <run-dir>/tb`` shows
+every process side by side. A resumed process purges the events from its first iteration on,
+so a re-done iteration is drawn once. Needs the optional ``tensorboard`` extra.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from run_contract.rundir import private_dir
+
+TB_DIR = "tb"
+"""the run directory's folder of event files, one subfolder per process."""
+MISSING = (
+    "--tensorboard needs the tensorboard package: pip install 'matrpo-bus[tensorboard]' "
+    "(or pip install tensorboard)"
+)
+
+
+def check_available() -> None:
+    """Raise RuntimeError with the install hint when the tensorboard package is missing."""
+    if importlib.util.find_spec("tensorboard") is None:
+        raise RuntimeError(MISSING)
+
+
+class ScalarWriter:
+    """One process's scalars: ``write(step, metrics)`` adds every finite number of `metrics`.
+
+    Args:
+        run_dir: the run directory.
+        process: the process's name (``env_server``, ``agent_<q>``, ``central``).
+        first_step: the first iteration this process runs (> 0 on resume: later events of an
+            earlier attempt are purged).
+    """
+
+    def __init__(self, run_dir: Path, process: str, first_step: int = 0) -> None:
+        check_available()
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.path = private_dir(Path(run_dir) / TB_DIR / process)
+        self._writer = SummaryWriter(str(self.path), purge_step=first_step or None)
+
+    def write(self, step: int, metrics: Mapping[str, Any]) -> None:
+        for name, value in metrics.items():
+            if name == "iteration" or isinstance(value, bool):
+                continue
+            if isinstance(value, int | float) and math.isfinite(value):
+                self._writer.add_scalar(name, float(value), step)
+        self._writer.flush()
+
+    def close(self) -> None:
+        self._writer.close()

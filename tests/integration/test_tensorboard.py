@@ -1,0 +1,75 @@
+"""--tensorboard over the real processes: each process's own scalars under <run-dir>/tb/<process>/,
+private folders, the team's return only at the env server, and a resume that draws no step twice."""
+
+from __future__ import annotations
+
+import json
+import stat
+
+import pytest
+
+from .cluster import launch, processes_mentioning, run_to_end
+
+event_accumulator = pytest.importorskip(
+    "tensorboard.backend.event_processing.event_accumulator", reason="the tensorboard extra"
+)
+TINY = ["--episodes", "3", "--steps", "10", "--seed", "2", "--admm-activations", "4"]
+
+
+def scalars(folder) -> dict[str, list[tuple[int, float]]]:
+    acc = event_accumulator.EventAccumulator(str(folder))
+    acc.Reload()
+    return {tag: [(s.step, s.value) for s in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def test_each_process_writes_its_own_scalars_and_a_resume_purges_redone_steps(tmp_path):
+    run_dir = tmp_path / "tb-run"
+    code, out = run_to_end(launch(run_dir, "--iterations", "2", *TINY, "--tensorboard"))
+    assert code == 0, out
+    tb = run_dir / "tb"
+    assert sorted(p.name for p in tb.iterdir()) == ["agent_0", "agent_1", "agent_2", "env_server"]
+    for folder in tb.iterdir():
+        assert stat.S_IMODE(folder.stat().st_mode) == 0o700, folder
+    env = scalars(tb / "env_server")
+    assert sorted(env) == ["env/drops", "rollout/team_return"]  # no agent's own return
+    returns = [json.loads(x) for x in (run_dir / "env_server" / "returns.jsonl").open()]
+    assert [s for s, _ in env["rollout/team_return"]] == [0, 1]
+    for (_, value), line in zip(env["rollout/team_return"], returns, strict=True):
+        assert value == pytest.approx(line["team_return"], rel=1e-6)
+    metrics = [json.loads(x) for x in (run_dir / "agent_1" / "metrics.jsonl").open()]
+    agent = scalars(tb / "agent_1")
+    for name in ("admm/residual_last", "trpo/kl", "rollout/own_return", "time/update_s"):
+        assert [v for _, v in agent[name]] == pytest.approx([m[name] for m in metrics], rel=1e-6)
+    # resume to 3 iterations: iteration 2 is new, 0 and 1 are not drawn twice
+    code, out = run_to_end(launch(run_dir, "--resume", "--iterations", "3"))
+    assert code == 0, out
+    agent = scalars(tb / "agent_1")
+    assert [s for s, _ in agent["trpo/kl"]] == [0, 1, 2]
+    assert [s for s, _ in scalars(tb / "env_server")["rollout/team_return"]] == [0, 1, 2]
+    assert processes_mentioning(str(run_dir)) == []
+
+
+def test_tensorboard_without_the_package_is_a_clear_error(tmp_path, monkeypatch):
+    from matrpo import launcher
+    from run_contract import tensorboard
+
+    monkeypatch.setattr(tensorboard.importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(SystemExit) as exc:
+        launcher.main(["--run-dir", str(tmp_path / "r"), "--tensorboard"])
+    assert exc.value.code == 2
+
+
+def test_a_writer_that_starts_again_at_step_k_hides_the_earlier_attempt_from_k_on(tmp_path):
+    from run_contract.tensorboard import ScalarWriter
+
+    first = ScalarWriter(tmp_path, "agent_0")
+    for k in range(4):
+        first.write(k, {"trpo/kl": float(k), "iteration": float(k), "flag": True})
+    first.close()
+    again = ScalarWriter(tmp_path, "agent_0", first_step=2)
+    for k in (2, 3):
+        again.write(k, {"trpo/kl": 10.0 + k, "bad": float("nan")})
+    again.close()
+    got = scalars(tmp_path / "tb" / "agent_0")
+    assert sorted(got) == ["trpo/kl"]  # no iteration, bool or non-finite scalars
+    assert got["trpo/kl"] == [(0, 0.0), (1, 1.0), (2, 12.0), (3, 13.0)]
