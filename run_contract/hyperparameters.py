@@ -43,7 +43,10 @@ class UpdateConfig:
     admm_activations: int = 100
     """K: ADMM rounds per policy iteration (the paper's 'ADMM iter.')."""
     cg_iters: int = 10
-    """conjugate-gradient iterations per solve (an upper bound)."""
+    """conjugate-gradient iterations per solve (an upper bound) of the TRPO baselines' step."""
+    primal_cg_iters: int = 10
+    """conjugate-gradient iterations (an upper bound, after the recycled start) per solve of an
+    ADMM primal step; 'exact' solves several per step."""
     cg_tol: float = 0.02
     """stop CG once the relative residual is below this (warm-started solves often need 2–4
     iterations; measured: 0.02 instead of 1e-10 left the end-of-ADMM residual and KL unchanged
@@ -116,6 +119,7 @@ class UpdateConfig:
             "beta": self.beta > 0,
             "admm_activations": self.admm_activations >= 0,
             "cg_iters": self.cg_iters >= 1,
+            "primal_cg_iters": self.primal_cg_iters >= 1,
             "cg_recycle": self.cg_recycle >= 0,
             "cg_damping": self.cg_damping >= 0,
             "fisher_stride": self.fisher_stride >= 1,

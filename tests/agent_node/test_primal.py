@@ -204,7 +204,7 @@ def test_learner_primal_step_solves_problem_28(primal, other_heads, max_kl):
         primal=primal,
         other_heads=other_heads,
         guard=False,
-        cg_iters=400,
+        primal_cg_iters=400,
         cg_tol=1e-13,
         cg_damping=0.05,
         gn_damping=0.02,
