@@ -537,9 +537,13 @@ def serve(argv: list[str] | None, role: Mode | None) -> int:
         log.info("resumed from %s at iteration %d", checkpoint, agent.iteration)
     rundir.prepare_learner_dir(out_dir, start)
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
-    auth = credentials_from_env()
     drops = DropCounter(name)
-    bus = Bus.client(args.connect, name=name, drops=drops, **auth)
+    try:
+        auth = credentials_from_env()
+        bus = Bus.client(args.connect, name=name, drops=drops, **auth)
+    except ValueError as err:  # a bad credentials file, a tls/ endpoint without its CA
+        log.error("cannot connect to %s: %s", args.connect, err)
+        return ExitCode.FAILURE
     with bus.open(retry_s=cfg.start_timeout_s):
         proc = AgentProcess(cfg, args.run_dir, bus, agent_id, drops=drops)
         try:

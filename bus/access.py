@@ -73,6 +73,8 @@ CREDENTIALS_ENV = "MATRPO_CREDENTIALS"
 """Environment variable with the path of a process's credentials file (never the password)."""
 PASSWORDS_FILE = "passwords.txt"
 """The router's dictionary file in a credentials directory: one ``user:password`` a line."""
+ROOT_CA_KEY = "root_ca_certificate"
+"""Key of a credentials file naming the run's CA certificate (for ``tls/`` endpoints)."""
 ROUTER_ACCESS_FILE = "router_access.json5"
 """The embedded router's ``transport/auth`` + ``access_control`` sections (no secrets)."""
 ENV_USER = "env_server"
@@ -263,20 +265,33 @@ def _write_private(path: Path, text: str) -> None:
         os.close(fd)
 
 
-def write_user_credentials(directory: Path, user: str, password: str) -> Path:
-    """Write ``directory/<user>.json`` (directory 0700, file 0600); return its path."""
+def write_user_credentials(
+    directory: Path, user: str, password: str, root_ca: str | None = None
+) -> Path:
+    """Write ``directory/<user>.json`` (directory 0700, file 0600); return its path.
+
+    ``root_ca``: the path of the run's CA certificate (for ``tls/`` endpoints), best relative
+    to ``directory`` (e.g. ``ca.pem`` next to the file): :func:`load_credentials` resolves it
+    against the file's directory, so the directory can be copied or mounted anywhere.
+    """
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
     path = credentials_file(directory, user)
-    _write_private(path, json.dumps({"user": user, "password": password}) + "\n")
+    data = {"user": user, "password": password}
+    if root_ca is not None:
+        data[ROOT_CA_KEY] = str(root_ca)
+    _write_private(path, json.dumps(data) + "\n")
     return path
 
 
-def write_credentials(directory: Path, credentials: Mapping[str, str]) -> Path:
+def write_credentials(
+    directory: Path, credentials: Mapping[str, str], root_ca: str | None = None
+) -> Path:
     """Write the router's dictionary file and one ``<user>.json`` per user into ``directory``
-    (mode 0700; files 0600); return the dictionary file's path."""
+    (mode 0700; files 0600; ``root_ca`` as in :func:`write_user_credentials`); return the
+    dictionary file's path."""
     for user, password in credentials.items():
-        write_user_credentials(directory, user, password)
+        write_user_credentials(directory, user, password, root_ca)
     return write_dictionary(directory, credentials)
 
 
@@ -296,13 +311,26 @@ def credentials_file(directory: Path, user: str) -> Path:
 
 
 def load_credentials(path: str | Path) -> dict[str, str]:
-    """``{"user": ..., "password": ...}`` from a credentials file (for ``Bus.client``)."""
-    data = json.loads(Path(path).read_text())
+    """``{"user": ..., "password": ...}`` from a credentials file (for ``Bus.client``), with
+    ``"root_ca"`` (an absolute path) if the file names the run's CA certificate."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"cannot read credentials file {path}: {exc.strerror or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not JSON ({exc})") from None
     if not isinstance(data, dict) or not all(
         isinstance(data.get(k), str) and data.get(k) for k in ("user", "password")
     ):
         raise ValueError(f"{path}: expected a JSON object with 'user' and 'password' strings")
-    return {"user": data["user"], "password": data["password"]}
+    out = {"user": data["user"], "password": data["password"]}
+    ca = data.get(ROOT_CA_KEY)
+    if ca is not None:
+        if not isinstance(ca, str) or not ca:
+            raise ValueError(f"{path}: {ROOT_CA_KEY!r} must be a path")
+        out["root_ca"] = str((path.parent / ca).resolve())  # relative: next to the file
+    return out
 
 
 def credentials_from_env() -> dict[str, str]:

@@ -6,6 +6,11 @@ Both turn multicast scouting off: processes find each other only through explici
 Both cap the size of a message they accept (:data:`ZENOH_MAX_MESSAGE_SIZE`, zenoh's
 ``transport/link/rx/max_message_size``, default 1 GiB): a larger message is dropped by the
 receiving transport (router or client) after at most that many bytes were buffered.
+
+TLS (``tls/`` endpoints, :mod:`bus.tls`): a client of a ``tls/`` endpoint must be given the
+run's CA certificate (``root_ca``) and verifies the router's certificate and name against it;
+a client without one is refused here, never connected without verification. A router
+listening on ``tls/`` needs its key and certificate (:func:`router_tls`).
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ import os
 from pathlib import Path
 
 import zenoh
+
+from bus.tls import check_pem_certificate, is_tls
 
 log = logging.getLogger("bus")
 
@@ -115,12 +122,43 @@ def router_config(
     if file is None:
         if listen is None:
             raise ValueError("a router needs a listen endpoint or a config file")
-        return zenoh.Config.from_json5(json.dumps(cfg))
-    conf = zenoh.Config.from_file(str(file))
-    # insert leaf by leaf so the file's other settings under the same sections survive
-    for key, value in _leaves(cfg):
-        conf.insert_json5(key, json.dumps(value))
+        conf = zenoh.Config.from_json5(json.dumps(cfg))
+    else:
+        conf = zenoh.Config.from_file(str(file))
+        # insert leaf by leaf so the file's other settings under the same sections survive
+        for key, value in _leaves(cfg):
+            conf.insert_json5(key, json.dumps(value))
+    _check_router_tls(conf, file)
     return conf
+
+
+def router_tls(private_key: str | Path, certificate: str | Path) -> dict:
+    """The router's ``transport`` section for ``tls/`` listen endpoints: its private key and
+    certificate (PEM files, e.g. :func:`bus.tls.write_router_files`'s)."""
+    return {
+        "link": {
+            "tls": {"listen_private_key": str(private_key), "listen_certificate": str(certificate)}
+        }
+    }
+
+
+def _check_router_tls(conf: zenoh.Config, file: str | Path | None) -> None:
+    """A router listening on ``tls/`` has a key and a certificate (zenoh would only say it
+    cannot open the endpoint)."""
+    endpoints = json.loads(conf.get_json("listen/endpoints")) or []
+    if isinstance(endpoints, dict):  # per-mode endpoints: {"router": [...], ...}
+        endpoints = endpoints.get("router") or []
+    tls_endpoints = [e for e in endpoints if is_tls(e)]
+    if not tls_endpoints:
+        return
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    where = f" in {file}" if file is not None else ""
+    missing = [k for k in ("listen_private_key", "listen_certificate") if not tls.get(k)]
+    if missing:
+        raise ValueError(
+            f"the router listens on {', '.join(tls_endpoints)} but has no "
+            f"transport/link/tls/{' or '.join(missing)}{where} (matrpo-access --tls writes them)"
+        )
 
 
 def _leaves(tree: dict, prefix: str = "") -> list[tuple[str, object]]:
@@ -140,16 +178,37 @@ def client_config(
     *,
     user: str | None = None,
     password: str | None = None,
+    root_ca: str | Path | None = None,
     max_message_size: int = ZENOH_MAX_MESSAGE_SIZE,
 ) -> zenoh.Config:
     """A client-mode config that connects to the router at ``connect``; scouting off; the
     message-size cap (:func:`transport_limits`, also behind a router that has none).
 
     ``user``/``password`` set user/password authentication for routers that require it.
+    ``root_ca`` (a PEM file: the run's CA certificate) is required for a ``tls/`` endpoint and
+    refused for any other: the client trusts only that CA and checks that the router's
+    certificate names the endpoint's host (``verify_name_on_connect``).
     """
+    _check_endpoint(connect)
     cfg = _base("client")
-    cfg["connect"] = {"endpoints": [_check_endpoint(connect)]}
+    cfg["connect"] = {"endpoints": [connect]}
     cfg["transport"] = transport_limits(max_message_size)
+    if is_tls(connect):
+        if root_ca is None:
+            raise ValueError(
+                f"endpoint {connect} is TLS but no CA certificate was given to verify the "
+                "router (root_ca_certificate in the credentials file: matrpo-access --tls)"
+            )
+        ca = check_pem_certificate(root_ca).resolve()
+        cfg["transport"]["link"]["tls"] = {
+            "root_ca_certificate": str(ca),
+            "verify_name_on_connect": True,
+        }
+    elif root_ca is not None:
+        raise ValueError(
+            f"a CA certificate ({root_ca}) was given but endpoint {connect} is not TLS: "
+            "connect to the router's tls/ endpoint"
+        )
     _auth(cfg, user, password)
     return zenoh.Config.from_json5(json.dumps(cfg))
 

@@ -11,7 +11,9 @@ same command line and the same mounted JSON5 file run either router (tests/deplo
 zenoh JSON5 config (e.g. the launcher's ``router_access.json5`` or a ``zenohd.json5`` written
 by ``matrpo-access``): clients must then authenticate and only reach the keys granted to them.
 A ``--config FILE`` with those sections (``matrpo-access``'s ``zenohd.json5``, as
-docker-compose.yml gives zenohd) enforces them just the same.
+docker-compose.yml gives zenohd) enforces them just the same. A ``tls/`` listen endpoint needs
+the router's key and certificate in ``transport/link/tls`` of either file (``matrpo-access
+--tls``); without them the router refuses to start, with an error naming the keys.
 
 Whatever the config file says, the router drops any message larger than
 ``bus.config.ZENOH_MAX_MESSAGE_SIZE`` (as every client of ``bus.config`` does), and zenoh's own
@@ -100,15 +102,20 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def access_extra(path: str) -> dict:
-    """The ``transport/auth/usrpwd`` and ``access_control`` sections of the config at ``path``
-    (parsed and validated by zenoh itself, so JSON5 with comments works)."""
+    """The ``transport/auth/usrpwd``, ``transport/link/tls`` (the router's TLS key and
+    certificate) and ``access_control`` sections of the config at ``path`` (parsed and
+    validated by zenoh itself, so JSON5 with comments works)."""
     cfg = zenoh.Config.from_file(path)
-    usrpwd = {
-        k: v for k, v in json.loads(cfg.get_json("transport/auth/usrpwd")).items() if v is not None
-    }
+
+    def section(key: str) -> dict:
+        return {k: v for k, v in json.loads(cfg.get_json(key)).items() if v is not None}
+
     extra: dict = {"access_control": json.loads(cfg.get_json("access_control"))}
+    usrpwd, tls = section("transport/auth/usrpwd"), section("transport/link/tls")
     if usrpwd:
-        extra["transport"] = {"auth": {"usrpwd": usrpwd}}
+        extra.setdefault("transport", {})["auth"] = {"usrpwd": usrpwd}
+    if tls:
+        extra.setdefault("transport", {})["link"] = {"tls": tls}
     return extra
 
 
@@ -133,7 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return ExitCode.FAILURE
     if enforced:
         acl = enforced["access_control"]
-        auth = "on" if "transport" in enforced else "off"
+        auth = "on" if "auth" in enforced.get("transport", {}) else "off"
         log.info("access control %s (default %s, %d rules); authentication %s",
                  "on" if acl.get("enabled") else "off", acl.get("default_permission"),
                  len(acl.get("rules") or []), auth)  # fmt: skip

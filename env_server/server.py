@@ -481,7 +481,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     log.info("resolved config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
     drops = DropCounter("env_server")
-    bus = Bus.client(args.connect, name="env_server", drops=drops, **credentials_from_env())
+    try:
+        bus = Bus.client(args.connect, name="env_server", drops=drops, **credentials_from_env())
+    except ValueError as exc:  # a bad credentials file, a tls/ endpoint without its CA
+        log.error("cannot connect to %s: %s", args.connect, exc)
+        return ExitCode.FAILURE
     try:
         bus.open(retry_s=min(10.0, cfg.start_timeout_s))
     except Exception as exc:
