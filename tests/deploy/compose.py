@@ -7,7 +7,8 @@ service into one process:
 - the ``eclipse/zenoh`` router becomes the Python router ``python -m bus.router`` with the very
   same arguments (it accepts zenohd's ``--config``, ``--listen`` and ``--no-multicast-scouting``);
 - a service built from ./Dockerfile runs its command with ``python`` = this interpreter;
-- ``tcp/<service>:<port>`` and ``tcp/0.0.0.0:<port>`` endpoints go to the address the test
+- ``tcp/<service>:<port>`` and ``tcp/0.0.0.0:<port>`` endpoints (``tls/`` alike, the protocol
+  kept) go to the address the test
   runs that service at (127.0.0.1 or a network namespace's) and a port the test picks; a client
   endpoint naming a service or a port nobody listens on is an error, as are published ports
   that no listener has;
@@ -56,7 +57,7 @@ ROUTER_IMAGE = "eclipse/zenoh"
 
 NAME = r"[A-Za-z_][A-Za-z0-9_]*"
 VARIABLE = re.compile(r"\$(?:\$|\{(?P<braced>[^}]*)\}|(?P<plain>" + NAME + "))")
-ENDPOINT = re.compile(r"tcp/(?P<host>\[[^\]]*\]|[^:/]+):(?P<port>\d+)")
+ENDPOINT = re.compile(r"(?P<proto>tcp|tls)/(?P<host>\[[^\]]*\]|[^:/]+):(?P<port>\d+)")
 WILDCARD_HOSTS = ("0.0.0.0", "[::]")
 
 
@@ -319,15 +320,16 @@ def plan(
             m = ENDPOINT.fullmatch(arg)
             if m:
                 host, port = m["host"], int(m["port"])
+                proto = m["proto"]
                 if host in WILDCARD_HOSTS:
-                    arg = f"tcp/{host_of(name)}:{port_of(name, port)}"
+                    arg = f"{proto}/{host_of(name)}:{port_of(name, port)}"
                 elif host in services:
                     if port not in listens.get(host, []):
                         raise ComposeError(
                             f"{name} connects to {host}:{port}, but {host} listens on "
                             f"{listens.get(host, [])}"
                         )
-                    arg = f"tcp/{host_of(host)}:{port_of(host, port)}"
+                    arg = f"{proto}/{host_of(host)}:{port_of(host, port)}"
                 else:
                     raise ComposeError(f"{name}: endpoint {arg} names no service")
             elif arg.startswith("/"):
@@ -360,6 +362,25 @@ def plan(
             )
         )
     return processes
+
+
+def with_tls(compose_data: dict, extra_hosts: tuple[str, ...] = ()) -> dict:
+    """``compose_data`` switched to TLS as docs/deployment.md says: the ``access`` step gets
+    ``--tls --tls-host zenohd`` (plus ``--tls-host H`` for each of ``extra_hosts``: names other
+    hosts dial), and every ``tcp/`` endpoint of a command becomes ``tls/``. A new dict."""
+    data = json.loads(json.dumps(compose_data))
+    services = data["services"]
+    access = services["access"]["command"]
+    access += ["--tls", "--tls-host", "zenohd"]
+    for host in extra_hosts:
+        access += ["--tls-host", host]
+    for svc in services.values():
+        svc["command"] = [
+            "tls/" + arg[4:] if ENDPOINT.fullmatch(str(arg)) and str(arg).startswith("tcp/")
+            else arg
+            for arg in command_of(svc)
+        ]  # fmt: skip
+    return data
 
 
 # ---------------------------------------------------------------------- running

@@ -94,6 +94,31 @@ def test_compose_services_run_as_local_processes_and_train(tmp_path):
         assert leftovers(str(tmp_path)) == []
 
 
+def test_compose_switched_to_tls_as_documented_trains(tmp_path):
+    """docs/deployment.md's TLS edit of the compose file (``compose.with_tls``): the access
+    step writes a per-run CA, the router listens on tls/ with its certificate, every client
+    dials tls/ with only the CA, and the short training completes as over TCP."""
+    data = compose.with_tls(compose.load(variables=SHORT))
+    processes, volume_dirs = local_plan(data, tmp_path)
+    by_name = {p.name: p for p in processes}
+    for name in ("zenohd", *CLIENTS):
+        assert any(a.startswith("tls/127.0.0.1:") for a in by_name[name].argv), name
+    outcome = compose.run(processes, tmp_path / "logs", timeout_s=RUN_TIMEOUT_S)
+    try:
+        assert all(outcome.codes[p.name] == 0 for p in processes), outcome.report()
+        check_short_training(volume_dirs["run"], data)
+        router_dir = volume_dirs["access"] / "router"
+        conf = zenoh.Config.from_file(str(router_dir / "zenohd.json5"))
+        tls = json.loads(conf.get_json("transport/link/tls"))
+        # the router reads its key at the container path the access step wrote it to
+        assert tls["listen_private_key"] == str(router_dir / "router_key.pem")
+        assert "listening on tls/127.0.0.1:" in outcome.logs["zenohd"].read_text()
+        for name in CLIENTS:
+            assert "root_ca" in load_credentials(by_name[name].env[CREDENTIALS_ENV]), name
+    finally:
+        assert leftovers(str(tmp_path)) == []
+
+
 def test_compose_router_refuses_bad_credentials_and_enforces_the_policy(tmp_path):
     """The router as the compose file starts it (the access step's config, the harness's Python
     router): no credentials, a wrong password or an unknown user are refused at open; with its

@@ -9,17 +9,25 @@ Run on demand, as root: ``.venv/bin/python -m pytest -m slow tests/deploy/test_n
 Skipped unless root and ``ip netns`` works. Everything it creates (namespaces, their bridge and
 veth pairs, processes) is removed in ``finally``; the host's own interfaces are never touched
 (both ends of every veth pair are created directly inside the test's namespaces).
+
+Twice: over plain TCP as docker-compose.yml is, and over TLS with the compose file switched as
+docs/deployment.md says (``compose.with_tls``: ``matrpo-access --tls --tls-host zenohd``, here
+also ``--tls-host 10.213.77.1``, the address the clients dial, and ``tls/`` endpoints); then the
+router's certificate must verify against the run's CA for every client, across namespaces.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
 import uuid
+from pathlib import Path
 
 import pytest
 
+from bus.access import load_credentials
 from tests.procs import leftovers
 
 from . import compose
@@ -30,6 +38,13 @@ pytestmark = pytest.mark.slow
 SUBNET = "10.213.77"
 ROUTER_ADDRESS = f"{SUBNET}.1"
 RUN_TIMEOUT_S = 300.0
+
+
+def zenoh_json(path: Path, key: str) -> str:
+    """``key`` of the zenoh config file ``path``, as zenoh's own parser reads it."""
+    import zenoh  # only bus/ imports zenoh in the project; tests may
+
+    return zenoh.Config.from_file(str(path)).get_json(key)
 
 
 def ip(*args: str) -> None:
@@ -82,8 +97,11 @@ def namespaces():
         assert prefix not in netns_list()
 
 
-def test_router_env_server_and_agents_in_separate_namespaces_train(tmp_path, namespaces):
+@pytest.mark.parametrize("proto", ["tcp", "tls"])
+def test_router_env_server_and_agents_in_separate_namespaces_train(tmp_path, namespaces, proto):
     data = compose.load(variables=SHORT)
+    if proto == "tls":
+        data = compose.with_tls(data, extra_hosts=(ROUTER_ADDRESS,))
     nodes = ["env_server", *sorted(agent_services(data))]
     address = {"zenohd": ROUTER_ADDRESS} | {n: f"{SUBNET}.{10 + i}" for i, n in enumerate(nodes)}
     volume_dirs = {name: tmp_path / f"volume-{name}" for name in data["volumes"]}
@@ -98,10 +116,9 @@ def test_router_env_server_and_agents_in_separate_namespaces_train(tmp_path, nam
         image_dir=tmp_path / "images",
     )
     for p in processes:
-        if p.name in nodes:
-            assert f"tcp/{ROUTER_ADDRESS}:7447" in p.argv, p.argv
-        if p.name == "zenohd":
-            assert f"tcp/{ROUTER_ADDRESS}:7447" in p.argv, p.argv
+        if p.name in nodes or p.name == "zenohd":
+            assert f"{proto}/{ROUTER_ADDRESS}:7447" in p.argv, p.argv
+            assert not any(a.startswith("tcp/" if proto == "tls" else "tls/") for a in p.argv)
 
     def prefix(p: compose.Process) -> list[str]:
         # the config and access steps only write files: they run on the host
@@ -115,5 +132,19 @@ def test_router_env_server_and_agents_in_separate_namespaces_train(tmp_path, nam
         router_log = outcome.logs["zenohd"].read_text()
         assert "access control on (default deny" in router_log, router_log
         assert "authentication on" in router_log, router_log
+        access = volume_dirs["access"]
+        if proto == "tls":
+            # the router served TLS with the generated key; every client held only the CA
+            conf = access / "router" / "zenohd.json5"
+            tls = json.loads(zenoh_json(conf, "transport/link/tls"))
+            assert tls["listen_certificate"].startswith(str(access / "router")), tls
+            for node in nodes:
+                creds = load_credentials(access / node / f"{node}.json")
+                assert creds["root_ca"] == str((access / node / "ca.pem").resolve())
+                assert sorted(x.name for x in (access / node).iterdir()) == sorted(
+                    [f"{node}.json", "ca.pem"]
+                )
+        else:
+            assert not any(access.rglob("*.pem"))
     finally:
         assert leftovers(str(tmp_path)) == []
