@@ -58,6 +58,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from bus.access import CREDENTIALS_ENV, credentials_file
+from bus.tls import is_tls
 from matrpo.access import write_run_access
 from matrpo.plots import plot_learning_curve, read_returns
 from run_contract.config import (
@@ -710,6 +711,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("give --listen (embedded router) or --connect (external), not both")
     if args.credentials and not args.connect:
         parser.error("--credentials is for an external router (--connect)")
+    if args.listen and is_tls(args.listen):
+        parser.error(
+            f"--listen {args.listen}: the embedded router serves this host's processes over "
+            "tcp/; for TLS between hosts run a router from matrpo-access --tls and --connect "
+            "to its tls/ endpoint with --credentials"
+        )
     args.run_dir.mkdir(parents=True, exist_ok=True)
     if args.write_config is not None:
         path = Path(args.write_config or args.run_dir / "config.json").resolve()

@@ -281,12 +281,13 @@ def test_embedded_router_authenticates_every_process(tmp_path, no_auth):
     _assert_nothing_left(run_dir, port)
 
 
-def test_external_router_with_matrpo_access_credentials(tmp_path):
+@pytest.mark.parametrize("proto", ["tcp", "tls"])
+def test_external_router_with_matrpo_access_credentials(tmp_path, proto):
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{proto}/127.0.0.1:{port}"
     access = tmp_path / "access"
     gen = [sys.executable, "-m", "matrpo.access", "--out", str(access), "--agents", "3"]
-    gen += ["--run-id", "ext", "--listen", endpoint]
+    gen += ["--run-id", "ext", "--listen", endpoint, *(["--tls"] if proto == "tls" else [])]
     done = subprocess.run(gen, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     router = subprocess.Popen(
@@ -314,8 +315,16 @@ def test_external_router_with_matrpo_access_credentials(tmp_path):
         )  # fmt: skip
         assert code == 1, err
         assert "failed" in err
-        assert "Unable to connect" in (run_dir / "logs" / "env_server.log").read_text()
+        # over TLS without credentials there is no CA either: refused before connecting
+        refusal = "Unable to connect" if proto == "tcp" else "is TLS but no CA certificate"
+        assert refusal in (run_dir / "logs" / "env_server.log").read_text()
         _assert_nothing_left(run_dir)
     finally:
         router.kill()
         router.wait(timeout=10)
+
+
+def test_embedded_router_refuses_a_tls_listen_endpoint(tmp_path):
+    code, _, err = _finish(_launch(tmp_path / "run", "--listen", "tls/127.0.0.1:7447"))
+    assert code == 2
+    assert "matrpo-access --tls" in err
