@@ -24,6 +24,7 @@ PAPER_STEP = {
     "guard": True,
     "final_line_search": False,
     "cg_recycle": 0,
+    "primal_cg_iters": 10,
     "admm_tol": 0.0,
     "admm_patience": 0,
 }
@@ -44,9 +45,12 @@ class UpdateConfig:
     """K: ADMM rounds per policy iteration (the paper's 'ADMM iter.')."""
     cg_iters: int = 10
     """conjugate-gradient iterations per solve (an upper bound) of the TRPO baselines' step."""
-    primal_cg_iters: int = 10
+    primal_cg_iters: int = 2
     """conjugate-gradient iterations (an upper bound, after the recycled start) per solve of an
-    ADMM primal step; 'exact' solves several per step."""
+    ADMM primal step; 'exact' solves several per step. Measured (results/admm_variants, nav
+    N=3, 5 seeds): 1 and 2 end above 10 (−185.3 ± 15.8 and −187.4 ± 9.8 against −202.5), at
+    a fraction of the cost: a truncated solve keeps the step in the directions the samples
+    determine well."""
     cg_tol: float = 0.02
     """stop CG once the relative residual is below this (warm-started solves often need 2–4
     iterations; measured: 0.02 instead of 1e-10 left the end-of-ADMM residual and KL unchanged

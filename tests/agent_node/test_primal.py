@@ -252,7 +252,12 @@ def test_guard_is_refused_with_copies():
 
 def test_final_line_search_brings_the_exact_kl_inside():
     cfg = UpdateConfig(
-        guard=False, primal="gauss_newton", gn_damping=1e-4, max_kl=1e-3, final_line_search=True
+        guard=False,
+        primal="gauss_newton",
+        gn_damping=1e-4,
+        max_kl=1e-3,
+        final_line_search=True,
+        primal_cg_iters=10,  # a solve close enough to the model step to overshoot the KL
     )
     learner = learner_with_state(cfg, seed=3)
     learner.step([(0, 1)])
