@@ -43,7 +43,7 @@ from agent_node import inprocess
 from agent_node.learner import ActivationStats, MatrpoLearner
 from agent_node.linearised import LinearisedMLP
 from agent_node.policy import FactoredPolicy, flat_params
-from agent_node.steps import make_learners
+from agent_node.steps import make_learners, run_obs_dims
 from bus import LinkMsg
 from env_server import BatchedEnv
 from run_contract.config import RunConfig, with_overrides
@@ -431,6 +431,7 @@ def iteration_breakdown(
 
             phases = ("time/critic_s", "time/admm_compute_s", "time/admm_wait_s")
             rest = mean("time/update_s") - sum(mean(k) for k in phases)
+            vjp_s = backward_pass_s(cfg, 0)
             rows.append(
                 [
                     name,
@@ -440,6 +441,9 @@ def iteration_breakdown(
                     wall,
                     f"{mean('admm/primal_steps'):.1f}",
                     mean("trpo/acting_kl") / cfg.update.max_kl,
+                    f"{mean('admm/residual_last'):.3f}",
+                    f"{vjp_s * 1e3:.1f}",
+                    f"{wall / vjp_s:.0f}",
                 ]
             )
     table(
@@ -453,14 +457,34 @@ def iteration_breakdown(
             "iteration",
             "primal steps/agent",
             "acting KL/(δ/N)",
+            "end residual",
+            "VJP ms",
+            "iteration ÷ VJP",
         ],
         rows,
     )
     print(
         "rest of update: time/update_s minus critic and ADMM (the advantage scale's ring, "
         "building the learner, the final line search); iteration: between the env server's "
-        "returns.jsonl lines."
+        "returns.jsonl lines; end residual: admm/residual_last; VJP: one backward pass of "
+        "agent 0's network on the run's M samples (network_vjp, median of 7), timed right "
+        "after the run."
     )
+
+
+def backward_pass_s(cfg: RunConfig, q: int) -> float:
+    """Seconds of one full-batch backward pass (`network_vjp`) of agent q's policy network
+    on M = B·T samples of its observation size: the unit a run's iteration is compared to."""
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    m = cfg.episodes * cfg.steps
+    policy = FactoredPolicy(run_obs_dims(cfg)[q], cfg.agents, 5, cfg.network.hidden)
+    obs = torch.randn(m, run_obs_dims(cfg)[q], generator=gen)
+    actions = torch.randint(0, 5, (m, cfg.agents), generator=gen)
+    jt = network_vjp(policy, flat_params(policy), obs, actions)
+    w = torch.randn(cfg.agents, m, generator=gen)
+    jt(w)
+    return statistics.median(timed(lambda: jt(w), 1) for _ in range(7))
 
 
 def scaling(

@@ -144,8 +144,9 @@ def test_jacobi_copies_with_link_stopping_over_processes_equals_inprocess(tmp_pa
         other_heads="copies",
         guard=False,
         final_line_search=True,
-        admm_tol=0.3,
-        admm_patience=2,
+        # loose enough that links stop within K = 6 rounds on these few samples
+        admm_tol=0.9,
+        admm_patience=1,
     )
     RunConfig(schedule="jacobi", update=update).save(start)
     run_dir = tmp_path / "jacobi"
