@@ -115,7 +115,7 @@ def load_manifest(out: Path) -> dict[str, Any]:
 
 def run_config(entry: dict[str, Any]) -> RunConfig:
     """The RunConfig a manifest entry records."""
-    return RunConfig.from_dict(entry["config"])
+    return RunConfig.from_saved(entry["config"], f"the sweep manifest's run {entry['name']}")
 
 
 # ------------------------------------------------------------------------------------ one run

@@ -11,6 +11,7 @@ import dataclasses
 import difflib
 import enum
 import json
+import logging
 import re
 import types
 import typing
@@ -22,6 +23,8 @@ from typing import Any
 from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
 from run_contract.roles import Mode
 from run_contract.rundir import PUBLIC_FILE, atomic_write
+
+log = logging.getLogger("run_contract.config")
 
 TASKS = ("navigation", "treasure")
 """the paper's two tasks (env_server builds them)."""
@@ -217,7 +220,43 @@ class RunConfig:
 
     @classmethod
     def load(cls, path: Path) -> RunConfig:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """The config saved at ``path`` (see :meth:`from_saved`)."""
+        return cls.from_saved(json.loads(Path(path).read_text()), str(path))
+
+    @classmethod
+    def from_saved(cls, data: dict[str, Any], where: str) -> RunConfig:
+        """A config that :meth:`to_dict` wrote (a config.json, a sweep manifest's entry). A
+        saved config has every field; one written before a field existed gets its default,
+        which may compute differently from the run that wrote it (a default that changed
+        since): such fields are named in a warning, with ``where`` the config came from."""
+        cfg = cls.from_dict(data)
+        full = cfg.to_dict()
+        missing = missing_fields(data, full)
+        if missing:
+            log.warning(
+                "%s has no %s (written before they existed): using today's defaults %s",
+                where,
+                ", ".join(missing),
+                ", ".join(f"{m}={_lookup(full, m)!r}" for m in missing),
+            )
+        return cfg
+
+
+def missing_fields(saved: dict[str, Any], full: dict[str, Any], prefix: str = "") -> list[str]:
+    """Dotted names of the fields of ``full`` (a complete ``to_dict``) absent from ``saved``."""
+    out = []
+    for name, value in full.items():
+        if name not in saved:
+            out.append(prefix + name)
+        elif isinstance(value, dict) and isinstance(saved[name], dict):
+            out += missing_fields(saved[name], value, f"{prefix}{name}.")
+    return out
+
+
+def _lookup(tree: dict[str, Any], dotted: str) -> Any:
+    for part in dotted.split("."):
+        tree = tree[part]
+    return tree
 
 
 def paper_update(cfg: RunConfig) -> RunConfig:

@@ -329,3 +329,17 @@ def test_status_estimates_the_hours_left_from_each_method_s_seconds_per_iteratio
     assert "9.00 h of run time, about 4.50 h at 2 run(s) at a time" in text
     assert "not yet measured, so not counted: independent" in text
     assert "matrpo-experiment --resume" in text
+
+
+def test_a_sweep_entry_written_before_a_field_existed_is_named_on_resume(caplog):
+    import logging
+
+    from matrpo.sweep import run_config
+    from run_contract.config import RunConfig
+
+    saved = RunConfig(iterations=3).to_dict()
+    del saved["update"]["primal_cg_iters"]
+    with caplog.at_level(logging.WARNING, logger="run_contract.config"):
+        assert run_config({"name": "matrpo_seed4", "config": saved}).iterations == 3
+    (record,) = caplog.records
+    assert "matrpo_seed4" in record.getMessage() and "primal_cg_iters" in record.getMessage()

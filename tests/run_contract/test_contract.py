@@ -135,3 +135,26 @@ def test_exit_codes_and_the_stop_flag():
     assert not stop.is_set()
     stop(15, None)  # as the signal handler is called
     assert stop.is_set() and stop.signum == 15
+
+
+def test_loading_a_config_written_before_a_field_existed_names_it(tmp_path, caplog):
+    import json
+    import logging
+
+    from run_contract.config import RunConfig
+
+    path = tmp_path / "config.json"
+    RunConfig(iterations=7).save(path)
+    with caplog.at_level(logging.WARNING, logger="run_contract.config"):
+        assert RunConfig.load(path).iterations == 7
+    assert caplog.records == []  # a complete file: nothing to say
+    data = json.loads(path.read_text())
+    del data["update"]["primal_cg_iters"], data["tensorboard"]
+    path.write_text(json.dumps(data))
+    with caplog.at_level(logging.WARNING, logger="run_contract.config"):
+        cfg = RunConfig.load(path)
+    assert cfg.update.primal_cg_iters == RunConfig().update.primal_cg_iters
+    (record,) = caplog.records
+    assert "update.primal_cg_iters" in record.getMessage()
+    assert "tensorboard" in record.getMessage()
+    assert str(path) in record.getMessage()
