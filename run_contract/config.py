@@ -231,15 +231,21 @@ class RunConfig:
         since): such fields are named in a warning, with ``where`` the config came from."""
         cfg = cls.from_dict(data)
         full = cfg.to_dict()
-        missing = missing_fields(data, full)
-        if missing:
+        missing = tuple(missing_fields(data, full))
+        if missing and missing not in _WARNED:
+            _WARNED.add(missing)  # once per process: a sweep's runs all lack the same ones
             log.warning(
-                "%s has no %s (written before they existed): using today's defaults %s",
+                "%s has no %s (written before they existed): using today's defaults %s "
+                "(not repeated for other configs missing the same fields)",
                 where,
                 ", ".join(missing),
                 ", ".join(f"{m}={_lookup(full, m)!r}" for m in missing),
             )
         return cfg
+
+
+_WARNED: set[tuple[str, ...]] = set()
+"""the sets of missing fields `RunConfig.from_saved` has warned about in this process."""
 
 
 def missing_fields(saved: dict[str, Any], full: dict[str, Any], prefix: str = "") -> list[str]:

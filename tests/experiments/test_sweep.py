@@ -331,7 +331,10 @@ def test_status_estimates_the_hours_left_from_each_method_s_seconds_per_iteratio
     assert "matrpo-experiment --resume" in text
 
 
-def test_a_sweep_entry_written_before_a_field_existed_is_named_on_resume(caplog):
+def test_a_sweep_entry_written_before_a_field_existed_is_named_on_resume(caplog, monkeypatch):
+    from run_contract import config as config_module
+
+    monkeypatch.setattr(config_module, "_WARNED", set())  # warned once per process
     import logging
 
     from matrpo.sweep import run_config

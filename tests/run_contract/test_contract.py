@@ -137,7 +137,10 @@ def test_exit_codes_and_the_stop_flag():
     assert stop.is_set() and stop.signum == 15
 
 
-def test_loading_a_config_written_before_a_field_existed_names_it(tmp_path, caplog):
+def test_loading_a_config_written_before_a_field_existed_names_it(tmp_path, caplog, monkeypatch):
+    from run_contract import config as config_module
+
+    monkeypatch.setattr(config_module, "_WARNED", set())  # warned once per process
     import json
     import logging
 
