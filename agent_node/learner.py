@@ -277,7 +277,7 @@ class MatrpoLearner:
                 return penalty * self._gvp(p) + (lam * self._fvp(p) if lam > 0 else 0.0)
 
             x0 = self.solution if cfg.warm_start else None
-            res = conjugate_gradient(matvec, v, cfg.primal_cg_iters, cfg.cg_tol, x0=x0)
+            res = conjugate_gradient(matvec, v, cfg.cg_iters, cfg.cg_tol, x0=x0)
             solves.append(res)
             self.solution = res.x
             return res.x, u

@@ -97,6 +97,13 @@ class LinearisedMLP:
         return dws, dbs
 
 
+def action_scores(logits: Tensor, actions: Tensor) -> Tensor:
+    """∂ log π(aⁿ_m|o_m) / ∂logits_mn = onehot(aⁿ_m) − pₘₙ: logits (M, N, A), actions (M, N) →
+    (M, N, A). ``LinearisedMLP.vjp(w.T[..., None] * scores)`` is Σₙ Jⁿᵀwⁿ in one backward pass."""
+    probs = torch.softmax(logits, dim=-1)
+    return torch.zeros_like(probs).scatter_(-1, actions.unsqueeze(-1), 1.0) - probs
+
+
 def fisher_cotangent(probs: Tensor, u: Tensor) -> Tensor:
     """(diag p − ppᵀ) u per sample and head: the categorical Fisher in logit space."""
     return probs * (u - (probs * u).sum(dim=-1, keepdim=True))
@@ -131,12 +138,11 @@ class ScoreJacobian:
             raise ValueError(f"actions must be {(n_samples, n_heads)}, got {tuple(actions.shape)}")
         self.lin, self.n_samples = lin, n_samples
         index = torch.tensor(self.heads)
-        probs = torch.softmax(lin.logits[:, index], dim=-1)  # (M, H, A)
-        onehot = torch.zeros_like(probs).scatter_(-1, actions[:, index].unsqueeze(-1), 1.0)
+        scores = action_scores(lin.logits[:, index], actions[:, index])  # (M, H, A)
         # the logit-space score of head heads[h] for sample m, placed in its own block
         upstream = lin.logits.new_zeros(len(self.heads), n_samples, n_heads, n_actions)
         for h, n in enumerate(self.heads):
-            upstream[h, :, n] = onehot[:, h] - probs[:, h]
+            upstream[h, :, n] = scores[:, h]
         upstream = upstream.view(len(self.heads), n_samples, n_heads * n_actions)
         deltas: list[Tensor] = []
         for k in range(len(lin.weights) - 1, -1, -1):

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 from torch.func import jvp, vjp
 
-from agent_node.linearised import LinearisedMLP, ScoreJacobian
+from agent_node.linearised import LinearisedMLP, ScoreJacobian, action_scores
 from agent_node.policy import FactoredPolicy, head_log_probs, log_probs_of_actions
 
 
@@ -74,12 +74,14 @@ def make_weighted_jacobian_transpose(
     if closed_form:
         lin = LinearisedMLP(policy, theta_old, obs)
         logp_old = log_probs_of_actions(lin.logits, actions)
-        jac = ScoreJacobian(lin, actions)
+        scores = action_scores(lin.logits, actions)
 
         def apply_closed(w: Tensor) -> Tensor:
+            # one backward pass: the TRPO baselines use this once per iteration, where the
+            # per-head scores of ScoreJacobian (N backward passes to build) would not pay off
             if w.shape != logp_old.shape:
                 raise ValueError(f"weights must be {tuple(logp_old.shape)}, got {tuple(w.shape)}")
-            return jac.vjp(w) / n_samples
+            return lin.vjp(w.T.unsqueeze(-1) * scores) / n_samples
 
         return logp_old, apply_closed
     logp_old, vjp_fn = vjp(lambda th: head_log_probs(policy, th, obs, actions), theta_old)
@@ -101,6 +103,6 @@ def weighted_jacobian_transpose(
     w: Tensor,
     closed_form: bool = True,
 ) -> Tensor:
-    """V = (1/M) Σₙ Jⁿᵀwⁿ by one vector-Jacobian product. w: (N, M) → (D,)."""
+    """V = (1/M) Σₙ Jⁿᵀwⁿ by one backward pass through the network. w: (N, M) → (D,)."""
     _, apply = make_weighted_jacobian_transpose(policy, theta_old, obs, actions, closed_form)
     return apply(w)

@@ -457,9 +457,9 @@ class AgentProcess:
                     # a resume from this checkpoint's predecessor removes, never a missing line
                     out.write(json.dumps(metrics) + "\n")
                     out.flush()
-                    self.checkpoint()
-                    if tb is not None:
+                    if tb is not None:  # before the checkpoint: a kill re-does k, never skips it
                         tb.write(k, metrics)
+                    self.checkpoint()
                     self.log.info("iteration %d done: kl %.5f", k, metrics.get("trpo/kl", 0.0))
         finally:
             if tb is not None:

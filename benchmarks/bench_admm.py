@@ -41,7 +41,7 @@ import torch
 
 from agent_node import inprocess
 from agent_node.learner import ActivationStats, MatrpoLearner
-from agent_node.linearised import LinearisedMLP
+from agent_node.log_ratio import make_weighted_jacobian_transpose
 from agent_node.policy import FactoredPolicy, flat_params
 from agent_node.steps import make_learners, run_obs_dims
 from bus import LinkMsg
@@ -193,17 +193,10 @@ def timed(fn, repeat: int) -> float:
 
 def network_vjp(policy: FactoredPolicy, theta: torch.Tensor, obs: torch.Tensor, actions):
     """w (N, M) ↦ (1/M) Σₙ Jⁿᵀwⁿ by one backward pass through the network at θ_old: the unit
-    of the ÷ VJP columns. It is the closed form of autograd's VJP (`LinearisedMLP.vjp`, which
-    the first ADMM step used for V); the step now gets V and Jx from per-layer scores stored
-    once per iteration (`ScoreJacobian`), a product that costs about half of this one."""
-    lin = LinearisedMLP(policy, theta, obs)
-    probs = torch.softmax(lin.logits, dim=-1)
-    score = torch.zeros_like(probs).scatter_(-1, actions.unsqueeze(-1), 1.0) - probs
-
-    def vjp(w: torch.Tensor) -> torch.Tensor:
-        return lin.vjp(w.T.unsqueeze(-1) * score) / obs.shape[0]
-
-    return vjp
+    of the ÷ VJP columns (`make_weighted_jacobian_transpose`, the closed form of autograd's
+    VJP, which the first ADMM step used for V; the step now gets V and Jx from per-layer
+    scores stored once per iteration, `ScoreJacobian`, a product that costs about half)."""
+    return make_weighted_jacobian_transpose(policy, theta, obs, actions)[1]
 
 
 def prepared_agents(cfg: RunConfig) -> list:

@@ -67,6 +67,7 @@ from bus.keys import (
     validate_run,
 )
 from run_contract.roles import AGENT, CENTRAL, Mode, agent_name
+from run_contract.rundir import PRIVATE_FILE, atomic_write
 from topology import Graph, incident_edges, other_end
 
 CREDENTIALS_ENV = "MATRPO_CREDENTIALS"
@@ -256,13 +257,9 @@ def new_credentials(names: Iterable[str]) -> dict[str, str]:
 
 
 def _write_private(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` readable by the owner only (0600, also if it existed)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    try:
-        os.fchmod(fd, 0o600)
-        os.write(fd, text.encode())
-    finally:
-        os.close(fd)
+    """Write ``text`` to ``path`` readable by the owner only (0600, also if it existed),
+    atomically."""
+    atomic_write(path, text.encode(), mode=PRIVATE_FILE)
 
 
 def write_user_credentials(

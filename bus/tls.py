@@ -31,6 +31,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from run_contract.rundir import PRIVATE_FILE, atomic_write
+
 CA_FILE = "ca.pem"
 """A client's copy of the run CA's certificate (its ``root_ca_certificate``)."""
 ROUTER_KEY_FILE = "router_key.pem"
@@ -38,6 +40,8 @@ ROUTER_CERT_FILE = "router_cert.pem"
 LOCAL_HOSTS = ("localhost", "127.0.0.1", "::1")
 """Always in the router certificate's names: a process on the router's own host."""
 DEFAULT_DAYS = 90
+MAX_DAYS = 3650
+"""a run's certificates are valid for at most ten years (beyond, dates overflow)."""
 CLOCK_SKEW = datetime.timedelta(minutes=10)
 """Certificates are valid from this long before they are made (hosts' clocks differ)."""
 TLS_PROTOCOLS = ("tls", "quic")
@@ -138,8 +142,8 @@ def issue_router_certificate(
     The CA's private key exists only inside this call: after signing it is dropped, never
     written, so the CA can sign nothing else.
     """
-    if isinstance(days, bool) or not isinstance(days, int) or days < 1:
-        raise ValueError(f"certificate validity must be a positive number of days, got {days!r}")
+    if isinstance(days, bool) or not isinstance(days, int) or not 1 <= days <= MAX_DAYS:
+        raise ValueError(f"certificate validity must be 1 to {MAX_DAYS} days, got {days!r}")
     names = [subject_name(h) for h in hosts]
     if not names:
         raise ValueError("the router certificate needs at least one host name")
@@ -207,15 +211,11 @@ def _key_usage(*, cert_sign: bool) -> x509.KeyUsage:
 
 
 def write_private_bytes(path: Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` (0600, also if it existed) in a 0700 directory."""
+    """Write ``data`` to ``path`` atomically, 0600 (replacing, never following, a link that
+    was there), in a 0700 directory."""
     path.parent.mkdir(parents=True, exist_ok=True)
     os.chmod(path.parent, 0o700)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    try:
-        os.fchmod(fd, 0o600)
-        os.write(fd, data)
-    finally:
-        os.close(fd)
+    atomic_write(path, data, mode=PRIVATE_FILE)
     return path
 
 

@@ -26,10 +26,9 @@ def random_team_returns(cfg: RunConfig) -> list[tuple[float, float]]:
             env.reset(seed=cfg.reset_seed(k))
             totals = np.zeros(cfg.episodes)
             for _ in range(cfg.steps):
-                if (counts == counts[0]).all():  # one draw for all: the stream of earlier runs
-                    actions = rng.integers(0, counts[0], size=(cfg.episodes, env.n_agents))
-                else:
-                    actions = rng.integers(0, counts, size=(cfg.episodes, env.n_agents))
+                # column n below agent n's own count (with equal counts the stream is that of
+                # one scalar bound, as the random rows committed before had it)
+                actions = rng.integers(0, counts, size=(cfg.episodes, env.n_agents))
                 totals += env.step(actions).rewards.sum(1)
             out.append((float(totals.mean()), time.perf_counter() - start))
     finally:

@@ -64,9 +64,9 @@ from run_contract.tensorboard import ScalarWriter
 log = logging.getLogger("env_server")
 
 SOURCE = "env"
-PROCESS = "env_server"
-"""the process's folder, log and TensorBoard name."""
 """``source`` of the control messages this process publishes."""
+PROCESS = "env_server"
+"""the process's folder, log, drop-counter and TensorBoard name."""
 POLL_S = 0.1
 """Longest uninterrupted wait: every blocking wait is sliced so signals act promptly."""
 LINGER_S = 2.0
@@ -147,7 +147,7 @@ class EnvServer:
         self.bus = bus
         self.stop = stop
         # one counter with the bus's own (queue overflows), so the drop counts have them all
-        self.drops = DropCounter("env_server") if drops is None else drops
+        self.drops = DropCounter(PROCESS) if drops is None else drops
         self.run_dir, self.out_dir = run_dir, run_dir / PROCESS
         # chunk c holds copies c·B/C .. (c+1)·B/C − 1 of the one batch, with their own seeds
         self.envs = [
@@ -408,10 +408,10 @@ class EnvServer:
                 for k in range(self.first, self.cfg.iterations):
                     self.iteration(k, out)
                     line = self.last_line
-                    self.bus.put(ctl_key(self.run, "done"), CtlMsg.done(k, SOURCE).encode())
-                    if tb is not None:
+                    if tb is not None:  # before ctl/done: a kill re-does k, never skips it
                         team = {"rollout/team_return": line["team_return"]}
                         tb.write(k, {**team, "env/drops": float(self.drops.total)})
+                    self.bus.put(ctl_key(self.run, "done"), CtlMsg.done(k, SOURCE).encode())
                     log.info(
                         "iteration %d: team_return %.4f, env_steps %d, drops %d",
                         k,
@@ -497,7 +497,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return ExitCode.FAILURE
     log.info("resolved config: %s", json.dumps(cfg.to_dict(), sort_keys=True))
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
-    drops = DropCounter("env_server")
+    drops = DropCounter(PROCESS)
     try:
         bus = Bus.client(args.connect, name="env_server", drops=drops, **credentials_from_env())
     except ValueError as exc:  # a bad credentials file, a tls/ endpoint without its CA

@@ -211,9 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "each process's private folder <run-dir>/<name>/, and exit (start the "
                    "processes yourself, e.g. docker-compose)")  # fmt: skip
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
-    g.add_argument("--tensorboard", action="store_const", const=True, default=None,
+    g.add_argument("--tensorboard", action=argparse.BooleanOptionalAction, default=None,
                    help="every process also writes its metrics as TensorBoard scalars under "
-                   "<run-dir>/tb/<process>/ (needs the tensorboard extra; "
+                   "<run-dir>/<process>/tb/ (needs the tensorboard extra; "
                    f"default: {'on' if d.tensorboard else 'off'})")  # fmt: skip
     g.add_argument("-v", "--verbose", action="store_true", help="print every log line of the "
                    "launcher on the terminal too, not only warnings and errors")  # fmt: skip
@@ -734,10 +734,12 @@ RANDOM_FILE = "random_returns.json"
 """the random policy's team return per iteration, computed once per run (task, size, seed)."""
 
 
-def random_reference(cfg: RunConfig, run_dir: Path) -> list[float]:
+def random_reference(cfg: RunConfig, run_dir: Path) -> list[float] | None:
     """The uniform-random policy's team return per iteration of ``cfg`` (the plot's reference
     line), from ``run_dir/random_returns.json`` when it was computed for the same task, size
-    and seed, else computed now (about 0.02 s per 10k steps) and stored there."""
+    and seed, else computed now and stored there (about 0.03 s per 10k steps on navigation
+    N = 3, 0.3 s on treasure 9 + 3: minutes for a paper-size treasure run). None, with a
+    warning, when it cannot be computed: the run's plot goes without the line."""
     from env_server.random_policy import random_team_returns
 
     key = {
@@ -754,8 +756,14 @@ def random_reference(cfg: RunConfig, run_dir: Path) -> list[float]:
         stored = json.loads(path.read_text())
         if stored["key"] == key:
             return [float(v) for v in stored["team_return"]]
-    returns = [team for team, _ in random_team_returns(cfg)]
-    atomic_write(path, json.dumps({"key": key, "team_return": returns}).encode(), mode=PUBLIC_FILE)
+    log.info("the random policy's reference: %d iterations of %d steps", cfg.iterations,
+             cfg.samples)  # fmt: skip
+    try:
+        returns = [team for team, _ in random_team_returns(cfg)]
+        atomic_write(path, json.dumps({"key": key, "team_return": returns}).encode(), PUBLIC_FILE)
+    except Exception as exc:  # the run itself is done: a missing line must not fail it
+        log.warning("no random-policy line in the plot: %s", exc)
+        return None
     return returns
 
 

@@ -99,7 +99,7 @@ class RunConfig:
     torch_threads: int = 1
     """torch intra-op threads per process (N processes share the machine's cores)."""
     tensorboard: bool = False
-    """every process also writes its metrics as TensorBoard scalars under <run-dir>/tb/<process>/
+    """every process also writes its metrics as TensorBoard scalars under <run-dir>/<process>/tb/
     (run_contract/tensorboard.py; needs the tensorboard extra)."""
     step_timeout_s: float = 60.0
     """how long the env server waits for all actions of one step (see step_budget_s; agents
@@ -208,6 +208,10 @@ class RunConfig:
                 sub = dict(data[name])
                 if kind is NetworkConfig and "hidden" in sub:
                     sub["hidden"] = tuple(sub["hidden"])
+                if kind is UpdateConfig and "cg_iters" in sub:
+                    # before primal_cg_iters existed, cg_iters was the primal step's budget too:
+                    # a config written then keeps computing what it computed
+                    sub.setdefault("primal_cg_iters", sub["cg_iters"])
                 data[name] = kind(**sub)
         if "edges" in data:
             data["edges"] = tuple(tuple(e) for e in data["edges"])
@@ -226,16 +230,17 @@ class RunConfig:
     @classmethod
     def from_saved(cls, data: dict[str, Any], where: str) -> RunConfig:
         """A config that :meth:`to_dict` wrote (a config.json, a sweep manifest's entry). A
-        saved config has every field; one written before a field existed gets its default,
-        which may compute differently from the run that wrote it (a default that changed
-        since): such fields are named in a warning, with ``where`` the config came from."""
+        saved config has every field; one written before a field existed gets its default
+        (or, for ``update.primal_cg_iters``, the ``cg_iters`` it then meant), which may compute
+        differently from the run that wrote it: such fields are named in a warning, with
+        ``where`` the config came from."""
         cfg = cls.from_dict(data)
         full = cfg.to_dict()
         missing = tuple(missing_fields(data, full))
         if missing and missing not in _WARNED:
             _WARNED.add(missing)  # once per process: a sweep's runs all lack the same ones
             log.warning(
-                "%s has no %s (written before they existed): using today's defaults %s "
+                "%s has no %s (written before they existed): loaded as %s "
                 "(not repeated for other configs missing the same fields)",
                 where,
                 ", ".join(missing),

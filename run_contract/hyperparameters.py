@@ -44,13 +44,15 @@ class UpdateConfig:
     admm_activations: int = 100
     """K: ADMM rounds per policy iteration (the paper's 'ADMM iter.')."""
     cg_iters: int = 10
-    """conjugate-gradient iterations per solve (an upper bound) of the TRPO baselines' step."""
+    """conjugate-gradient iterations per solve (an upper bound) of the TRPO baselines' step and
+    of each inner solve of the 'exact' primal step."""
     primal_cg_iters: int = 2
     """conjugate-gradient iterations (an upper bound, after the recycled start) per solve of an
-    ADMM primal step; 'exact' solves several per step. Measured (results/admm_variants, nav
-    N=3, 5 seeds): 1 and 2 end above 10 (−185.3 ± 15.8 and −187.4 ± 9.8 against −202.5), at
-    a fraction of the cost: a truncated solve keeps the step in the directions the samples
-    determine well."""
+    ADMM primal step ('exact', a check, solves to cg_iters instead). Measured
+    (results/admm_variants, nav N=3, 5 seeds): 1 and 2 end above 10 (−185.3 ± 15.8 and
+    −187.4 ± 9.8 against −208.0 ± 13.7), at a fraction of the cost: a truncated solve keeps
+    the step in the directions the samples determine well. A config saved before this field
+    existed loads with its cg_iters here (RunConfig.from_dict)."""
     cg_tol: float = 0.02
     """stop CG once the relative residual is below this (warm-started solves often need 2–4
     iterations; measured: 0.02 instead of 1e-10 left the end-of-ADMM residual and KL unchanged

@@ -1,10 +1,11 @@
 """Each process's metrics as TensorBoard scalars (`RunConfig.tensorboard`, `--tensorboard`).
 
-A process writes its own event files under ``<run-dir>/tb/<process>/`` (0700, like its own
-folder: an agent's scalars include its own return), with the documented metric names as tags
-(docs/metrics.md) and the iteration as the step, so ``tensorboard --logdir <run-dir>/tb`` shows
-every process side by side. A resumed process purges the events from its first iteration on,
-so a re-done iteration is drawn once. Needs the optional ``tensorboard`` extra.
+A process writes its own event files under ``<run-dir>/<process>/tb/``, inside its own private
+folder (0700: an agent's scalars include its own return; in docker-compose the folder is the
+process's own volume), with the documented metric names as tags (docs/metrics.md) and the
+iteration as the step, so ``tensorboard --logdir <run-dir>`` shows every process side by
+side. A resumed process purges the events from its first iteration on, so a re-done
+iteration is drawn once. Needs the optional ``tensorboard`` extra.
 """
 
 from __future__ import annotations
@@ -18,10 +19,10 @@ from typing import Any
 from run_contract.rundir import private_dir
 
 TB_DIR = "tb"
-"""the run directory's folder of event files, one subfolder per process."""
+"""each process folder's subfolder of event files."""
 MISSING = (
-    "--tensorboard needs the tensorboard package: pip install 'matrpo-bus[tensorboard]' "
-    "(or pip install tensorboard)"
+    "--tensorboard needs the tensorboard package: pip install tensorboard (in a clone of "
+    "matrpo-bus: pip install -e '.[tensorboard]')"
 )
 
 
@@ -45,7 +46,7 @@ class ScalarWriter:
         check_available()
         from torch.utils.tensorboard import SummaryWriter
 
-        self.path = private_dir(Path(run_dir) / TB_DIR / process)
+        self.path = private_dir(Path(run_dir) / process / TB_DIR)
         self._writer = SummaryWriter(str(self.path), purge_step=first_step or None)
 
     def write(self, step: int, metrics: Mapping[str, Any]) -> None:

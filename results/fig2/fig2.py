@@ -65,7 +65,10 @@ def read_setting(folder: Path) -> tuple[list[dict], list[dict]]:
             key = (run["method"], str(run["seed"]))
             mine = sorted(by_run.get(key, []), key=lambda r: int(r["iteration"]))
             local = manifest_path.parent / "runs" / run["name"] / "rows.jsonl"
-            in_progress = sum(1 for _ in local.open()) if not mine and local.exists() else 0
+            in_progress = 0
+            if not mine and local.exists():
+                with local.open() as f:
+                    in_progress = sum(1 for _ in f)
             record = {
                 "setting": folder.name,
                 "sweep": sweep,
@@ -81,13 +84,16 @@ def read_setting(folder: Path) -> tuple[list[dict], list[dict]]:
                 "env_steps": int(mine[-1]["env_steps"]) if mine else 0,
                 "final": final_of(mine) if mine else math.nan,
             }
-            if run["method"] == "random" and key in seen:
+            if run["method"] == "random":
+                # in every sweep of the setting: kept once, a finished copy over an unfinished
                 returns_here = [float(r["team_return"]) for r in mine]
-                if mine and returns_here != seen[key]:
-                    raise ValueError(f"{folder}: random seed {key[1]} differs between sweeps")
-                continue
-            if run["method"] == "random" and mine:
-                seen[key] = [float(r["team_return"]) for r in mine]
+                if key in seen:
+                    if mine and seen[key] and returns_here != seen[key]:
+                        raise ValueError(f"{folder}: random seed {key[1]} differs between sweeps")
+                    if not mine or seen[key]:
+                        continue
+                    planned[:] = [p for p in planned if (p["method"], str(p["seed"])) != key]
+                seen[key] = returns_here
             planned.append(record)
             rows += [{**r, "label": record["label"]} for r in mine]
     return rows, planned

@@ -205,6 +205,7 @@ def test_learner_primal_step_solves_problem_28(primal, other_heads, max_kl):
         other_heads=other_heads,
         guard=False,
         primal_cg_iters=400,
+        cg_iters=400,  # the 'exact' step's inner solves
         cg_tol=1e-13,
         cg_damping=0.05,
         gn_damping=0.02,

@@ -94,8 +94,9 @@ def test_router_hosts_and_names_are_checked():
         subject_name("::")
     with pytest.raises(ValueError, match="PROTO/HOST:PORT"):
         endpoint_host("tls/nohost")
-    with pytest.raises(ValueError, match="positive number of days"):
-        issue_router_certificate(RUN, ["localhost"], days=0)
+    for days in (0, 3651, 100_000_000):
+        with pytest.raises(ValueError, match="1 to 3650 days"):
+            issue_router_certificate(RUN, ["localhost"], days=days)
 
 
 # ---------------------------------------------------------------------- zenoh configs
@@ -200,7 +201,8 @@ def test_matrpo_access_tls_per_process_dirs(tmp_path):
         ([], "every interface"),
         (["--listen", "tcp/127.0.0.1:7447"], "must listen on a tls/ endpoint"),
         (["--tls-host", "env_server"], "no underscores"),
-        (["--listen", "tls/127.0.0.1:7447", "--tls-days", "0"], "positive number of days"),
+        (["--listen", "tls/127.0.0.1:7447", "--tls-days", "0"], "1 to 3650 days"),
+        (["--listen", "tls/127.0.0.1:7447", "--tls-days", "100000000"], "1 to 3650 days"),
     ],
 )
 def test_matrpo_access_tls_refuses_bad_input(tmp_path, args, problem):

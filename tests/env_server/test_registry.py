@@ -28,12 +28,14 @@ def test_registry_makes_the_same_env_as_make_env(task, kwargs):
     assert list(obs_a) == list(obs_b)
     for name in obs_a:
         np.testing.assert_array_equal(obs_a[name], obs_b[name])
-    actions = {name: made.action_space(name).sample() for name in made.agents}
-    step_a, step_b = ours.step(actions), made.step(actions)
-    for a, b in zip(step_a, step_b, strict=True):
-        assert a.keys() == b.keys()
-        for name in a:
-            np.testing.assert_array_equal(a[name], b[name])
+    rng = np.random.default_rng(0)
+    for _ in range(10):  # step for step: observations, rewards, terminations, truncations
+        actions = {name: int(rng.integers(made.action_space(name).n)) for name in made.agents}
+        step_a, step_b = ours.step(actions), made.step(actions)
+        for a, b in zip(step_a, step_b, strict=True):
+            assert a.keys() == b.keys()
+            for name in a:
+                np.testing.assert_array_equal(a[name], b[name])
 
 
 def test_registry_default_episode_length_is_t_and_can_be_overridden():

@@ -169,3 +169,20 @@ def test_team_advantage_method_is_labelled_and_runs_independent_agents(tmp_path)
     assert main([*one_seed, "--out", str(tmp_path)]) == 0
     rows = list(csv.DictReader((tmp_path / "returns.csv").open()))
     assert {r["method"] for r in rows} == {"team_advantage", "random"} and len(rows) == 4
+
+
+def test_random_rows_equal_the_committed_paper_budget_rows():
+    """The random policy's rows are what the committed sweeps hold (navigation N = 3, B = 100,
+    T = 100, seed 0): a change of its action stream would show here."""
+    import csv
+    from pathlib import Path
+
+    from matrpo.experiments import random_rows
+    from run_contract.config import RunConfig
+
+    root = Path(__file__).resolve().parents[2]
+    with (root / "results/fig2/nav3/baselines/returns.csv").open() as f:
+        committed = [r for r in csv.DictReader(f) if r["method"] == "random" and r["seed"] == "0"]
+    cfg = RunConfig(iterations=3, episodes=100, steps=100, seed=0)
+    got = random_rows(cfg)
+    assert [r["team_return"] for r in got] == [float(r["team_return"]) for r in committed[:3]]

@@ -96,3 +96,13 @@ def test_a_sweep_other_than_matrpo_or_baselines_labels_its_rows(tmp_path):
     rows, planned = fig2.read_setting(tmp_path / "s")
     assert planned[0]["label"] == "matrpo [matrpo_paper]"
     assert rows[0]["label"] == "matrpo [matrpo_paper]"
+
+
+def test_an_unfinished_random_run_gives_way_to_a_finished_one_of_another_sweep(tmp_path):
+    fig2 = load_fig2()
+    write_sweep(tmp_path / "s" / "a", {("random", 0): None})
+    write_sweep(tmp_path / "s" / "b", {("random", 0): [3.0] * 10})
+    rows, planned = fig2.read_setting(tmp_path / "s")
+    (random_run,) = planned
+    assert random_run["sweep"] == "b" and random_run["final"] == 3.0
+    assert len(rows) == 10

@@ -1,4 +1,4 @@
-"""--tensorboard over the real processes: each process's own scalars under <run-dir>/tb/<process>/,
+"""--tensorboard over the real processes: each process's own scalars under <run-dir>/<process>/tb/,
 private folders, the team's return only at the env server, and a resume that draws no step twice."""
 
 from __future__ import annotations
@@ -26,26 +26,30 @@ def test_each_process_writes_its_own_scalars_and_a_resume_purges_redone_steps(tm
     run_dir = tmp_path / "tb-run"
     code, out = run_to_end(launch(run_dir, "--iterations", "2", *TINY, "--tensorboard"))
     assert code == 0, out
-    tb = run_dir / "tb"
-    assert sorted(p.name for p in tb.iterdir()) == ["agent_0", "agent_1", "agent_2", "env_server"]
-    for folder in tb.iterdir():
-        assert stat.S_IMODE(folder.stat().st_mode) == 0o700, folder
-    env = scalars(tb / "env_server")
+    names = ["agent_0", "agent_1", "agent_2", "env_server"]
+    assert sorted(p.parent.name for p in run_dir.glob("*/tb")) == names
+    for name in names:
+        assert stat.S_IMODE((run_dir / name / "tb").stat().st_mode) == 0o700, name
+    env = scalars(run_dir / "env_server" / "tb")
     assert sorted(env) == ["env/drops", "rollout/team_return"]  # no agent's own return
     returns = [json.loads(x) for x in (run_dir / "env_server" / "returns.jsonl").open()]
     assert [s for s, _ in env["rollout/team_return"]] == [0, 1]
     for (_, value), line in zip(env["rollout/team_return"], returns, strict=True):
         assert value == pytest.approx(line["team_return"], rel=1e-6)
     metrics = [json.loads(x) for x in (run_dir / "agent_1" / "metrics.jsonl").open()]
-    agent = scalars(tb / "agent_1")
+    agent = scalars(run_dir / "agent_1" / "tb")
     for name in ("admm/residual_last", "trpo/kl", "rollout/own_return", "time/update_s"):
         assert [v for _, v in agent[name]] == pytest.approx([m[name] for m in metrics], rel=1e-6)
     # resume to 3 iterations: iteration 2 is new, 0 and 1 are not drawn twice
     code, out = run_to_end(launch(run_dir, "--resume", "--iterations", "3"))
     assert code == 0, out
-    agent = scalars(tb / "agent_1")
+    # --no-tensorboard on a further resume: no new scalars
+    code, out = run_to_end(launch(run_dir, "--resume", "--iterations", "4", "--no-tensorboard"))
+    assert code == 0, out
+    agent = scalars(run_dir / "agent_1" / "tb")
     assert [s for s, _ in agent["trpo/kl"]] == [0, 1, 2]
-    assert [s for s, _ in scalars(tb / "env_server")["rollout/team_return"]] == [0, 1, 2]
+    env = scalars(run_dir / "env_server" / "tb")["rollout/team_return"]
+    assert [s for s, _ in env] == [0, 1, 2]
     assert processes_mentioning(str(run_dir)) == []
 
 
@@ -70,6 +74,6 @@ def test_a_writer_that_starts_again_at_step_k_hides_the_earlier_attempt_from_k_o
     for k in (2, 3):
         again.write(k, {"trpo/kl": 10.0 + k, "bad": float("nan")})
     again.close()
-    got = scalars(tmp_path / "tb" / "agent_0")
+    got = scalars(tmp_path / "agent_0" / "tb")
     assert sorted(got) == ["trpo/kl"]  # no iteration, bool or non-finite scalars
     assert got["trpo/kl"] == [(0, 0.0), (1, 1.0), (2, 12.0), (3, 13.0)]

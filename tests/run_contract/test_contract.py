@@ -156,8 +156,23 @@ def test_loading_a_config_written_before_a_field_existed_names_it(tmp_path, capl
     path.write_text(json.dumps(data))
     with caplog.at_level(logging.WARNING, logger="run_contract.config"):
         cfg = RunConfig.load(path)
-    assert cfg.update.primal_cg_iters == RunConfig().update.primal_cg_iters
+    assert cfg.update.primal_cg_iters == data["update"]["cg_iters"]  # what it meant then
     (record,) = caplog.records
     assert "update.primal_cg_iters" in record.getMessage()
     assert "tensorboard" in record.getMessage()
     assert str(path) in record.getMessage()
+
+
+def test_a_config_from_before_primal_cg_iters_keeps_its_cg_budget():
+    import json
+    from pathlib import Path
+
+    from run_contract.config import RunConfig
+
+    root = Path(__file__).resolve().parents[2]
+    manifest = root / "results/admm_variants/gn_copies_jacobi_b1_stop_cg4/manifest.json"
+    entry = json.loads(manifest.read_text())["runs"][-1]
+    assert "primal_cg_iters" not in entry["config"]["update"]  # written before the field
+    assert RunConfig.from_dict(entry["config"]).update.primal_cg_iters == 4
+    fresh = RunConfig().to_dict()
+    assert RunConfig.from_dict(fresh).update.primal_cg_iters == 2  # a saved value wins
