@@ -387,3 +387,37 @@ def test_a_listener_on_the_path_sees_no_message_over_tls(tls_router):
         seen = tap.close()
         kill(router)
     assert MARKER in seen
+
+
+def test_a_router_certificate_that_does_not_name_the_dialled_host_is_refused(tmp_path):
+    """verify_name_on_connect: the client trusts the CA, but the certificate names another
+    host, so the handshake fails; with the name check switched off in a raw zenoh config
+    the same client connects (the refusal is the name check's, nothing else)."""
+    cert = issue_router_certificate(RUN, ["router.invalid"])  # no local name in it
+    key, crt = write_router_files(tmp_path / "router", cert)
+    ca = write_ca(tmp_path / "client", cert)
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    config = tmp_path / "router.json5"
+    config.write_text(
+        json.dumps(
+            {
+                "mode": "router",
+                "listen": {"endpoints": [endpoint]},
+                "scouting": {"multicast": {"enabled": False}},
+                "transport": router_tls(key, crt),
+            }
+        )
+    )
+    proc = spawn("-m", "bus.router", "--config", str(config))
+    try:
+        assert wait_until(lambda: port_open(port) or proc.poll() is not None, 10)
+        assert proc.poll() is None, proc.communicate(timeout=5)
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            zenoh.open(client_config(endpoint, root_ca=ca))
+        loose = client_config(endpoint, root_ca=ca)
+        loose.insert_json5("transport/link/tls/verify_name_on_connect", "false")
+        session = zenoh.open(loose)
+        session.close()
+    finally:
+        kill(proc)
