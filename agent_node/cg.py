@@ -92,6 +92,11 @@ class KrylovRecycler:
         # date one row per `add` so that a guess costs O(k·D), not the O(k²·D) of a new Gram
         self._p: Tensor | None = None
         self._hp: Tensor | None = None
+        # optional linear images A p of the pairs (e.g. Jp, the log-ratio change), so that the
+        # image of a guess P c is c @ images without a product; None once a pair came without
+        self._img: Tensor | None = None
+        self._img_ok = True
+        self._last_c: Tensor | None = None
         self._gram = torch.zeros(size, size, dtype=torch.float64)
         self._count = 0
         self._next = 0
@@ -99,8 +104,9 @@ class KrylovRecycler:
     def __len__(self) -> int:
         return self._count
 
-    def add(self, p: Tensor, hp: Tensor) -> None:
-        """Remember a direction p (D,) and its product Hp (D,); the oldest leaves when full."""
+    def add(self, p: Tensor, hp: Tensor, image: Tensor | None = None) -> None:
+        """Remember a direction p (D,) and its product Hp (D,), with its image Ap (any shape,
+        the same for every pair) when known; the oldest leaves when full."""
         norm = torch.linalg.vector_norm(p)
         if norm.item() == 0.0:
             return
@@ -110,6 +116,12 @@ class KrylovRecycler:
         i = self._next
         self._p[i] = p / norm
         self._hp[i] = hp / norm
+        if image is None:
+            self._img_ok = False
+        elif self._img_ok:
+            if self._img is None:
+                self._img = image.new_zeros(self.size, image.numel())
+            self._img[i] = image.reshape(-1) / norm
         self._count = min(self._count + 1, self.size)
         self._next = (i + 1) % self.size
         n = self._count
@@ -131,4 +143,12 @@ class KrylovRecycler:
         evals, evecs = evals[keep], evecs[:, keep]
         c = evecs @ ((evecs.T @ (p @ b).double()) / evals)
         c = c.to(b.dtype)
+        self._last_c = c
         return c @ p, c @ hp
+
+    def image_of_last_guess(self) -> Tensor | None:
+        """A x₀ (flat) of the last `initial_guess` x₀ = P c, from the pairs' images; None when
+        some pair came without one (or there was no guess)."""
+        if self._last_c is None or self._img is None or not self._img_ok:
+            return None
+        return self._last_c @ self._img[: self._count]

@@ -146,13 +146,23 @@ def make_gauss_newton_product(
     return gvp
 
 
-def gauss_newton_product(jac: ScoreJacobian, damping: float) -> Callable[[Tensor], Tensor]:
-    """v ↦ (G + damping·I) v, G = (1/M) Σ_{n ∈ jac.heads} JⁿᵀJⁿ (eq. 32); v (D,) → (D,)."""
+def gauss_newton_product(
+    jac: ScoreJacobian,
+    damping: float,
+    on_image: Callable[[Tensor, Tensor], None] | None = None,
+) -> Callable[[Tensor], Tensor]:
+    """v ↦ (G + damping·I) v, G = (1/M) Σ_{n ∈ jac.heads} JⁿᵀJⁿ (eq. 32); v (D,) → (D,).
+
+    ``on_image(v, Jv)`` receives each product's Jv (|heads|, M), the log-ratio change the
+    direction v makes, which the product computes anyway."""
     if damping < 0:
         raise ValueError(f"damping must be >= 0, got {damping}")
 
     def gvp(v: Tensor) -> Tensor:
-        return jac.vjp(jac.jvp(v)) / jac.n_samples + damping * v
+        jv = jac.jvp(v)
+        if on_image is not None:
+            on_image(v, jv)
+        return jac.vjp(jv) / jac.n_samples + damping * v
 
     return gvp
 

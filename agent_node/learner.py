@@ -120,13 +120,30 @@ class MatrpoLearner:
         fisher = cfg.primal in ("fisher", "exact")
         gauss_newton = cfg.primal in ("gauss_newton", "exact")
         self._jac: ScoreJacobian | None = None
+        self._track_images = False
+        self._seen_image: tuple[Tensor, Tensor] | None = None
+        self._step_image: Tensor | None = None
+        """Jx (|heads|, M) of the last primal step's x, when the CG products gave it."""
         if cfg.closed_form_jacobians:
             # one forward pass at θ_old serves V, Jx and G: the heads' scores δ_k per layer
             lin = LinearisedMLP(policy, self.theta_old, obs)
             self._jac = ScoreJacobian(lin, actions, net_heads)
             self.logp_old = log_probs_of_actions(lin.logits, actions)
             self._jt = self._net_transpose
-            self._gvp = gauss_newton_product(self._jac, cfg.gn_damping) if gauss_newton else None
+            # linear link values from the CG's own products: each Gauss-Newton product computes
+            # Jp for its direction anyway, and Jx is their combination (no product of its own)
+            self._track_images = (
+                cfg.primal == "gauss_newton" and cfg.link_values == "linear" and not cfg.guard
+            )
+            self._gvp = (
+                gauss_newton_product(
+                    self._jac,
+                    cfg.gn_damping,
+                    on_image=self._remember_image if self._track_images else None,
+                )
+                if gauss_newton
+                else None
+            )
             self._logp_old_all = torch.log_softmax(lin.logits, -1)
         else:
             self.logp_old, self._jt = make_weighted_jacobian_transpose(
@@ -238,21 +255,45 @@ class MatrpoLearner:
         lr = self._evaluate(theta)[0]
         return local_lagrangian(self.adv, lr, self.y, self.z, self.signs, self.cfg.beta)
 
-    def _solve(self, v: Tensor) -> CGResult:
-        """H̄⁻¹V by CG, started from the recycled span, the previous solution or zero."""
+    def _remember_image(self, p: Tensor, jp: Tensor) -> None:
+        self._seen_image = (p, jp)
+
+    def _solve(self, v: Tensor) -> tuple[CGResult, Tensor | None]:
+        """H̄⁻¹V by CG, started from the recycled span, the previous solution or zero; with
+        `_track_images`, also J of the solution (flat), else None."""
         cfg, recycler = self.cfg, self._recycler
         guess = recycler.initial_guess(v) if recycler is not None else None
+        image0: Tensor | None = None
         if guess is None:
             guess = (self.solution if cfg.warm_start else None, None)
+            if guess[0] is None and self._track_images:
+                image0 = v.new_zeros(len(self._jac.heads) * self._jac.n_samples)
+        elif self._track_images:
+            image0 = recycler.image_of_last_guess()
         x0, hx0 = guess
-        record = recycler.add if recycler is not None else None
+        directions: list[tuple[Tensor, Tensor, Tensor | None]] = []
+
+        def record(p: Tensor, hp: Tensor) -> None:
+            seen = self._seen_image
+            jp = seen[1] if seen is not None and seen[0] is p else None
+            directions.append((p, hp, jp))
+            if recycler is not None:
+                recycler.add(p, hp, image=jp)
+
         matvec = self._fvp if cfg.primal == "fisher" else self._gvp
         solve = conjugate_gradient(
             matvec, v, cfg.primal_cg_iters, cfg.cg_tol, x0=x0, hx0=hx0, record=record
         )
+        image = None
+        if image0 is not None and all(jp is not None for _, _, jp in directions):
+            # CG's directions are H̄-conjugate: x − x₀ = Σ α_k p_k, α_k = hp_k·(x − x₀)/(p_k·hp_k)
+            moved = solve.x if x0 is None else solve.x - x0
+            image = image0.clone()
+            for p, hp, jp in directions:
+                image += (torch.dot(hp, moved) / torch.dot(p, hp)) * jp.reshape(-1)
         if recycler is not None:
-            recycler.add(solve.x, solve.hx)
-        return solve
+            recycler.add(solve.x, solve.hx, image=image)
+        return solve, image
 
     def _primal(self, w: Tensor) -> tuple[Tensor, Tensor, CGResult, bool, int]:
         """The primal step (x (D,), copies u (N, M), the last CG solve, on_boundary, solves)."""
@@ -266,9 +307,13 @@ class MatrpoLearner:
             w_net, u = w, self.u  # no copies: u stays zero
         v = self._jt(w_net)
         if cfg.primal != "exact":
-            solve = self._solve(v)
+            solve, image = self._solve(v)
             self.solution = solve.x
             step = admm_primal_step(v, solve.x, len(self.links), cfg.beta, cfg.max_kl)
+            self._step_image = None
+            if image is not None:  # step.x is a positive multiple of the solution
+                ratio = torch.linalg.vector_norm(step.x) / torch.linalg.vector_norm(solve.x)
+                self._step_image = (ratio * image).view(len(self._jac.heads), -1)
             return step.x, u, solve, step.on_boundary, 1
         solves: list[CGResult] = []
 
@@ -340,7 +385,11 @@ class MatrpoLearner:
         if cfg.link_values == "exact":
             lr = self._evaluate(self.theta)[0]
         else:
-            lr = self._linear_log_ratios(self.theta - self.theta_old)
+            if self._step_image is not None:  # from the CG's products (guard off)
+                lr = torch.zeros_like(self.logp_old)
+                lr[list(self._jac.heads)] = self._step_image
+            else:
+                lr = self._linear_log_ratios(self.theta - self.theta_old)
             if self.copies:
                 lr = self._with_copies(lr)
         out = {}

@@ -64,7 +64,8 @@ NEW_DEFAULT: Spec = {
     "update.guard": False,
     "update.final_line_search": True,
     "update.cg_recycle": 40,
-    "update.primal_cg_iters": 2,
+    "update.primal_cg_iters": 1,
+    "update.link_values": "linear",
     "update.admm_tol": 0.05,
     "update.admm_patience": 5,
 }
@@ -81,6 +82,7 @@ TODAY: Spec = {
     "update.final_line_search": False,
     "update.cg_recycle": 0,
     "update.primal_cg_iters": 10,
+    "update.link_values": "exact",
     "update.admm_tol": 0.0,
     "update.admm_patience": 0,
     "update.guard_keeps_previous": True,
@@ -94,9 +96,17 @@ VARIANTS: dict[str, Spec] = {
     "new default": NEW_DEFAULT,
     "today (paper-faithful)": TODAY,
     "new, no recycling": {**NEW_DEFAULT, "update.cg_recycle": 0},
-    "new, 10 CG iterations (until session 6)": {**NEW_DEFAULT, "update.primal_cg_iters": 10},
-    "new, 4 CG iterations": {**NEW_DEFAULT, "update.primal_cg_iters": 4},
-    "new, 1 CG iteration": {**NEW_DEFAULT, "update.primal_cg_iters": 1},
+    "new, exact link values": {**NEW_DEFAULT, "update.link_values": "exact"},
+    "new, 2 CG iterations, exact link values": {
+        **NEW_DEFAULT,
+        "update.primal_cg_iters": 2,
+        "update.link_values": "exact",
+    },
+    "new, 10 CG iterations, exact link values (until session 6)": {
+        **NEW_DEFAULT,
+        "update.primal_cg_iters": 10,
+        "update.link_values": "exact",
+    },
     "new, primal fisher": {**NEW_DEFAULT, "update.primal": "fisher"},
     "new, other_heads network": {**NEW_DEFAULT, "update.other_heads": "network"},
     "new, final line search off": {**NEW_DEFAULT, "update.final_line_search": False},
@@ -254,7 +264,7 @@ def activation_ratios(
 
     rows = []
     for name, spec in VARIANTS.items():
-        vjp = vjp_ms()
+        before = vjp_ms()
         cfg = configured(base, spec)
         upd = cfg.update
         learners = {a.q: a.learner(incident_edges(graph, a.q), upd) for a in agents}
@@ -262,6 +272,7 @@ def activation_ratios(
         start = time.perf_counter()
         stats = inprocess.run_admm(learners, rounds)
         admm_s = time.perf_counter() - start
+        vjp = 0.5 * (before + vjp_ms())  # the machine's speed drifts: before and after
         start = time.perf_counter()
         final = {q: lr.finalize() for q, lr in learners.items()}
         final_s = time.perf_counter() - start

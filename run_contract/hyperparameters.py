@@ -25,6 +25,7 @@ PAPER_STEP = {
     "final_line_search": False,
     "cg_recycle": 0,
     "primal_cg_iters": 10,
+    "link_values": "exact",
     "admm_tol": 0.0,
     "admm_patience": 0,
 }
@@ -46,12 +47,13 @@ class UpdateConfig:
     cg_iters: int = 10
     """conjugate-gradient iterations per solve (an upper bound) of the TRPO baselines' step and
     of each inner solve of the 'exact' primal step."""
-    primal_cg_iters: int = 2
+    primal_cg_iters: int = 1
     """conjugate-gradient iterations (an upper bound, after the recycled start) per solve of an
     ADMM primal step ('exact', a check, solves to cg_iters instead). Measured
     (results/admm_variants, nav N=3, 5 seeds): 1 and 2 end above 10 (−185.3 ± 15.8 and
     −187.4 ± 9.8 against −208.0 ± 13.7), at a fraction of the cost: a truncated solve keeps
-    the step in the directions the samples determine well. A config saved before this field
+    the step in the directions the samples determine well; 1 with linear link values makes
+    a primal step about two backward passes. A config saved before this field
     existed loads with its cg_iters here (RunConfig.from_dict)."""
     cg_tol: float = 0.02
     """stop CG once the relative residual is below this (warm-started solves often need 2–4
@@ -72,8 +74,11 @@ class UpdateConfig:
     """> 0: start each CG solve from the Galerkin projection onto the last `cg_recycle` CG
     directions and solutions of this iteration (same H̄ for every activation; supersedes
     `warm_start` once a first solve has run); 0 = off."""
-    link_values: str = "exact"
-    """'exact': r is the exact log-ratio at the new θ; 'linear': Jx as in eq. 17/19."""
+    link_values: str = "linear"
+    """'linear': r = Jx, the paper's model of the log-ratio (eqs. 17/19), from the CG's own
+    Gauss-Newton products (no product of its own); 'exact': the exact log-ratio at the new θ
+    (one forward pass per step). Measured (results/admm_variants, 5 seeds): −184.7 ± 15.0
+    linear against −185.3 ± 15.8 exact, both with one CG iteration."""
     guard: bool = False
     """backtrack the ADMM step when its exact KL or merit is worse (DESIGN §1 step 4)."""
     guard_merit: bool = True

@@ -30,7 +30,7 @@ sweep treasure8/matrpo --methods matrpo $TR8
 sweep treasure12/baselines --methods centralized independent $TR12
 sweep treasure12/matrpo --methods matrpo $TR12
 # the first ADMM step spelled out (results/admm_variants' "today")
-PAPER="--set schedule=cyclic --set update.primal=fisher --set update.other_heads=network --set update.guard=true --set update.final_line_search=false --set update.cg_recycle=0 --set update.primal_cg_iters=10 --set update.admm_tol=0 --set update.admm_patience=0 --set update.guard_keeps_previous=true"
+PAPER="--set schedule=cyclic --set update.primal=fisher --set update.other_heads=network --set update.guard=true --set update.final_line_search=false --set update.cg_recycle=0 --set update.primal_cg_iters=10 --set update.link_values=exact --set update.admm_tol=0 --set update.admm_patience=0 --set update.guard_keeps_previous=true"
 sweep nav3/matrpo_paper --methods matrpo $NAV3 $PAPER
 sweep nav6/matrpo_paper --methods matrpo $NAV6 $PAPER
 sweep treasure8/matrpo_paper --methods matrpo $TR8 $PAPER

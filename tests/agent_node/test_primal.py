@@ -12,6 +12,7 @@ from torch.autograd.functional import hessian, jacobian
 from agent_node.admm import LinkStop, kl_line_search, link_residual, solve_trust_region
 from agent_node.fisher import kl_of_logits, make_fisher_vector_product, make_gauss_newton_product
 from agent_node.learner import MatrpoLearner
+from agent_node.linearised import LinearisedMLP, ScoreJacobian
 from agent_node.policy import head_log_probs, head_logits
 from run_contract.hyperparameters import UpdateConfig
 
@@ -231,7 +232,13 @@ def test_learner_primal_step_solves_problem_28(primal, other_heads, max_kl):
 
 
 def test_copies_send_the_network_row_and_the_copies():
-    cfg = UpdateConfig(other_heads="copies", guard=False, primal="gauss_newton", max_kl=0.01)
+    cfg = UpdateConfig(
+        other_heads="copies",
+        guard=False,
+        primal="gauss_newton",
+        max_kl=0.01,
+        link_values="exact",  # the network row is the exact log-ratio
+    )
     learner = learner_with_state(cfg, seed=2)
     r = learner.step([(0, 1), (0, 2)])
     exact = head_log_probs(learner.policy, learner.theta, learner.obs, learner.actions)
@@ -313,3 +320,35 @@ def test_link_stop_by_tolerance_and_by_patience():
     ]
     never = LinkStop(tol=0.0, patience=0)
     assert not any(never.update(r) for r in (1.0, 1.0, 1.0, 0.0))
+
+
+@pytest.mark.parametrize("cg_iters", [1, 3])
+@pytest.mark.parametrize("other_heads", ["copies", "network"])
+def test_linear_link_values_from_the_cg_products_equal_a_jacobian_product(cg_iters, other_heads):
+    """With link_values = linear the sent Jx is combined from the Jp that CG's Gauss-Newton
+    products computed and the recycled span's stored images: it must equal J(θ − θ_old) by a
+    product of its own, round after round (recycled guesses, several CG directions)."""
+    cfg = UpdateConfig(
+        primal="gauss_newton",
+        other_heads=other_heads,
+        guard=False,
+        link_values="linear",
+        primal_cg_iters=cg_iters,
+        cg_recycle=6,
+        cg_tol=1e-12,
+    )
+    learner = learner_with_state(cfg, seed=4)
+    tracked = 0
+    for k in range(6):
+        sent = learner.step([(0, 1), (0, 2)])
+        tracked += learner._step_image is not None
+        x = learner.theta - learner.theta_old
+        with torch.no_grad():
+            direct = ScoreJacobian(
+                LinearisedMLP(learner.policy, learner.theta_old, learner.obs), learner.actions
+            ).jvp(x)
+        heads = [0] if other_heads == "copies" else list(range(N_HEADS))
+        assert torch.allclose(sent[(0, 1)][heads], direct[heads], rtol=1e-6, atol=1e-9), k
+        for edge in ((0, 1), (0, 2)):
+            learner.complete(edge, -0.8 * sent[edge])
+    assert tracked >= 5  # the images were used (the first step may start from nothing)

@@ -175,4 +175,5 @@ def test_a_config_from_before_primal_cg_iters_keeps_its_cg_budget():
     assert "primal_cg_iters" not in entry["config"]["update"]  # written before the field
     assert RunConfig.from_dict(entry["config"]).update.primal_cg_iters == 4
     fresh = RunConfig().to_dict()
-    assert RunConfig.from_dict(fresh).update.primal_cg_iters == 2  # a saved value wins
+    fresh["update"]["primal_cg_iters"] = 3
+    assert RunConfig.from_dict(fresh).update.primal_cg_iters == 3  # a saved value wins

@@ -24,7 +24,7 @@ def test_values_are_parsed_by_the_field_type_and_land_in_their_section():
             "critic.epochs=10",
             "update.guard_merit=false",
             "update.warm_start=On",
-            "update.link_values=linear",
+            "update.link_values=exact",
             "schedule=random",
             "network.hidden=64,32",
             "mode=independent",
@@ -36,7 +36,7 @@ def test_values_are_parsed_by_the_field_type_and_land_in_their_section():
     assert cfg.update.beta == 3.0 and isinstance(cfg.update.beta, float)
     assert cfg.critic.epochs == 10 and isinstance(cfg.critic.epochs, int)
     assert cfg.update.guard_merit is False and cfg.update.warm_start is True
-    assert cfg.update.link_values == "linear" and cfg.schedule == "random"
+    assert cfg.update.link_values == "exact" and cfg.schedule == "random"
     assert cfg.network.hidden == (64, 32)
     assert cfg.mode is Mode.INDEPENDENT
     assert cfg.edges == ((0, 1), (1, 2)) and cfg.topology == "edges"
@@ -45,7 +45,7 @@ def test_values_are_parsed_by_the_field_type_and_land_in_their_section():
     untouched = dataclasses.replace(
         cfg,
         update=dataclasses.replace(
-            cfg.update, beta=1.0, guard_merit=True, warm_start=True, link_values="exact"
+            cfg.update, beta=1.0, guard_merit=True, warm_start=True, link_values="linear"
         ),
     )
     assert untouched.update == RunConfig().update
