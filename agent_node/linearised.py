@@ -159,7 +159,13 @@ class ScoreJacobian:
         dws, dbs = self.lin._split(x)
         out: Tensor | None = None
         for h_in, dw, db, delta in zip(self.lin.inputs, dws, dbs, self.deltas, strict=True):
-            part = torch.einsum("md,hmd->hm", torch.addmm(db, h_in, dw.T), delta)
+            if len(self.heads) == 1:
+                # δ·(dW h + db) = rowsum(h ⊙ δ dW) or rowsum(δ ⊙ h dWᵀ), whichever is narrower
+                d = delta[0]
+                wide = (h_in * (d @ dw)) if h_in.shape[1] <= d.shape[1] else (d * (h_in @ dw.T))
+                part = (wide.sum(1) + d @ db).unsqueeze(0)
+            else:
+                part = torch.einsum("md,hmd->hm", torch.addmm(db, h_in, dw.T), delta)
             out = part if out is None else out + part
         return out
 
@@ -171,6 +177,15 @@ class ScoreJacobian:
             )
         parts: list[Tensor] = []
         for h_in, delta in zip(self.lin.inputs, self.deltas, strict=True):
-            u = torch.einsum("hm,hmd->md", w, delta)
-            parts += [(u.T @ h_in).reshape(-1), u.sum(0)]
+            if len(self.heads) == 1:
+                # Σ_m w_m δ_m h_mᵀ, weighting the narrower of δ and h
+                d, w0 = delta[0], w[0]
+                if h_in.shape[1] <= d.shape[1]:
+                    grad = d.T @ (h_in * w0.unsqueeze(1))
+                else:
+                    grad = (d * w0.unsqueeze(1)).T @ h_in
+                parts += [grad.reshape(-1), d.T @ w0]
+            else:
+                u = torch.einsum("hm,hmd->md", w, delta)
+                parts += [(u.T @ h_in).reshape(-1), u.sum(0)]
         return torch.cat(parts)
