@@ -47,7 +47,7 @@ from topology import Edge
 log = logging.getLogger("agent_node")
 
 N_ACTIONS = 5
-"""{stay, left, right, down, up} in both particle tasks."""
+"""{stay, left, right, down, up} in both particle tasks (the default of every agent)."""
 
 
 def derive_seed(*parts: int) -> int:
@@ -101,6 +101,7 @@ class Agent:
         n_agents: N.
         seed: the run seed.
         update, critic, network: hyperparameters.
+        n_actions: every agent's number of actions, in agent order (None: N_ACTIONS each).
     """
 
     def __init__(
@@ -113,6 +114,7 @@ class Agent:
         update: UpdateConfig,
         critic: CriticConfig,
         network: NetworkConfig,
+        n_actions: Sequence[int] | None = None,
     ) -> None:
         role = Mode(role)  # a ValueError names an unknown role
         self.role, self.q, self.n_agents = role, agent_id, n_agents
@@ -124,9 +126,15 @@ class Agent:
         # input features from the learner's own observation stream (agent_node.features)
         self.policy_history = History(network.policy_history, network.policy_history_frames)
         self.critic_history = History(critic.history, critic.history_frames)
+        counts = [N_ACTIONS] * n_agents if n_actions is None else list(n_actions)
+        if len(counts) != n_agents:
+            raise ValueError(f"need {n_agents} action counts, got {len(counts)}")
         torch.manual_seed(derive_seed(seed, agent_id, SEED_INIT))
         self.policy = FactoredPolicy(
-            self.policy_history.dim(obs_dim), n_heads, N_ACTIONS, network.hidden
+            self.policy_history.dim(obs_dim),
+            n_heads,
+            [counts[c] for c in self.action_columns],
+            network.hidden,
         )
         self.critic = Critic(self.critic_history.dim(obs_dim), network.hidden)
         self.optimizer = torch.optim.Adam(self.critic.parameters(), lr=critic.lr)

@@ -57,7 +57,7 @@ class LinearisedMLP:
                     h = torch.selu(pre)
                 else:
                     h = pre
-        self.logits = h.view(obs.shape[0], policy.n_heads, policy.n_actions)
+        self.logits = policy.shape_logits(h)
         self.n_samples = obs.shape[0]
 
     def jvp(self, v: Tensor) -> Tensor:

@@ -28,30 +28,59 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+PAD_LOGIT = -1e9
+"""logit of the padding actions of a head with fewer than A choices: exp() is exactly 0 in
+float32 and float64, so they are never sampled and carry no probability, KL, score or
+curvature, while every array keeps the shape (M, N, A)."""
+
+
 class FactoredPolicy(nn.Module):
     """Observation (M, obs_dim) → logits (M, N, A): N categorical heads over A actions each.
+
+    Heads may have different numbers of actions (agents with different action spaces): A is the
+    largest, and a head with A_n < A choices has its last A − A_n logits fixed at
+    :data:`PAD_LOGIT` (``logit_pad``, a buffer, not a parameter).
 
     Args:
         obs_dim: size of the agent's own observation.
         n_heads: N, the number of agents whose actions are modelled.
-        n_actions: A, actions per agent (5 in the particle tasks).
+        n_actions: A, actions per agent (5 in the particle tasks), or one count per head.
         hidden: hidden layer widths.
     """
 
     def __init__(
-        self, obs_dim: int, n_heads: int, n_actions: int, hidden: Sequence[int] = (128, 128)
+        self,
+        obs_dim: int,
+        n_heads: int,
+        n_actions: int | Sequence[int],
+        hidden: Sequence[int] = (128, 128),
     ) -> None:
         super().__init__()
-        if obs_dim < 1 or n_heads < 1 or n_actions < 2:
+        counts = [n_actions] * n_heads if isinstance(n_actions, int) else list(n_actions)
+        if obs_dim < 1 or n_heads < 1 or len(counts) != n_heads or min(counts, default=0) < 2:
             raise ValueError(
-                f"need obs_dim >= 1, n_heads >= 1, n_actions >= 2; got {obs_dim}, {n_heads}, "
-                f"{n_actions}"
+                f"need obs_dim >= 1, n_heads >= 1 and n_heads action counts >= 2; got "
+                f"{obs_dim}, {n_heads}, {n_actions}"
             )
-        self.obs_dim, self.n_heads, self.n_actions = obs_dim, n_heads, n_actions
-        self.body = mlp(obs_dim, hidden, n_heads * n_actions)
+        self.obs_dim, self.n_heads, self.n_actions = obs_dim, n_heads, max(counts)
+        self.head_actions: tuple[int, ...] = tuple(counts)
+        """A_n, the number of actions of each head."""
+        self.body = mlp(obs_dim, hidden, n_heads * self.n_actions)
+        pad = torch.zeros(n_heads, self.n_actions)
+        for n, count in enumerate(counts):
+            pad[n, count:] = PAD_LOGIT
+        self.logit_pad: Tensor | None
+        self.register_buffer("logit_pad", pad if min(counts) < self.n_actions else None)
+
+    def shape_logits(self, out: Tensor) -> Tensor:
+        """The body's output (..., N·A) as logits (..., N, A), padding heads' missing actions."""
+        logits = out.view(*out.shape[:-1], self.n_heads, self.n_actions)
+        if self.logit_pad is None:
+            return logits
+        return logits + self.logit_pad.to(logits.dtype)
 
     def forward(self, obs: Tensor) -> Tensor:
-        return self.body(obs).view(*obs.shape[:-1], self.n_heads, self.n_actions)
+        return self.shape_logits(self.body(obs))
 
 
 class Critic(nn.Module):
@@ -107,7 +136,7 @@ def head_logits(policy: FactoredPolicy, theta: Tensor, obs: Tensor) -> Tensor:
             h = torch.addmm(params[f"body.{k}.bias"], h, params[f"body.{k}.weight"].T)
         else:
             h = torch.selu(h)
-    return h.view(*obs.shape[:-1], policy.n_heads, policy.n_actions)
+    return policy.shape_logits(h)
 
 
 def head_log_probs(policy: FactoredPolicy, theta: Tensor, obs: Tensor, actions: Tensor) -> Tensor:

@@ -15,12 +15,24 @@ from agent_node.advantages import common_scale
 from agent_node.agent import Agent
 from agent_node.secure_sum import pooled_total
 from run_contract.config import RunConfig
-from run_contract.sizes import obs_dims
 
 
 def run_obs_dims(cfg: RunConfig) -> list[int]:
     """Every agent's observation size in the run's task (no world is built)."""
-    return obs_dims(cfg.task, cfg.n_agents, cfg.hunters, cfg.banks)
+    return [s.obs_dim for s in cfg.agent_spaces()]
+
+
+def run_action_counts(cfg: RunConfig) -> list[int]:
+    """Every agent's number of discrete actions; refuses continuous action spaces, which the
+    policy heads do not model yet."""
+    spaces = cfg.agent_spaces()
+    boxes = [s.name for s in spaces if not s.action.is_discrete]
+    if boxes:
+        raise ValueError(
+            f"agents {boxes} have continuous (Box) actions; matrpo-bus trains discrete "
+            "(Discrete) action spaces only"
+        )
+    return [s.action.size for s in spaces]
 
 
 def make_learner(cfg: RunConfig, q: int) -> Agent:
@@ -36,6 +48,7 @@ def make_learner(cfg: RunConfig, q: int) -> Agent:
         update=cfg.update,
         critic=cfg.critic,
         network=cfg.network,
+        n_actions=run_action_counts(cfg),
     )
 
 

@@ -23,6 +23,8 @@ from typing import Any
 from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
 from run_contract.roles import Mode
 from run_contract.rundir import PUBLIC_FILE, atomic_write
+from run_contract.sizes import obs_dims
+from run_contract.spaces import ActionSpace, AgentSpace, spaces_from_dicts
 
 log = logging.getLogger("run_contract.config")
 
@@ -47,6 +49,10 @@ PAPER_TABLE: dict[tuple[str, int], tuple[float, int, float]] = {
 }
 MODES = tuple(Mode)
 RUN_ID = re.compile(r"[A-Za-z0-9_.-]+")
+ENV_FACTORY = re.compile(r"[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*")
+"""``package.module:callable`` (the callable may be an attribute path, ``mod:Class.make``)."""
+TASK_ACTIONS = 5
+"""{stay, left, right, down, up}: every agent's discrete actions in both particle tasks."""
 
 
 @dataclass(frozen=True)
@@ -56,7 +62,16 @@ class RunConfig:
     run_id: str = "demo"
     """names the run's key space: matrpo/<run_id>/**."""
     task: str = "navigation"
-    """'navigation' (Cooperative Navigation) or 'treasure' (Cooperative Treasure Collection)."""
+    """'navigation' (Cooperative Navigation) or 'treasure' (Cooperative Treasure Collection);
+    unused when ``env`` is set."""
+    env: str = ""
+    """a PettingZoo ParallelEnv factory 'package.module:callable' to train instead of
+    ``task`` (docs/environments.md says what it must return); empty: the paper's task."""
+    env_options: dict[str, Any] = field(default_factory=dict)
+    """keyword arguments of the ``env`` factory (JSON values; ``--env-kwargs``)."""
+    env_spaces: tuple[AgentSpace, ...] = ()
+    """``env``'s agents in order, with observation sizes and action spaces, read off one copy
+    by the launcher (env_server.inspect_env) so that no other process has to build one."""
     n_agents: int = 3
     """navigation: number of agents (and landmarks)."""
     hunters: int = 6
@@ -115,6 +130,15 @@ class RunConfig:
             problems.append(f"run_id {self.run_id!r} may only use letters, digits, '_', '.', '-'")
         if self.task not in TASKS:
             problems.append(f"task must be one of {TASKS}, got {self.task!r}")
+        object.__setattr__(self, "env_spaces", spaces_from_dicts(self.env_spaces))
+        if self.env and not ENV_FACTORY.fullmatch(self.env):
+            problems.append(f"env must be 'package.module:callable', got {self.env!r}")
+        if not isinstance(self.env_options, dict) or not all(
+            isinstance(k, str) for k in self.env_options
+        ):
+            problems.append(f"env_options must be a dict with string keys: {self.env_options!r}")
+        if not self.env and (self.env_options or self.env_spaces):
+            problems.append("env_options and env_spaces belong to an env factory: set env too")
         if self.mode in MODES:
             object.__setattr__(self, "mode", Mode(self.mode))  # "matrpo" -> Mode.MATRPO
         else:
@@ -142,9 +166,9 @@ class RunConfig:
                 f"episodes ({self.episodes}) must be a multiple of rollout_chunks "
                 f"({self.rollout_chunks})"
             )
-        if self.task == "navigation" and self.n_agents < 2:
+        if not self.env and self.task == "navigation" and self.n_agents < 2:
             problems.append("navigation needs n_agents >= 2")
-        if self.task == "treasure" and (self.hunters < 1 or self.banks < 1):
+        if not self.env and self.task == "treasure" and (self.hunters < 1 or self.banks < 1):
             problems.append("treasure needs hunters >= 1 and banks >= 1")
         if self.seed < 0:
             problems.append("seed must be >= 0")
@@ -153,8 +177,29 @@ class RunConfig:
 
     @property
     def agents(self) -> int:
-        """N, the number of agents in the task."""
+        """N, the number of agents in the task (in ``env_spaces`` for an env factory)."""
+        if self.env:
+            return len(self.env_spaces)
         return self.n_agents if self.task == "navigation" else self.hunters + self.banks
+
+    @property
+    def env_name(self) -> str:
+        """What is trained, for titles and tables: the task, or the env factory."""
+        return self.env or self.task
+
+    def agent_spaces(self) -> tuple[AgentSpace, ...]:
+        """Every agent's observation size and action space, in agent order, without building
+        a world: from the task's parameters, or ``env_spaces`` for an env factory."""
+        if self.env:
+            if not self.env_spaces:
+                raise ValueError(
+                    f"env {self.env!r}: env_spaces is empty; the launcher fills it from one copy "
+                    "of the env (env_server.inspect_env)"
+                )
+            return self.env_spaces
+        dims = obs_dims(self.task, self.n_agents, self.hunters, self.banks)
+        action = ActionSpace.discrete(TASK_ACTIONS)
+        return tuple(AgentSpace(f"agent_{q}", d, action) for q, d in enumerate(dims))
 
     @property
     def samples(self) -> int:
@@ -187,7 +232,10 @@ class RunConfig:
         return self.mode.learner_names(self.agents)
 
     def env_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments for env_server.make_env / BatchedEnv beyond the task name."""
+        """Keyword arguments for env_server.make_env / BatchedEnv beyond the task name (the
+        env factory's own, ``env_options``, when ``env`` is set)."""
+        if self.env:
+            return dict(self.env_options)
         common = {"reward_mode": self.reward_mode, "max_cycles": self.max_cycles}
         if self.task == "navigation":
             return {"n_agents": self.n_agents, **common}
@@ -272,7 +320,7 @@ def _lookup(tree: dict[str, Any], dotted: str) -> Any:
 
 def paper_update(cfg: RunConfig) -> RunConfig:
     """`cfg` with δ/N, K and β from the paper's Table I where it lists the task and size."""
-    entry = PAPER_TABLE.get((cfg.task, cfg.agents))
+    entry = None if cfg.env else PAPER_TABLE.get((cfg.task, cfg.agents))
     if entry is None:
         return cfg
     max_kl, activations, beta = entry
@@ -295,6 +343,8 @@ class OverrideError(ValueError):
     as the field's type or is refused by the config's own checks."""
 
 
+DERIVED_FIELDS = frozenset({"env_spaces"})
+"""RunConfig fields the launcher derives (from the env factory), never given by hand."""
 _TRUE = ("true", "yes", "on", "1")
 _FALSE = ("false", "no", "off", "0")
 
@@ -344,7 +394,7 @@ def settable_fields(kind: type = RunConfig, prefix: str = "") -> dict[str, Any]:
     """Every name :func:`with_overrides` accepts, with its type: ``{"update.beta": float, ...}``."""
     out: dict[str, Any] = {}
     for name, hint in typing.get_type_hints(kind).items():
-        if name not in {f.name for f in dataclasses.fields(kind)}:
+        if name not in {f.name for f in dataclasses.fields(kind)} or name in DERIVED_FIELDS:
             continue
         if dataclasses.is_dataclass(hint):
             out.update(settable_fields(hint, f"{prefix}{name}."))
@@ -426,6 +476,14 @@ def parse_value(raw: str, hint: Any) -> Any:
             raise ValueError(f"{raw!r} is not one of {choices}") from None
     if origin is tuple:
         return _parse_tuple(text, args)
+    if origin is dict:
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{raw!r} is not a JSON object ({err.msg})") from None
+        if not isinstance(value, dict):
+            raise ValueError(f"{raw!r} is not a JSON object")
+        return value
     raise ValueError(f"{_type_name(hint)} cannot be given on the command line")
 
 
