@@ -23,7 +23,7 @@ from agent_node.steps import (
     pooled_scale,
     record_step,
 )
-from env_server import BatchedEnv
+from env_server import BatchedEnv, open_env
 from run_contract.config import RunConfig
 from run_contract.roles import Mode
 from topology import build, incident_edges, schedule
@@ -114,11 +114,11 @@ def rollout(cfg: RunConfig, env: BatchedEnv, agents: list[Agent], iteration: int
                 view_obs=[obs[v] for v in vs],
                 joint_actions=joint,
                 view_rewards=[res.rewards[:, v] for v in vs],
-                terminated=res.terminated,
-                truncated=res.truncated,
+                view_terminated=[res.terminated[:, v] for v in vs],
+                view_truncated=[res.truncated[:, v] for v in vs],
                 view_final_obs=[res.final_obs[v] for v in vs],
             )
-        obs, ended = res.obs, np.logical_or(res.terminated, res.truncated)
+        obs, ended = res.obs, res.ended
     return totals
 
 
@@ -132,7 +132,7 @@ def train_inprocess(
 
     `update` replaces the policy update (a diagnostic reference such as
     `update_with_team_advantage`); the default is the run's method."""
-    env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs())
+    env = open_env(cfg)
     agents = agents if agents is not None else make_learners(cfg)
     start = time.perf_counter()
     first = agents[0].iteration

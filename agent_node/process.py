@@ -299,8 +299,8 @@ class AgentProcess:
             view_obs=previous,
             joint_actions=m0.last_action,
             view_rewards=[m.reward for m in msgs],
-            terminated=m0.terminated,
-            truncated=m0.truncated,
+            view_terminated=[m.terminated for m in msgs],
+            view_truncated=[m.truncated for m in msgs],
             view_final_obs=[m.final_obs for m in msgs],
         )
 

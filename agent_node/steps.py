@@ -85,20 +85,27 @@ def record_step(
     view_obs: Sequence[np.ndarray],
     joint_actions: np.ndarray,
     view_rewards: Sequence[np.ndarray],
-    terminated: np.ndarray,
-    truncated: np.ndarray,
+    view_terminated: Sequence[np.ndarray],
+    view_truncated: Sequence[np.ndarray],
     view_final_obs: Sequence[np.ndarray],
 ) -> None:
     """Record one step of B episodes in the learner's rollout.
 
     view_obs, view_final_obs: per view a (B, obs_dim_v) array (the observation acted on, and
-    the one after the step before any reset); joint_actions: (B, N); view_rewards: per view a
-    (B,) float32 array; terminated, truncated: (B,) bool. The centralized learner is trained
-    on the team reward, the sum over agents (in agent order)."""
+    the one after the step before any reset); joint_actions: (B, N); view_rewards,
+    view_terminated, view_truncated: per view a (B,) float32 / bool array (a copy's episode
+    ends for every agent at once, each agent terminated or truncated). The centralized
+    learner is trained on the team reward, the sum over agents (in agent order), and its
+    episode is terminal only where every agent's is: elsewhere the team value bootstraps."""
     if agent.role.is_central:
         reward = np.stack(view_rewards, axis=1).sum(1).astype(np.float32)
+        terminated = np.stack(view_terminated, axis=1).all(axis=1)
+        ended = np.stack(view_terminated, axis=1).any(axis=1) | np.stack(
+            view_truncated, axis=1
+        ).any(axis=1)
+        truncated = ended & ~terminated
     else:
-        reward = view_rewards[0]
+        reward, terminated, truncated = view_rewards[0], view_terminated[0], view_truncated[0]
     agent.rollout.add(
         learner_input(agent, view_obs),
         joint_actions,

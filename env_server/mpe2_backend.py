@@ -8,6 +8,7 @@ import numpy as np
 
 from env_server import render as _render  # noqa: F401  (sets SDL_VIDEODRIVER before pygame)
 from env_server.factory import make_env
+from env_server.parallel_backend import ParallelEnvBackend
 
 
 def world_snapshot(world: Any) -> dict[str, np.ndarray]:
@@ -29,48 +30,14 @@ def world_snapshot(world: Any) -> dict[str, np.ndarray]:
     return snap
 
 
-class Mpe2Backend:
-    """B copies of :func:`env_server.make_env`, each stepped through PettingZoo's API."""
+class Mpe2Backend(ParallelEnvBackend):
+    """B copies of :func:`env_server.make_env`, each stepped through PettingZoo's API, with
+    mpe2's world state and renderer."""
 
     def __init__(self, task: str, n_envs: int, **env_kwargs: Any) -> None:
         env_kwargs = {**env_kwargs, "render_mode": "rgb_array"}
-        self.envs = [make_env(task, **env_kwargs) for _ in range(n_envs)]
-        self.agent_names: list[str] = list(self.envs[0].possible_agents)
-        self.obs_dims = [int(self.envs[0].observation_space(a).shape[0]) for a in self.agent_names]
-        self.n_actions = [int(self.envs[0].action_space(a).n) for a in self.agent_names]
+        super().__init__(lambda: make_env(task, **env_kwargs), n_envs)
         self.max_cycles = int(self.envs[0].unwrapped.max_cycles)
-        self.n_envs = n_envs
-        self._obs = [np.zeros((n_envs, d), dtype=np.float32) for d in self.obs_dims]
-
-    def _store_obs(self, b: int, obs: dict[str, np.ndarray]) -> None:
-        for q, name in enumerate(self.agent_names):
-            self._obs[q][b] = obs[name]
-
-    def reset(self, indices: np.ndarray, seeds: list[int] | None) -> None:
-        """Reset copies ``indices``; ``seeds`` (one per index) reseeds them, None continues."""
-        for i, b in enumerate(indices):
-            seed = None if seeds is None else int(seeds[i])
-            obs, _ = self.envs[b].reset(seed=seed)
-            self._store_obs(int(b), obs)
-
-    def observe(self) -> list[np.ndarray]:
-        """Current observations, per agent a (B, obs_dim) float32 array (copies)."""
-        return [o.copy() for o in self._obs]
-
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Step every copy; return rewards (B, N), terminated (B,), truncated (B,)."""
-        n_envs, n_agents = self.n_envs, len(self.agent_names)
-        rewards = np.zeros((n_envs, n_agents), dtype=np.float32)
-        terminated = np.zeros(n_envs, dtype=bool)
-        truncated = np.zeros(n_envs, dtype=bool)
-        for b, env in enumerate(self.envs):
-            act = {name: int(actions[b, q]) for q, name in enumerate(self.agent_names)}
-            obs, rew, term, trunc, _ = env.step(act)
-            self._store_obs(b, obs)
-            rewards[b] = [rew[name] for name in self.agent_names]
-            terminated[b] = any(term.values())
-            truncated[b] = any(trunc.values()) and not terminated[b]
-        return rewards, terminated, truncated
 
     def snapshot(self) -> dict[str, np.ndarray]:
         """World state of every copy stacked along a leading batch axis."""
@@ -80,8 +47,3 @@ class Mpe2Backend:
     def render_rgb(self, index: int) -> np.ndarray:
         """(H, W, 3) uint8 picture of copy ``index`` drawn by mpe2's renderer."""
         return np.ascontiguousarray(self.envs[index].render(), dtype=np.uint8)
-
-    def close(self) -> None:
-        """Close every copy."""
-        for env in self.envs:
-            env.close()

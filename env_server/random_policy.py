@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from env_server.batched import BatchedEnv
+from env_server.batched import open_env
 from run_contract.config import RunConfig
 
 
@@ -17,7 +17,7 @@ def random_team_returns(cfg: RunConfig) -> list[tuple[float, float]]:
     by the run seed; the env is reset at every iteration with the run's reset seeds, as the
     learners' rollouts are, so the result is deterministic per task, size and seed.
     """
-    env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, backend=cfg.env_backend, **cfg.env_kwargs())
+    env = open_env(cfg)
     rng = np.random.default_rng(cfg.seed)
     counts = np.array(env.n_actions)
     out, start = [], time.perf_counter()

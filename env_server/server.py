@@ -46,7 +46,7 @@ from bus import (
 from bus.access import credentials_from_env
 from bus.control import peer_error
 from bus.schemas import SENDER, STALE, VALUE
-from env_server.batched import BatchedEnv, StepResult
+from env_server.batched import StepResult, open_env
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import RunConfig
 from run_contract.plumbing import (
@@ -150,17 +150,7 @@ class EnvServer:
         self.drops = DropCounter(PROCESS) if drops is None else drops
         self.run_dir, self.out_dir = run_dir, run_dir / PROCESS
         # chunk c holds copies c·B/C .. (c+1)·B/C − 1 of the one batch, with their own seeds
-        self.envs = [
-            BatchedEnv(
-                cfg.task,
-                self.bc,
-                cfg.seed,
-                backend=cfg.env_backend,
-                first_copy=c * self.bc,
-                **cfg.env_kwargs(),
-            )
-            for c in range(self.chunks)
-        ]
+        self.envs = [open_env(cfg, self.bc, first_copy=c * self.bc) for c in range(self.chunks)]
         self.env = self.envs[0]
         self._early: dict[tuple[int, int], dict[int, np.ndarray]] = {}
         """actions that arrived for a later (step, chunk) than the one being collected."""
@@ -316,15 +306,15 @@ class EnvServer:
 
     def publish(self, k: int, t: int, res: StepResult, last_action: np.ndarray, c: int = 0) -> None:
         """Send agent q only its own slice of chunk c of step t (outcome of step t-1, obs to
-        act on)."""
+        act on): its observation, reward and episode flags."""
         for q in range(self.n):
             msg = ObsMsg(
                 iteration=k,
                 step=t,
                 obs=res.obs[q],
                 reward=res.rewards[:, q],
-                terminated=res.terminated,
-                truncated=res.truncated,
+                terminated=res.terminated[:, q],
+                truncated=res.truncated[:, q],
                 final_obs=res.final_obs[q],
                 last_action=last_action,
                 chunk=c,
@@ -334,7 +324,7 @@ class EnvServer:
     def _reset(self, k: int, c: int = 0) -> StepResult:
         obs = self.envs[c].reset(seed=self.cfg.reset_seed(k))
         zeros = np.zeros((self.bc, self.n), dtype=np.float32)
-        false = np.zeros(self.bc, dtype=bool)
+        false = np.zeros((self.bc, self.n), dtype=bool)
         return StepResult(obs, zeros, false, false, obs)
 
     def _step_timeout(self, t: int) -> float:

@@ -134,6 +134,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"treasure: number of banks (default: {d.banks})")  # fmt: skip
     g.add_argument("--env-backend", choices=BACKENDS, default=None,
                    help=f"env stepper (default: {d.env_backend})")  # fmt: skip
+    g.add_argument("--env", default=None, metavar="PACKAGE.MODULE:FACTORY",
+                   help="train on any PettingZoo ParallelEnv instead of --task, e.g. "
+                   "mpe2.simple_spread_v4:parallel_env (docs/environments.md: what a factory "
+                   "must return) (default: none: the task)")  # fmt: skip
+    g.add_argument("--env-kwargs", type=json_object, default=None, metavar="JSON",
+                   help="keyword arguments of the --env factory, a JSON object, e.g. "
+                   "'{\"N\": 3, \"max_cycles\": 25}' (default: {})")  # fmt: skip
     g = p.add_argument_group("training")
     g.add_argument("--iterations", type=int, default=None,
                    help=f"policy iterations (default: {d.iterations})")  # fmt: skip
@@ -220,6 +227,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def json_object(text: str) -> dict[str, Any]:
+    """An argparse type: a JSON object (``--env-kwargs``)."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"not JSON ({err.msg}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"not a JSON object: {text!r}")
+    return value
+
+
+TASK_ONLY_FLAGS = ("task", "agents", "hunters", "banks", "env_backend")
+"""flags that describe the paper's tasks, meaningless with --env (which brings its agents)."""
+
+
 def sanitise_run_id(name: str) -> str:
     """A valid run id from any directory name (runs of other characters become '-')."""
     text = re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-.")
@@ -232,6 +254,8 @@ TOP_FLAGS = {
     "hunters": "hunters",
     "banks": "banks",
     "env_backend": "env_backend",
+    "env": "env",
+    "env_kwargs": "env_options",
     "iterations": "iterations",
     "episodes": "episodes",
     "steps": "steps",
@@ -269,6 +293,13 @@ def build_config(args: argparse.Namespace) -> RunConfig:
             raise ValueError(f"--resume: no {saved} (nothing to resume)")
         args.config = saved
     base = RunConfig.load(args.config) if args.config else RunConfig()
+    if args.env_kwargs is not None and not (args.env or base.env):
+        raise ValueError("--env-kwargs needs --env (the factory they are passed to)")
+    if args.env or base.env:
+        given = [f"--{a.replace('_', '-')}" for a in TASK_ONLY_FLAGS if getattr(args, a)]
+        if given:
+            raise ValueError(f"{', '.join(given)}: describe the paper's tasks; --env brings "
+                             "its own agents and spaces")  # fmt: skip
     top: dict[str, Any] = {
         f: getattr(args, a) for a, f in TOP_FLAGS.items() if getattr(args, a) is not None
     }
@@ -279,6 +310,10 @@ def build_config(args: argparse.Namespace) -> RunConfig:
         cfg = paper_update(cfg)
     cfg = dataclasses.replace(cfg, update=dataclasses.replace(cfg.update, **upd))
     cfg = with_overrides(cfg, args.set or [])
+    if cfg.env:  # the agents and their spaces, read off one copy of the env here, once
+        from env_server import with_env_spaces
+
+        cfg = with_env_spaces(cfg)
     if args.resume and saved.exists():
         before, after = RunConfig.load(saved).to_dict(), cfg.to_dict()
         changed = sorted(

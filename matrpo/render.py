@@ -125,7 +125,7 @@ def play(
                 first = np.full(1, t == 0)  # the policy's history restarts with the episode
                 res = env.step(team_actions(cfg, agents, obs, render.greedy, first))
                 total += float(res.rewards.sum())
-                if res.terminated[0]:  # already reset: nothing of this episode left to draw
+                if res.ended[0]:  # already reset: nothing of this episode left to draw
                     break
                 frames.append(env.render_rgb(0))
                 obs = res.obs

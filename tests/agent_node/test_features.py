@@ -147,7 +147,7 @@ def env_stream(cfg: RunConfig, seed: int = 0):
     for _ in range(cfg.steps):
         res = env.step(rng.integers(0, 5, (cfg.episodes, cfg.agents)))
         rec["obs"].append(obs)
-        rec["ends"].append(res.terminated | res.truncated)
+        rec["ends"].append(res.ended)
         rec["next"].append(res.final_obs)
         obs = res.obs
     env.close()

@@ -61,7 +61,8 @@ def test_batched_equals_independent_envs(task: str, kwargs: dict, backend: str) 
         rew_tol = {"atol": 1e-5, "rtol": 0} if backend == "vector" else tol
         assert res.rewards.dtype == np.float32
         np.testing.assert_allclose(res.rewards, rew.astype(np.float32), **rew_tol)
-        assert (res.truncated == done).all() and not res.terminated.any()
+        assert (res.truncated == done[:, None]).all() and not res.terminated.any()
+        assert (res.ended == done).all()
         for q in range(env.n_agents):
             assert res.obs[q].dtype == np.float32 and res.obs[q].shape == (n_envs, env.obs_dims[q])
             np.testing.assert_allclose(res.obs[q], obs[q], **tol)

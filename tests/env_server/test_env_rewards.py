@@ -206,7 +206,7 @@ def test_vector_rollout_rewards(task: str, kwargs: dict) -> None:
         before = env.snapshot()
         res = env.step(greedy(before, rng))
         after = env.snapshot()
-        for b in np.flatnonzero(~res.truncated):  # ended copies were reset already
+        for b in np.flatnonzero(~res.ended):  # ended copies were reset already
             pre = {k: v[b] for k, v in before.items()}
             post = {k: v[b] for k, v in after.items()}
             if task == "navigation":
