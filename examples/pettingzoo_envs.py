@@ -12,12 +12,12 @@ from typing import Any
 
 import supersuit
 from pettingzoo import ParallelEnv
-from pettingzoo.sisl import pursuit_v6
+from pettingzoo.sisl.pursuit.pursuit import parallel_env as pursuit_parallel_env
 
 
 def pursuit(**kwargs: Any) -> ParallelEnv:
     """SISL Pursuit with each pursuer's 7×7×3 view flattened to 147 floats.
 
-    ``kwargs`` go to ``pursuit_v6.parallel_env`` (``n_pursuers``, ``n_evaders``,
+    ``kwargs`` go to pettingzoo's ``pursuit_v6.parallel_env`` (``n_pursuers``, ``n_evaders``,
     ``max_cycles``, ...)."""
-    return supersuit.flatten_v0(pursuit_v6.parallel_env(**kwargs))
+    return supersuit.flatten_v0(pursuit_parallel_env(**kwargs))
