@@ -62,7 +62,7 @@ import numpy as np
 
 from matrpo import sweep
 from matrpo.sweep import DONE, FAILED, MANIFEST, RANDOM, RUNS, RunDir, SweepError
-from run_contract.cli import DefaultsHelpFormatter
+from run_contract.cli import DefaultsHelpFormatter, json_object
 from run_contract.config import (
     MODES,
     TASKS,
@@ -263,7 +263,7 @@ def row(
 ) -> dict:
     return {
         "method": method,
-        "task": cfg.task,
+        "task": cfg.env_name,
         "n_agents": cfg.agents,
         "seed": cfg.seed,
         "iteration": iteration,
@@ -405,6 +405,21 @@ def build_parser(only_given: bool = False) -> argparse.ArgumentParser:
         "diagnostic reference that pools the agents' advantages)",
     )
     add("--task", choices=TASKS, default="navigation", help="which task")
+    add(
+        "--env",
+        default=None,
+        metavar="PACKAGE.MODULE:FACTORY",
+        help="train on any PettingZoo ParallelEnv instead of --task (then --task, --agents, "
+        "--hunters and --banks are unused), e.g. mpe2.simple_spread_v4:parallel_env "
+        "(default: none: the task)",
+    )
+    add(
+        "--env-kwargs",
+        type=json_object,
+        default=None,
+        metavar="JSON",
+        help="keyword arguments of the --env factory, a JSON object (default: {})",
+    )
     add("--agents", type=int, default=3, help="navigation: N")
     add("--hunters", type=int, default=6, help="treasure: hunters")
     add("--banks", type=int, default=2, help="treasure: banks")
@@ -497,15 +512,25 @@ def configs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
     for name, values in (("methods", args.methods), ("seeds", args.seeds)):
         if len(set(values)) != len(values):
             raise ValueError(f"--{name} repeats a value: {' '.join(map(str, values))}")
-    base = RunConfig(
-        task=args.task,
-        n_agents=args.agents,
-        hunters=args.hunters,
-        banks=args.banks,
-        iterations=args.iterations,
-        episodes=args.episodes,
-        steps=args.steps,
+    env = getattr(args, "env", None)
+    env_kwargs = getattr(args, "env_kwargs", None)
+    if env_kwargs is not None and not env:
+        raise ValueError("--env-kwargs needs --env (the factory they are passed to)")
+    task: dict[str, Any] = (
+        {"env": env, "env_options": env_kwargs or {}}
+        if env
+        else {
+            "task": args.task,
+            "n_agents": args.agents,
+            "hunters": args.hunters,
+            "banks": args.banks,
+        }  # fmt: skip
     )
+    base = RunConfig(**task, iterations=args.iterations, episodes=args.episodes, steps=args.steps)
+    if env:  # the agents and their spaces, read off one copy of the env, once for the sweep
+        from env_server import with_env_spaces
+
+        base = with_env_spaces(base)
     base = paper_update(base)
     overrides = {
         "admm_activations": args.admm_activations,
@@ -737,7 +762,7 @@ def finish(out: Path, manifest: dict[str, Any]) -> None:
     """The plot and the summary of a complete sweep."""
     rows = sweep_rows(out, manifest)
     cfg = sweep.run_config(manifest["runs"][0])
-    title = f"{cfg.task} N={cfg.agents}, {cfg.episodes}×{cfg.steps} steps per iteration"
+    title = f"{cfg.env_name} N={cfg.agents}, {cfg.episodes}×{cfg.steps} steps per iteration"
     plot(rows, out / "learning_curves.png", title)
     text_rows = [{k: str(v) for k, v in r.items()} for r in rows]
     (out / "summary.txt").write_text(summary(text_rows))

@@ -62,6 +62,7 @@ from bus.tls import is_tls
 from matrpo.access import write_run_access
 from matrpo.plots import plot_learning_curve, read_returns
 from run_contract import tensorboard
+from run_contract.cli import json_object
 from run_contract.config import (
     BACKENDS,
     MODES,
@@ -225,17 +226,6 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("-v", "--verbose", action="store_true", help="print every log line of the "
                    "launcher on the terminal too, not only warnings and errors")  # fmt: skip
     return p
-
-
-def json_object(text: str) -> dict[str, Any]:
-    """An argparse type: a JSON object (``--env-kwargs``)."""
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise argparse.ArgumentTypeError(f"not JSON ({err.msg}): {text!r}") from None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"not a JSON object: {text!r}")
-    return value
 
 
 TASK_ONLY_FLAGS = ("task", "agents", "hunters", "banks", "env_backend")

@@ -81,7 +81,7 @@ def new_manifest(
             {
                 "name": run_name(method, cfg.seed),
                 "method": method,
-                "task": cfg.task,
+                "task": cfg.env_name,
                 "n_agents": cfg.agents,
                 "seed": cfg.seed,
                 "iterations": cfg.iterations,

@@ -383,6 +383,20 @@ def with_tls(compose_data: dict, extra_hosts: tuple[str, ...] = ()) -> dict:
     return data
 
 
+def with_env(compose_data: dict, factory: str, kwargs: dict) -> dict:
+    """``compose_data`` training an env factory as docs/deployment.md says: in the ``config``
+    step, ``--task navigation --agents N`` becomes ``--env FACTORY --env-kwargs JSON``. A new
+    dict (the agent services stay: the env must have as many agents)."""
+    data = json.loads(json.dumps(compose_data))
+    cmd = command_of(data["services"]["config"])
+    at = cmd.index("--task")
+    if cmd[at : at + 3 : 2] != ["--task", "--agents"]:
+        raise ComposeError(f"the config step no longer has --task X --agents N: {cmd}")
+    cmd[at : at + 4] = ["--env", factory, "--env-kwargs", json.dumps(kwargs)]
+    data["services"]["config"]["command"] = cmd
+    return data
+
+
 # ---------------------------------------------------------------------- running
 
 

@@ -19,6 +19,7 @@ import zenoh
 
 from bus import Bus, obs_key
 from bus.access import CREDENTIALS_ENV, PASSWORDS_FILE, load_credentials
+from run_contract.config import RunConfig
 from tests.procs import deliver, free_port, leftovers, port_open, wait_until
 
 from . import compose
@@ -115,6 +116,22 @@ def test_compose_switched_to_tls_as_documented_trains(tmp_path):
         assert "listening on tls/127.0.0.1:" in outcome.logs["zenohd"].read_text()
         for name in CLIENTS:
             assert "root_ca" in load_credentials(by_name[name].env[CREDENTIALS_ENV]), name
+    finally:
+        assert leftovers(str(tmp_path)) == []
+
+
+def test_compose_trains_an_env_factory_as_documented(tmp_path):
+    """docs/deployment.md's edit for your own environment: the config step reads the env's
+    agents and spaces into config.json, and the services train it unchanged."""
+    spread = "mpe2.simple_spread_v4:parallel_env"
+    data = compose.with_env(compose.load(variables=SHORT), spread, {"N": 3, "max_cycles": 25})
+    processes, volume_dirs = local_plan(data, tmp_path)
+    outcome = compose.run(processes, tmp_path / "logs", timeout_s=RUN_TIMEOUT_S)
+    try:
+        assert all(outcome.codes[p.name] == 0 for p in processes), outcome.report()
+        check_short_training(volume_dirs["run"], data)
+        cfg = RunConfig.load(volume_dirs["run"] / "public" / "config.json")
+        assert cfg.env == spread and [s.obs_dim for s in cfg.env_spaces] == [18] * 3
     finally:
         assert leftovers(str(tmp_path)) == []
 
