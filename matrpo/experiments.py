@@ -577,13 +577,48 @@ def machine() -> str:
 
 
 def sweep_rows(out: Path, manifest: dict[str, Any]) -> list[dict]:
-    """The rows of every finished run of the sweep, in the manifest's order."""
+    """The rows of every finished run of the sweep, in the manifest's order.
+
+    A finished run's rows come from its folder's rows.jsonl, or, where the folder is not there,
+    from the rows ``returns.csv`` already holds for it: a fresh clone of a committed sweep has
+    the finished runs only in returns.csv (their folders are not committed) and the unfinished
+    runs' folders. A finished run found in neither raises SweepError (nothing is dropped)."""
+    recorded = recorded_rows(out)
     rows: list[dict] = []
     for entry in manifest["runs"]:
         if entry["status"] == DONE:
             run = RunDir(out / RUNS / entry["name"], sweep.run_config(entry), entry["method"])
-            rows += run.rows()
+            got = run.rows() or recorded.get((entry["method"], int(entry["seed"])), [])
+            if not got:
+                raise SweepError(
+                    f"run {entry['name']} is done, but neither {run.rows_path} nor "
+                    f"{out / 'returns.csv'} holds its rows"
+                )
+            rows += got
     return rows
+
+
+def recorded_rows(out: Path) -> dict[tuple[str, int], list[dict]]:
+    """The rows of ``<out>/returns.csv`` by (method, seed), numbers parsed back ({} if none)."""
+    path = out / "returns.csv"
+    if not path.exists():
+        return {}
+    by_run: dict[tuple[str, int], list[dict]] = {}
+    with path.open(newline="") as f:
+        for raw in csv.DictReader(f):
+            row = {k: _number(v) if k not in ("method", "task") else v for k, v in raw.items()}
+            by_run.setdefault((row["method"], int(row["seed"])), []).append(row)
+    return by_run
+
+
+def _number(text: str) -> int | float | str:
+    """A CSV cell as the int or float it was written from ('' stays '')."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def write_returns(out: Path, rows: Sequence[dict]) -> None:

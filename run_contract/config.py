@@ -284,7 +284,7 @@ class RunConfig:
         ``where`` the config came from."""
         cfg = cls.from_dict(data)
         full = cfg.to_dict()
-        missing = tuple(missing_fields(data, full))
+        missing = tuple(m for m in missing_fields(data, full) if m not in NEUTRAL_FIELDS)
         if missing and missing not in _WARNED:
             _WARNED.add(missing)  # once per process: a sweep's runs all lack the same ones
             log.warning(
@@ -297,6 +297,9 @@ class RunConfig:
         return cfg
 
 
+NEUTRAL_FIELDS = frozenset({"env", "env_options", "env_spaces", "tensorboard"})
+"""fields whose default is what every config written before them did (train the task, write
+no TensorBoard files): their absence changes nothing, so it is not warned about."""
 _WARNED: set[tuple[str, ...]] = set()
 """the sets of missing fields `RunConfig.from_saved` has warned about in this process."""
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import os
 import signal
@@ -255,6 +256,41 @@ def test_a_killed_sweep_resumes_to_the_results_of_an_uninterrupted_one(tmp_path,
     # matrpo-render plays a run of the sweep
     cfg, team = load_team(out / "runs" / "matrpo_seed0")
     assert cfg == cfgs[1] and team[0].iteration == 20
+
+
+def test_a_committed_sweep_resumed_from_a_fresh_clone_keeps_its_finished_rows(tmp_path, caplog):
+    """A fresh clone has the finished runs only in returns.csv (their folders are not
+    committed): resuming keeps their rows, adds the unfinished run's, and refuses to go on
+    if a finished run's rows are nowhere (rather than writing returns.csv without them)."""
+    import shutil
+
+    out = tmp_path / "sweep"
+    args = ["--methods", "matrpo", "--seeds", "0", "1", "--iterations", "2", *TINY]
+    assert main([*args, "--jobs", "1", "--out", str(out)]) == 0
+    whole = (out / "returns.csv").read_text()
+    # the clone: finished runs' folders gone; matrpo seed 1 was still running (one iteration)
+    manifest = sweep.load_manifest(out)
+    for entry in manifest["runs"]:
+        if entry["name"] != "matrpo_seed1":
+            shutil.rmtree(out / "runs" / entry["name"])
+    seed1 = out / "runs" / "matrpo_seed1" / "rows.jsonl"
+    seed1.write_text(seed1.read_text().splitlines(keepends=True)[0])
+    manifest["runs"][-1]["status"] = "pending"
+    sweep.save_manifest(out, manifest)
+    kept = [r for r in read_csv(out / "returns.csv") if (r["method"], r["seed"]) != ("matrpo", "1")]
+    with (out / "returns.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(kept)
+    assert main(["--resume", str(out), "--jobs", "1"]) == 0
+    # random 0, 1 and matrpo 0 kept from returns.csv, matrpo 1 resumed: 2 rows each
+    got = read_csv(out / "returns.csv")
+    assert len(got) == 8 and without_wall(got) == without_wall(csv.DictReader(io.StringIO(whole)))
+    # a finished run whose rows are in neither place
+    (out / "returns.csv").unlink()
+    assert main(["--resume", str(out), "--jobs", "1"]) == 1
+    assert "random_seed0 is done, but neither" in caplog.text
+    assert not (out / "returns.csv").exists()
 
 
 def test_set_reaches_every_run_and_is_recorded_and_resume_keeps_to_the_manifest(tmp_path, capsys):
