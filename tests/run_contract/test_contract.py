@@ -152,15 +152,19 @@ def test_loading_a_config_written_before_a_field_existed_names_it(tmp_path, capl
         assert RunConfig.load(path).iterations == 7
     assert caplog.records == []  # a complete file: nothing to say
     data = json.loads(path.read_text())
-    del data["update"]["primal_cg_iters"], data["tensorboard"]
+    del data["update"]["primal_cg_iters"], data["update"]["beta"], data["tensorboard"]
+    del data["env"], data["env_spaces"]
     path.write_text(json.dumps(data))
     with caplog.at_level(logging.WARNING, logger="run_contract.config"):
         cfg = RunConfig.load(path)
     assert cfg.update.primal_cg_iters == data["update"]["cg_iters"]  # what it meant then
     (record,) = caplog.records
     assert "update.primal_cg_iters" in record.getMessage()
-    assert "tensorboard" in record.getMessage()
+    assert "update.beta" in record.getMessage()
     assert str(path) in record.getMessage()
+    # fields whose default is what every older config did are not worth a warning
+    for neutral in ("tensorboard", "env", "env_spaces"):
+        assert neutral not in record.getMessage()
 
 
 def test_a_config_from_before_primal_cg_iters_keeps_its_cg_budget():
