@@ -216,6 +216,30 @@ class _Array(_Spec):
         return self._finite(name, arr)
 
 
+class _Actions(_Spec):
+    """Actions: int64 choices (discrete action spaces) with ``ndim`` dimensions, or float32
+    vectors (box action spaces) with one more; which one a receiver expects it checks itself
+    (``decode(..., dtype=...)``)."""
+
+    def __init__(self, ndim: int) -> None:
+        self.choices = _Array("<i8", ndim)
+        self.vectors = _Array("<f4", ndim + 1)
+
+    def _kind(self, dtype: Any) -> _Array:
+        return self.vectors if np.dtype(dtype).kind == "f" else self.choices
+
+    def coerce(self, name: str, value: Any) -> np.ndarray:
+        return self._kind(np.asarray(value).dtype).coerce(name, value)
+
+    def to_wire(self, value: np.ndarray) -> dict:
+        return self._kind(value.dtype).to_wire(value)
+
+    def from_wire(self, name: str, raw: Any) -> np.ndarray:
+        dtype = raw.get("dtype") if isinstance(raw, dict) else None
+        kind = self.vectors if dtype == self.vectors.dtype.str else self.choices
+        return kind.from_wire(name, raw)
+
+
 # --------------------------------------------------------------------------- messages
 
 
@@ -293,8 +317,9 @@ class ObsMsg(Message):
     """Env server -> agent q only: q's own view of one step of B parallel episodes.
 
     ``final_obs`` is the observation reached before an auto-reset (for bootstrapping
-    truncated episodes); ``last_action`` is the joint action (B, N) of the previous step,
-    -1 at episode start.
+    truncated episodes); ``last_action`` is the joint action of the previous step: int64
+    (B, N) choices, -1 at episode start, or, for box action spaces, float32 (B, N, d) vectors,
+    0 at episode start. ``terminated``/``truncated`` are agent q's own flags.
     """
 
     iteration: int
@@ -304,7 +329,7 @@ class ObsMsg(Message):
     terminated: np.ndarray  # bool (B,)
     truncated: np.ndarray  # bool (B,)
     final_obs: np.ndarray  # float32 (B, obs_dim)
-    last_action: np.ndarray  # int64 (B, N)
+    last_action: np.ndarray  # int64 (B, N), or float32 (B, N, d)
     chunk: int = 0
     """which of the C rollout chunks these B/C episodes are (RunConfig.rollout_chunks)."""
 
@@ -317,7 +342,7 @@ class ObsMsg(Message):
         "terminated": _Array("|b1", 1),
         "truncated": _Array("|b1", 1),
         "final_obs": _Array("<f4", 2),
-        "last_action": _Array("<i8", 2),
+        "last_action": _Actions(2),
         "chunk": _Int(),
     }
 
@@ -328,18 +353,19 @@ class ObsMsg(Message):
         for name in ("reward", "terminated", "truncated", "last_action"):
             if getattr(self, name).shape[0] != b:
                 raise DecodeError(SHAPE, f"{name} does not have B = {b} rows")
-        if np.any(self.last_action < -1):
+        if self.last_action.dtype.kind == "i" and np.any(self.last_action < -1):
             raise DecodeError(VALUE, "last_action below -1")
 
 
 @dataclass(frozen=True, eq=False)
 class ActionMsg(Message):
-    """Agent ``sender`` -> env server: its actions for B parallel episodes at ``step``."""
+    """Agent ``sender`` -> env server: its actions for B parallel episodes at ``step``: int64
+    (B,) choices, or float32 (B, d) vectors for a box action space."""
 
     iteration: int
     step: int
     sender: int
-    action: np.ndarray  # int64 (B,)
+    action: np.ndarray  # int64 (B,), or float32 (B, d)
     chunk: int = 0
     """the rollout chunk of the observation these actions answer."""
 
@@ -348,12 +374,12 @@ class ActionMsg(Message):
         "iteration": _Int(),
         "step": _Int(),
         "sender": _Int(),
-        "action": _Array("<i8", 1),
+        "action": _Actions(1),
         "chunk": _Int(),
     }
 
     def _check(self) -> None:
-        if np.any(self.action < 0):
+        if self.action.dtype.kind == "i" and np.any(self.action < 0):
             raise DecodeError(VALUE, "negative action")
 
 
@@ -526,9 +552,12 @@ def decode(
     shape: Mapping[str, tuple[int | None, ...]] | None = None,
     senders: Collection[int] | None = None,
     match: Mapping[str, Any] | None = None,
+    dtypes: Mapping[str, str] | None = None,
 ) -> M:
     """Decode and validate ``payload`` as a message of type ``expect``.
 
+    - ``dtypes``: the dtype an array field must have where the schema allows several, e.g.
+      ``{"action": "<i8"}`` for a run with discrete actions;
     - ``shape``: expected array shapes by field, ``None`` as a wildcard dimension,
       e.g. ``{"r": (N, M)}`` or ``{"obs": (B, None)}``;
     - ``senders``: allowed values of the message's ``sender`` field;
@@ -544,6 +573,12 @@ def decode(
     kind = raw.get("kind")
     if kind != expect.KIND:
         raise DecodeError(KIND, f"kind {kind!r}, expected {expect.KIND!r}")
+    for name, dtype in (dtypes or {}).items():
+        record = raw.get(name)
+        if isinstance(record, dict) and record.get("dtype") != np.dtype(dtype).str:
+            raise DecodeError(
+                DTYPE, f"{name} must be {np.dtype(dtype).str}, got {record.get('dtype')!r}"
+            )
     msg = expect.from_dict(raw)
     for name, expected in (shape or {}).items():
         _check_shape(name, getattr(msg, name), tuple(expected))

@@ -11,6 +11,7 @@ import numpy as np
 from env_server.mpe2_backend import Mpe2Backend
 from env_server.parallel_backend import ParallelEnvBackend, build_env, inspect_env
 from run_contract.config import BACKENDS, RunConfig
+from run_contract.spaces import ActionSpace, box_dim
 
 logger = logging.getLogger(__name__)
 
@@ -108,6 +109,12 @@ class BatchedEnv:
         self.n_agents = len(self.agent_names)
         self.obs_dims: list[int] = list(self._backend.obs_dims)
         self.n_actions: list[int] = list(self._backend.n_actions)
+        """per agent: the number of choices, or d for a box."""
+        self.action_spaces: list[ActionSpace] = list(
+            getattr(self._backend, "action_spaces", map(ActionSpace.discrete, self.n_actions))
+        )
+        self.box: int | None = box_dim(self.action_spaces)
+        """d when the agents act in boxes (actions float (B, N, d)), None for discrete."""
         cycles = self._backend.max_cycles
         self.max_cycles: int | None = None if cycles is None else int(cycles)
         """episode length, where the env declares one (mpe2's ``max_cycles``)."""
@@ -140,12 +147,14 @@ class BatchedEnv:
         return self._backend.observe()
 
     def step(self, actions: np.ndarray) -> StepResult:
-        """Step every copy with ``actions`` (B, N) ints; reset copies whose episode ended."""
+        """Step every copy with ``actions`` (B, N) ints, or (B, N, d) floats for box action
+        spaces (clipped to each box by the env's backend); reset copies whose episode ended."""
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
         actions = np.asarray(actions)
         self._check_actions(actions)
-        rewards, terminated, truncated = self._backend.step(actions.astype(np.int64))
+        kind = np.int64 if self.box is None else np.float32
+        rewards, terminated, truncated = self._backend.step(actions.astype(kind))
         terminated, truncated = team_flags(terminated, truncated, self.n_agents)
         final_obs = self._backend.observe()
         done = np.flatnonzero((terminated | truncated).any(axis=1))
@@ -157,6 +166,13 @@ class BatchedEnv:
         return StepResult(obs, rewards, terminated, truncated, final_obs)
 
     def _check_actions(self, actions: np.ndarray) -> None:
+        if self.box is not None:
+            shape = (self.n_envs, self.n_agents, self.box)
+            if actions.shape != shape or not np.issubdtype(actions.dtype, np.floating):
+                raise ValueError(f"actions must be floats of shape {shape}, got {actions.shape}")
+            if not np.isfinite(actions).all():
+                raise ValueError("actions hold NaN or inf")
+            return
         if actions.shape != (self.n_envs, self.n_agents):
             raise ValueError(f"actions must have shape {(self.n_envs, self.n_agents)}")
         if not np.issubdtype(actions.dtype, np.integer):

@@ -19,7 +19,7 @@ from gymnasium import spaces as gym_spaces
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import aec_to_parallel
 
-from run_contract.spaces import ActionSpace, AgentSpace
+from run_contract.spaces import ActionSpace, AgentSpace, box_dim
 
 FLATTEN_HINT = (
     "matrpo-bus trains on flat float observations: wrap the env in a flattening wrapper in "
@@ -112,7 +112,7 @@ def env_agent_spaces(env: ParallelEnv) -> tuple[AgentSpace, ...]:
     names = list(env.possible_agents)
     if not names:
         raise EnvSpecError("the env has no possible_agents")
-    return tuple(
+    spaces = tuple(
         AgentSpace(
             str(n),
             observation_size(n, env.observation_space(n)),
@@ -120,6 +120,11 @@ def env_agent_spaces(env: ParallelEnv) -> tuple[AgentSpace, ...]:
         )
         for n in names
     )
+    try:
+        box_dim([s.action for s in spaces])
+    except ValueError as err:
+        raise EnvSpecError(str(err)) from None
+    return spaces
 
 
 def inspect_env(spec: str, **kwargs: Any) -> tuple[AgentSpace, ...]:

@@ -59,6 +59,7 @@ from run_contract.plumbing import (
 )
 from run_contract.roles import agent_name
 from run_contract.rundir import open_private, private_dir, truncate_jsonl
+from run_contract.spaces import blank_joint_actions, box_dim
 from run_contract.tensorboard import ScalarWriter
 
 log = logging.getLogger("env_server")
@@ -156,6 +157,10 @@ class EnvServer:
         """actions that arrived for a later (step, chunk) than the one being collected."""
         if self.env.n_agents != self.n:
             raise ValueError(f"env has {self.env.n_agents} agents, config says {self.n}")
+        self.action_spaces = [s.action for s in cfg.agent_spaces()]
+        self.box = box_dim(self.action_spaces)
+        """d for box action spaces (float32 actions (B, d) per agent), None for discrete."""
+        self.action_shape = (self.bc,) if self.box is None else (self.bc, self.box)
         self.action_sub = all_action_keys(self.run)
         self.error_sub = all_error_keys(self.run)
         self.peers = Peers(self._peer_keys())
@@ -230,7 +235,8 @@ class EnvServer:
             payload,
             ActionMsg,
             key,
-            shape={"action": (self.bc,)},
+            shape={"action": self.action_shape},
+            dtypes={"action": "<i8" if self.box is None else "<f4"},
             senders=range(self.n),
             match={"iteration": k},
         )
@@ -247,7 +253,7 @@ class EnvServer:
             what = f"sender {msg.sender} on key of agent {self._sender_of_key(key)}"
             self.drops.drop(DecodeError(SENDER, what), key)
             return None
-        if np.any(msg.action >= self.env.n_actions[msg.sender]):
+        if self.box is None and np.any(msg.action >= self.env.n_actions[msg.sender]):
             limit = self.env.n_actions[msg.sender]
             self.drops.drop(DecodeError(VALUE, f"action >= {limit}"), key)
             return None
@@ -257,7 +263,7 @@ class EnvServer:
         """The joint action (B/C, N) of chunk c of step t of iteration k: one action message
         per agent. With C > 1 an agent may already answer a later chunk (it got that
         observation earlier): such actions wait in ``_early``, anything behind is stale."""
-        actions = np.full((self.bc, self.n), -1, dtype=np.int64)
+        actions = blank_joint_actions(self.action_spaces, self.bc)
         early = self._early.pop((t, c), {})
         for sender, action in early.items():
             actions[:, sender] = action
@@ -343,7 +349,7 @@ class EnvServer:
         on the others."""
         chunks, bc, steps = range(self.chunks), self.bc, self.cfg.steps
         res = [self._reset(k, c) for c in chunks]
-        last = [np.full((bc, self.n), -1, dtype=np.int64) for _ in chunks]
+        last = [blank_joint_actions(self.action_spaces, bc) for _ in chunks]
         totals = np.zeros((self.b, self.n), dtype=np.float64)
         self._early = {}
         for c in chunks:

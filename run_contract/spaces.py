@@ -10,9 +10,12 @@ hosts need neither the environment's package nor its world.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
+
+import numpy as np
 
 
 class ActionKind(StrEnum):
@@ -92,3 +95,28 @@ class AgentSpace:
 def spaces_from_dicts(items: Any) -> tuple[AgentSpace, ...]:
     """``RunConfig.env_spaces`` read back from JSON (a list of dicts), or kept as given."""
     return tuple(s if isinstance(s, AgentSpace) else AgentSpace(**s) for s in items)
+
+
+def box_dim(actions: Sequence[ActionSpace]) -> int | None:
+    """d when every agent acts in a box of d entries, None when every agent's actions are
+    discrete; ValueError for a team that mixes the two or has boxes of different sizes (the
+    joint action is one (B, N) int or (B, N, d) float array)."""
+    kinds = {a.kind for a in actions}
+    if kinds == {ActionKind.DISCRETE}:
+        return None
+    sizes = {a.size for a in actions}
+    if kinds != {ActionKind.BOX} or len(sizes) != 1:
+        raise ValueError(
+            "every agent must act in Discrete spaces, or every agent in a Box of one size; got "
+            + ", ".join(f"{a.kind}({a.size})" for a in actions)
+        )
+    return sizes.pop()
+
+
+def blank_joint_actions(actions: Sequence[ActionSpace], rows: int) -> np.ndarray:
+    """The joint action of ``rows`` episodes before any was taken: int64 (rows, N) of -1, or
+    float32 (rows, N, d) of 0 for box action spaces."""
+    d = box_dim(actions)
+    if d is None:
+        return np.full((rows, len(actions)), -1, dtype=np.int64)
+    return np.zeros((rows, len(actions), d), dtype=np.float32)

@@ -121,9 +121,18 @@ def test_ctl_ops(msg):
 def test_constructor_casts_safely_and_rejects_unsafe():
     msg = ActionMsg(iteration=0, step=0, sender=0, action=np.array([1, 2], dtype=np.int32))
     assert msg.action.dtype == np.int64
+    # floats are box actions, (B, d): never truncated to choices
     with pytest.raises(DecodeError) as info:
         ActionMsg(iteration=0, step=0, sender=0, action=np.array([1.0, 2.0]))
+    assert info.value.reason == "shape"
+    box = ActionMsg(iteration=0, step=0, sender=0, action=np.ones((2, 3)))
+    assert box.action.dtype == np.float32 and box.action.shape == (2, 3)
+    with pytest.raises(DecodeError) as info:
+        ActionMsg(iteration=0, step=0, sender=0, action=np.array(["a", "b"]))
     assert info.value.reason == "dtype"
+    with pytest.raises(DecodeError) as info:
+        ActionMsg(iteration=0, step=0, sender=0, action=np.array([[np.nan]]))
+    assert info.value.reason == "non_finite"
     with pytest.raises(DecodeError) as info:
         make_link().__class__(iteration=0, activation=0, sender=2, edge=(0, 1), r=np.zeros((1, 1)))
     assert info.value.reason == "sender"
@@ -131,6 +140,23 @@ def test_constructor_casts_safely_and_rejects_unsafe():
         CtlMsg("start", body={"config": {"x": object()}})
     with pytest.raises(DecodeError):
         CtlMsg("launch")
+
+
+def test_box_actions_round_trip_and_a_receiver_can_insist_on_one_kind():
+    action = np.arange(6, dtype=np.float32).reshape(3, 2) - 2.5  # negative floats are fine
+    msg = ActionMsg(iteration=1, step=2, sender=0, action=action, chunk=0)
+    back = decode(msg.encode(), ActionMsg, shape={"action": (3, 2)}, dtypes={"action": "<f4"})
+    assert back == msg and back.action.dtype == np.float32
+    with pytest.raises(DecodeError) as info:  # a discrete run's server
+        decode(msg.encode(), ActionMsg, dtypes={"action": "<i8"})
+    assert info.value.reason == "dtype"
+    ints = ActionMsg(iteration=1, step=2, sender=0, action=np.array([0, 1, 2]))
+    with pytest.raises(DecodeError) as info:  # a box run's server
+        decode(ints.encode(), ActionMsg, dtypes={"action": "<f4"})
+    assert info.value.reason == "dtype"
+    obs = ObsMsg(1, 2, np.zeros((3, 4)), np.zeros(3), np.zeros(3, bool), np.zeros(3, bool),
+                 np.zeros((3, 4)), np.zeros((3, 2, 5)) - 1.5)  # fmt: skip
+    assert decode(obs.encode(), ObsMsg, shape={"last_action": (3, 2, 5)}) == obs
 
 
 # ---------------------------------------------------------------- malformed input

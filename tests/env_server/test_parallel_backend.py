@@ -133,3 +133,24 @@ def test_snapshot_and_render_need_a_paper_task():
     env.reset()
     with pytest.raises(NotImplementedError, match="paper's tasks"):
         env.snapshot()
+
+
+def test_box_actions_are_clipped_to_the_box_and_stepped():
+    """mpe2's continuous navigation: Box(0, 1, (5,)) per agent; a float (B, N, d) joint action
+    reaches each env clipped, as the env's own step of the clipped action would move it."""
+    spec = "mpe2.simple_spread_v4:parallel_env"
+    kwargs = {"N": 2, "max_cycles": 5, "continuous_actions": True}
+    (space, _) = inspect_env(spec, **kwargs)[:2]
+    assert space.action == ActionSpace.box([0.0] * 5, [1.0] * 5)
+    env = BatchedEnv(spec, 2, 3, FACTORY, **kwargs)
+    ref = BatchedEnv(spec, 2, 3, FACTORY, **kwargs)
+    env.reset(), ref.reset()
+    wild = np.random.default_rng(0).normal(0, 2, (2, 2, 5)).astype(np.float32)
+    got, want = env.step(wild), ref.step(np.clip(wild, 0, 1))
+    for a, b in zip(got.obs, want.obs, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(got.obs[0], env.reset()[0])  # it moved
+    with pytest.raises(ValueError, match="floats of shape"):
+        env.step(np.zeros((2, 2), dtype=np.int64))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.full((2, 2, 5), np.nan, dtype=np.float32))
