@@ -103,7 +103,8 @@ def rollout(cfg: RunConfig, env: BatchedEnv, agents: list[Agent], iteration: int
     ended: np.ndarray | None = None  # step 0: every episode was just reset
     for _ in range(cfg.steps):
         acts = [act_on(a, [obs[v] for v in vs], ended) for a, vs in zip(agents, views, strict=True)]
-        joint = np.zeros((cfg.episodes, cfg.agents), dtype=acts[0].dtype)
+        # (B, N) choices, or (B, N, d) vectors for box action spaces
+        joint = np.zeros((cfg.episodes, cfg.agents, *acts[0].shape[2:]), dtype=acts[0].dtype)
         for vs, act in zip(views, acts, strict=True):
             joint[:, vs] = act
         res = env.step(joint)

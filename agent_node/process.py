@@ -66,6 +66,7 @@ from run_contract.plumbing import (
     setup_logging,
 )
 from run_contract.roles import CENTRAL, Mode
+from run_contract.spaces import box_dim
 from run_contract.tensorboard import ScalarWriter
 from topology import build, incident_edges, other_end, rounds_of, schedule
 
@@ -256,6 +257,10 @@ class AgentProcess:
         """
         cfg, run, agent = self.cfg, self.cfg.run_id, self.agent
         bc = cfg.chunk_episodes
+        # the joint action: int64 (B, N) choices, or float32 (B, N, d) for box action spaces
+        box = box_dim([s.action for s in cfg.agent_spaces()])
+        joint = (bc, cfg.agents) if box is None else (bc, cfg.agents, box)
+        kind = {"last_action": "<i8" if box is None else "<f4"}
         previous: list[np.ndarray] | None = None
         for t in range(cfg.steps + 1):
             timeout = cfg.step_timeout_s if t == 0 else cfg.step_budget_s(t - 1) + OBS_MARGIN_S
@@ -269,7 +274,8 @@ class AgentProcess:
                         f"observation {k}/{t}" + (f" chunk {c}" if cfg.rollout_chunks > 1 else ""),
                         "env_server",
                         match={"iteration": k, "step": t, "chunk": c},
-                        shape={"obs": (bc, None), "last_action": (bc, cfg.agents)},
+                        shape={"obs": (bc, None), "last_action": joint},
+                        dtypes=kind,
                     )
                     for v in self.views
                 ]
