@@ -32,9 +32,9 @@ from agent_node.learner import MatrpoLearner
 from agent_node.log_ratio import log_ratios, make_weighted_jacobian_transpose
 from agent_node.policy import (
     Critic,
-    FactoredPolicy,
     flat_params,
-    head_logits,
+    head_params,
+    make_policy,
     sample_actions,
     set_flat_params,
 )
@@ -42,6 +42,7 @@ from agent_node.trpo import trpo_step
 from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
 from run_contract.roles import Mode
 from run_contract.rundir import atomic_write
+from run_contract.spaces import ActionSpace
 from topology import Edge
 
 log = logging.getLogger("agent_node")
@@ -56,6 +57,35 @@ def derive_seed(*parts: int) -> int:
 
 
 SEED_INIT, SEED_ACT, SEED_CRITIC = 1, 2, 3
+
+
+def action_spaces_of(
+    n_agents: int,
+    n_actions: Sequence[int] | None = None,
+    action_spaces: Sequence[ActionSpace] | None = None,
+) -> tuple[ActionSpace, ...]:
+    """Every agent's action space from `Agent`'s arguments: the spaces themselves, or Discrete
+    spaces of `n_actions` (None: N_ACTIONS each). Refuses both given, a count other than N,
+    a mix of Discrete and Box spaces, and Box spaces of different sizes."""
+    if action_spaces is not None and n_actions is not None:
+        raise ValueError("pass n_actions or action_spaces, not both")
+    if action_spaces is None:
+        counts = [N_ACTIONS] * n_agents if n_actions is None else list(n_actions)
+        if len(counts) != n_agents:
+            raise ValueError(f"need {n_agents} action counts, got {len(counts)}")
+        return tuple(ActionSpace.discrete(c) for c in counts)
+    spaces = tuple(action_spaces)
+    if len(spaces) != n_agents:
+        raise ValueError(f"need {n_agents} action spaces, got {len(spaces)}")
+    if len({s.is_discrete for s in spaces}) > 1:
+        raise ValueError(
+            "all agents of a run must have Discrete action spaces or all Box ones (the heads "
+            f"of a policy are of one family); got kinds {[s.kind.value for s in spaces]}"
+        )
+    sizes = sorted({s.size for s in spaces})
+    if not spaces[0].is_discrete and len(sizes) > 1:
+        raise ValueError(f"Box action spaces of a run must share one size d; got sizes {sizes}")
+    return spaces
 
 
 class Rollout:
@@ -78,7 +108,8 @@ class Rollout:
         truncated: np.ndarray,
         next_obs: np.ndarray,
     ) -> None:
-        """Record step t: o_t (B, obs), a_t (B, N), r_t (B,), flags (B,), o_{t+1} before reset."""
+        """Record step t: o_t (B, obs), a_t (B, N) int64 (Discrete actions) or (B, N, d) float32
+        (Box actions), r_t (B,), flags (B,), o_{t+1} before reset."""
         self.obs.append(obs)
         self.actions.append(joint_action)
         self.rewards.append(reward)
@@ -101,7 +132,13 @@ class Agent:
         n_agents: N.
         seed: the run seed.
         update, critic, network: hyperparameters.
-        n_actions: every agent's number of actions, in agent order (None: N_ACTIONS each).
+        n_actions: every agent's number of discrete actions, in agent order (None: N_ACTIONS
+            each, unless `action_spaces` is given).
+        action_spaces: every agent's action space, in agent order, instead of `n_actions`:
+            Discrete spaces give categorical heads, Box spaces diagonal Gaussian heads
+            (`agent_node.heads`; initial log σ `network.log_std_init`). All agents must be
+            of one kind, and Box agents of one size d; joint actions are then float32
+            (B, N, d) arrays (`act` returns (b, len(act_heads), d)).
     """
 
     def __init__(
@@ -115,26 +152,26 @@ class Agent:
         critic: CriticConfig,
         network: NetworkConfig,
         n_actions: Sequence[int] | None = None,
+        action_spaces: Sequence[ActionSpace] | None = None,
     ) -> None:
         role = Mode(role)  # a ValueError names an unknown role
         self.role, self.q, self.n_agents = role, agent_id, n_agents
         self.update_cfg, self.critic_cfg = update, critic
-        n_heads = role.n_heads(n_agents)
         # which columns of the joint action the policy models, and which heads it acts with
         self.action_columns = role.action_columns(agent_id, n_agents)
         self.act_heads = role.act_heads(agent_id, n_agents)
         # input features from the learner's own observation stream (agent_node.features)
         self.policy_history = History(network.policy_history, network.policy_history_frames)
         self.critic_history = History(critic.history, critic.history_frames)
-        counts = [N_ACTIONS] * n_agents if n_actions is None else list(n_actions)
-        if len(counts) != n_agents:
-            raise ValueError(f"need {n_agents} action counts, got {len(counts)}")
+        spaces = action_spaces_of(n_agents, n_actions, action_spaces)
+        self.action_spaces = spaces
+        """every agent's action space, in agent order."""
         torch.manual_seed(derive_seed(seed, agent_id, SEED_INIT))
-        self.policy = FactoredPolicy(
+        self.policy = make_policy(
             self.policy_history.dim(obs_dim),
-            n_heads,
-            [counts[c] for c in self.action_columns],
+            [spaces[c] for c in self.action_columns],
             network.hidden,
+            network.log_std_init,
         )
         self.critic = Critic(self.critic_history.dim(obs_dim), network.hidden)
         self.optimizer = torch.optim.Adam(self.critic.parameters(), lr=critic.lr)
@@ -192,12 +229,14 @@ class Agent:
         return h.features(frames)
 
     def act(self, obs: np.ndarray, first: np.ndarray | None = None, offset: int = 0) -> np.ndarray:
-        """Sample actions for b parallel episodes: obs (b, obs_dim) → (b, len(act_heads)).
+        """Sample actions for b parallel episodes: obs (b, obs_dim) → (b, len(act_heads)) int64
+        (Discrete actions) or (b, len(act_heads), d) float32 unclipped Gaussian samples (Box
+        actions: the environment clips them to the box).
 
         first, offset: which episodes these are, for the policy's history (`policy_input`)."""
         obs_t = torch.from_numpy(self.policy_input(obs, first, offset))
         acts = sample_actions(self.policy, self.theta, obs_t, self.act_heads, self.act_gen)
-        return acts.numpy().astype(np.int64)
+        return acts.numpy().astype(self.policy.family.numpy_dtype)
 
     # ------------------------------------------------------------------ advantages
 
@@ -222,7 +261,8 @@ class Agent:
             self.critic_cfg.gamma,
             self.critic_cfg.gae_lambda,
         )
-        actions = torch.from_numpy(np.stack(r.actions))[..., self.action_columns]
+        # (T, B, N) int64 or (T, B, N, d) float32 → the modelled agents' columns
+        actions = torch.from_numpy(np.stack(r.actions))[:, :, self.action_columns]
         centred, sum_squares = centre(flatten_time_major(adv))
         self._batch = {
             "obs": flatten_time_major(obs),  # the policy's input
@@ -328,7 +368,7 @@ class Agent:
             closed_form=cfg.closed_form_jacobians,
         )
         with torch.no_grad():
-            logits_old = head_logits(self.policy, self.theta, obs)
+            params_old = head_params(self.policy, self.theta, obs)
 
         def surrogate(theta: Tensor) -> float:
             lr = log_ratios(self.policy, theta, obs, actions, logp_old).sum(0)
@@ -336,7 +376,7 @@ class Agent:
 
         def kl(theta: Tensor) -> float:
             with torch.no_grad():
-                return float(mean_kl(self.policy, theta, obs, logits_old))
+                return float(mean_kl(self.policy, theta, obs, params_old))
 
         step = trpo_step(
             theta_old=self.theta,

@@ -1,10 +1,13 @@
 """KL divergence of the factored policy and its Hessian-vector product (paper eq. 14, H̄^q).
 
-For categorical heads the Hessian of the mean KL at θ = θ_old is the Fisher matrix
-F = (1/M) Σ_m Σₙ G_{mn}ᵀ (diag pₘₙ − pₘₙpₘₙᵀ) G_{mn}, with G_{mn} = ∂logits_{mn}/∂θ. The
-product Fv therefore costs one Jacobian-vector product and one vector-Jacobian product of the
-logits, and no second derivatives (the curvature of the logits is multiplied by ∂KL/∂logits,
-which vanishes at θ_old).
+The Hessian of the mean KL at θ = θ_old is the Fisher matrix
+F = (1/M) Σ_m Σₙ G_{mn}ᵀ F_η,mn G_{mn}, with G_{mn} = ∂η_{mn}/∂θ the Jacobian of head n's
+distribution parameters and F_η the family's metric (`HeadDistribution.fisher`):
+diag pₘₙ − pₘₙpₘₙᵀ on the logits of categorical heads; diag(1/σ²) on the means and 2 on the
+log-stds of diagonal Gaussian heads (no cross terms), so that for those F is exactly
+J_μᵀ diag(1/σ²) J_μ on the body and 2·I on the log-std block. The product Fv therefore costs
+one Jacobian-vector product and one vector-Jacobian product of η, and no second derivatives
+(the curvature of η is multiplied by ∂KL/∂η, which vanishes at θ_old).
 """
 
 from __future__ import annotations
@@ -15,26 +18,34 @@ import torch
 from torch import Tensor
 from torch.func import jvp, vjp
 
-from agent_node.linearised import LinearisedMLP, ScoreJacobian, fisher_cotangent
-from agent_node.policy import FactoredPolicy, head_log_probs, head_logits
+from agent_node.heads import kl_of_logits
+from agent_node.linearised import LinearisedMLP, ScoreJacobian
+from agent_node.policy import HeadPolicy, head_log_probs, head_params
+
+__all__ = [
+    "fisher_vector_product",
+    "gauss_newton_product",
+    "head_mask",
+    "kl_of_logits",
+    "make_fisher_vector_product",
+    "make_gauss_newton_product",
+    "mean_kl",
+]
 
 
-def mean_kl(policy: FactoredPolicy, theta: Tensor, obs: Tensor, logits_old: Tensor) -> Tensor:
+def mean_kl(policy: HeadPolicy, theta: Tensor, obs: Tensor, params_old: Tensor) -> Tensor:
     """(1/M) Σ_m Σₙ KL(π_old(·|o_m)ⁿ ‖ π(·|o_m;θ)ⁿ): the KL of the whole factored policy (eq. 8).
 
+    Closed form per family (`HeadDistribution.kl`): categorical, or diagonal Gaussian
+    Σᵢ log σᵢ/σ_old,ᵢ + (σ_old,ᵢ² + (μ_old,ᵢ − μᵢ)²)/(2σᵢ²) − ½.
+
     Args:
-        theta: (D,); obs: (M, obs_dim); logits_old: (M, N, A) logits at θ_old (held fixed).
+        theta: (D,); obs: (M, obs_dim); params_old: (M, N, P) head parameters η at θ_old
+            (`head_params`; the logits of categorical heads), held fixed.
     Returns:
         scalar tensor, differentiable in θ.
     """
-    return kl_of_logits(logits_old, head_logits(policy, theta, obs))
-
-
-def kl_of_logits(logits_old: Tensor, logits: Tensor) -> Tensor:
-    """Mean over samples of Σₙ KL(softmax(logits_old)ⁿ ‖ softmax(logits)ⁿ); both (M, N, A)."""
-    logp_old = torch.log_softmax(logits_old.detach(), dim=-1)
-    logp = torch.log_softmax(logits, dim=-1)
-    return (logp_old.exp() * (logp_old - logp)).sum(dim=(-1, -2)).mean()
+    return policy.family.mean_kl(params_old, head_params(policy, theta, obs))
 
 
 def head_mask(n_heads: int, heads: Sequence[int] | None) -> Tensor | None:
@@ -49,7 +60,7 @@ def head_mask(n_heads: int, heads: Sequence[int] | None) -> Tensor | None:
 
 
 def make_fisher_vector_product(
-    policy: FactoredPolicy,
+    policy: HeadPolicy,
     theta_old: Tensor,
     obs: Tensor,
     damping: float,
@@ -78,23 +89,23 @@ def make_fisher_vector_product(
     n_used = obs_s.shape[0]
     if closed_form:
         lin = LinearisedMLP(policy, theta_old, obs_s)
-        lin_probs = torch.softmax(lin.logits, dim=-1)
+        lin_metric = policy.family.fisher(lin.outputs)
 
         def fvp_closed(v: Tensor) -> Tensor:
             u = lin.jvp(v) if mask is None else lin.jvp(v) * mask
-            return lin.vjp(fisher_cotangent(lin_probs, u)) / n_used + damping * v
+            return lin.vjp(lin_metric(u)) / n_used + damping * v
 
         return fvp_closed
 
-    def logits_of(th: Tensor) -> Tensor:
-        return head_logits(policy, th, obs_s)
+    def params_of(th: Tensor) -> Tensor:
+        return head_params(policy, th, obs_s)
 
-    logits_old, vjp_fn = vjp(logits_of, theta_old)
-    probs = torch.softmax(logits_old.detach(), dim=-1)
+    params_old, vjp_fn = vjp(params_of, theta_old)
+    metric = policy.family.fisher(params_old.detach())
 
     def fvp(v: Tensor) -> Tensor:
-        _, u = jvp(logits_of, (theta_old,), (v,))
-        g = fisher_cotangent(probs, u if mask is None else u * mask)
+        _, u = jvp(params_of, (theta_old,), (v,))
+        g = metric(u if mask is None else u * mask)
         (fv,) = vjp_fn(g / n_used)
         return fv + damping * v
 
@@ -102,7 +113,7 @@ def make_fisher_vector_product(
 
 
 def make_gauss_newton_product(
-    policy: FactoredPolicy,
+    policy: HeadPolicy,
     theta_old: Tensor,
     obs: Tensor,
     actions: Tensor,
@@ -119,7 +130,8 @@ def make_gauss_newton_product(
     product per layer each; through autograd, a JVP and a VJP).
 
     Args:
-        obs: (M, obs_dim); actions: (M, N) int64; damping: ε ≥ 0;
+        obs: (M, obs_dim); actions: (M, N) int64 or (M, N, d) float (Gaussian heads);
+        damping: ε ≥ 0;
         heads: the sum over these heads only (None: all N).
     Returns:
         gvp: v (D,) → (D,).
@@ -168,7 +180,7 @@ def gauss_newton_product(
 
 
 def fisher_vector_product(
-    policy: FactoredPolicy,
+    policy: HeadPolicy,
     theta_old: Tensor,
     obs: Tensor,
     v: Tensor,

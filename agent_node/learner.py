@@ -37,7 +37,7 @@ from agent_node.fisher import (
 )
 from agent_node.linearised import LinearisedMLP, ScoreJacobian
 from agent_node.log_ratio import linearised_log_ratios, make_weighted_jacobian_transpose
-from agent_node.policy import FactoredPolicy, head_logits, log_probs_of_actions
+from agent_node.policy import HeadPolicy, head_params
 from run_contract.hyperparameters import UpdateConfig
 from topology import Edge, incidence_sign
 
@@ -68,9 +68,11 @@ class MatrpoLearner:
 
     Args:
         agent: q.
-        policy: the agent's factored policy (its parameters are not modified).
+        policy: the agent's factored policy (its parameters are not modified), with
+            categorical or Gaussian heads (`agent_node.heads`).
         theta_old: (D,) parameters the samples were collected with.
-        obs: (M, obs_dim) own observations; actions: (M, N) joint actions; adv: (M,) own
+        obs: (M, obs_dim) own observations; actions: (M, N) int64 joint actions of
+            categorical heads or (M, N, d) float ones of Gaussian heads; adv: (M,) own
             (scaled) advantages; all in the common sample order m = t·B + b.
         links: the agent's incident links E(q), in a fixed order.
         cfg: update hyperparameters.
@@ -87,7 +89,7 @@ class MatrpoLearner:
     def __init__(
         self,
         agent: int,
-        policy: FactoredPolicy,
+        policy: HeadPolicy,
         theta_old: Tensor,
         obs: Tensor,
         actions: Tensor,
@@ -99,9 +101,10 @@ class MatrpoLearner:
         if not links:
             raise ValueError(f"agent {agent} has no links; MATRPO needs a connected graph")
         n_heads, n_samples = policy.n_heads, obs.shape[0]
-        if actions.shape != (n_samples, n_heads) or adv.shape != (n_samples,):
+        action_shape = policy.family.action_shape(n_samples, n_heads)
+        if actions.shape != action_shape or adv.shape != (n_samples,):
             raise ValueError(
-                f"expected actions ({n_samples}, {n_heads}) and adv ({n_samples},), got "
+                f"expected actions {action_shape} and adv ({n_samples},), got "
                 f"{tuple(actions.shape)} and {tuple(adv.shape)}"
             )
         self.agent, self.policy, self.cfg = agent, policy, cfg
@@ -128,7 +131,7 @@ class MatrpoLearner:
             # one forward pass at θ_old serves V, Jx and G: the heads' scores δ_k per layer
             lin = LinearisedMLP(policy, self.theta_old, obs)
             self._jac = ScoreJacobian(lin, actions, net_heads)
-            self.logp_old = log_probs_of_actions(lin.logits, actions)
+            self.logp_old = policy.family.log_prob(lin.outputs, actions)
             self._jt = self._net_transpose
             # linear link values from the CG's own products: each Gauss-Newton product computes
             # Jp for its direction anyway, and Jx is their combination (no product of its own)
@@ -144,7 +147,7 @@ class MatrpoLearner:
                 if gauss_newton
                 else None
             )
-            self._logp_old_all = torch.log_softmax(lin.logits, -1)
+            params_old = lin.outputs
         else:
             self.logp_old, self._jt = make_weighted_jacobian_transpose(
                 policy, self.theta_old, obs, actions, closed_form=False
@@ -163,7 +166,9 @@ class MatrpoLearner:
                 else None
             )
             with torch.no_grad():
-                self._logp_old_all = torch.log_softmax(head_logits(policy, self.theta_old, obs), -1)
+                params_old = head_params(policy, self.theta_old, obs)
+        # θ ↦ (log π(aⁿ|o;θ) (N, M), per-head KL from θ_old (M, N)), old side precomputed
+        self._evaluator = policy.family.evaluator(params_old, actions)
         self._fvp = (
             make_fisher_vector_product(
                 policy,
@@ -177,8 +182,6 @@ class MatrpoLearner:
             if fisher
             else None
         )
-        self._probs_old = self._logp_old_all.exp()
-        self._action_index = actions.unsqueeze(-1)
         shape = (len(self.links), n_heads, n_samples)
         self.z = torch.zeros(shape, dtype=adv.dtype)
         self.y = torch.zeros(shape, dtype=adv.dtype)
@@ -210,9 +213,8 @@ class MatrpoLearner:
             if seen is theta:
                 return tuple(evaluation)
         with torch.no_grad():
-            logp = torch.log_softmax(head_logits(self.policy, theta, self.obs), dim=-1)
-            lr = logp.gather(-1, self._action_index).squeeze(-1).T - self.logp_old
-            per_head = (self._probs_old * (self._logp_old_all - logp)).sum(-1)  # (M, N)
+            logp, per_head = self._evaluator(head_params(self.policy, theta, self.obs))
+            lr = logp - self.logp_old  # (N, M); per_head (M, N)
             acting = float(per_head[:, self.agent].mean())
             if self.copies:
                 kl = acting

@@ -1,12 +1,13 @@
 """The policy network's first-order structure at θ_old, in closed form.
 
 Every product the ADMM step needs — V = (1/M) Σₙ Jⁿᵀwⁿ, Jⁿx and the Fisher-vector product —
-is a Jacobian-vector or vector-Jacobian product of the logits at the *fixed* point θ_old, on the
-*fixed* samples of the iteration. For the SELU MLP of `FactoredPolicy` these products are a few
-matrix multiplications with the layer inputs and SELU slopes of one forward pass at θ_old, which
-`LinearisedMLP` stores once per iteration. Compared with `torch.func.jvp`/`vjp` through
-`functional_call` this removes the autograd and functorch overhead of every call (the results
-are equal; `tests/agent_node/test_linearised.py` checks them against autograd).
+is a Jacobian-vector or vector-Jacobian product of the head parameters η (the logits of
+categorical heads; μ and log σ of Gaussian ones, `agent_node.heads`) at the *fixed* point
+θ_old, on the *fixed* samples of the iteration. For the SELU MLP of the policies these products
+are a few matrix multiplications with the layer inputs and SELU slopes of one forward pass at
+θ_old, which `LinearisedMLP` stores once per iteration. Compared with `torch.func.jvp`/`vjp`
+through `functional_call` this removes the autograd and functorch overhead of every call (the
+results are equal; `tests/agent_node/test_linearised.py` checks them against autograd).
 """
 
 from __future__ import annotations
@@ -16,7 +17,16 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from agent_node.policy import FactoredPolicy, unflatten
+from agent_node.heads import action_scores, fisher_cotangent
+from agent_node.policy import HeadPolicy, unflatten
+
+__all__ = [
+    "LinearisedMLP",
+    "ScoreJacobian",
+    "action_scores",
+    "fisher_cotangent",
+    "selu_slope",
+]
 
 SELU_ALPHA = 1.6732632423543772
 SELU_SCALE = 1.0507009873554805
@@ -28,7 +38,12 @@ def selu_slope(pre: Tensor) -> Tensor:
 
 
 class LinearisedMLP:
-    """Logits (M, N·A) of a Linear/SELU stack at θ and their first-order products.
+    """Head parameters η (M, N, P) of a policy at θ and their first-order products in θ.
+
+    The body (a Linear/SELU stack, output (M, N·P_b)) is linearised layer by layer; the
+    state-independent entries of η (the log σ (N, P − P_b) of Gaussian heads, the last
+    parameters of θ) enter η as themselves, the same for every sample, so their Jacobian is
+    a copy (jvp) or a sum over samples (vjp).
 
     Args:
         policy: the factored policy whose `body` is Linear, SELU, ..., Linear.
@@ -36,7 +51,7 @@ class LinearisedMLP:
         obs: (M, obs_dim) the samples.
     """
 
-    def __init__(self, policy: FactoredPolicy, theta: Tensor, obs: Tensor) -> None:
+    def __init__(self, policy: HeadPolicy, theta: Tensor, obs: Tensor) -> None:
         layers = list(policy.body)
         if not all(isinstance(m, nn.Linear) for m in layers[::2]) or not all(
             isinstance(m, nn.SELU) for m in layers[1::2]
@@ -45,6 +60,11 @@ class LinearisedMLP:
         params = unflatten(policy, theta.detach())
         self.weights = [params[f"body.{2 * k}.weight"] for k in range(len(layers) // 2 + 1)]
         self.biases = [params[f"body.{2 * k}.bias"] for k in range(len(layers) // 2 + 1)]
+        self.family = policy.family
+        self.extra = params[policy.extra_name] if policy.extra_name else None
+        """the state-independent entries of η (N, P − P_b), or None."""
+        self.n_body = sum(t.numel() for t in self.weights + self.biases)
+        """parameters of the body, θ[:n_body]; the extra ones follow."""
         self.inputs: list[Tensor] = []
         self.slopes: list[Tensor] = []
         h = obs
@@ -57,11 +77,26 @@ class LinearisedMLP:
                     h = torch.selu(pre)
                 else:
                     h = pre
-        self.logits = policy.shape_logits(h)
+        self.outputs = policy.shape_params(h, self.extra)
+        """η (M, N, P) at θ."""
         self.n_samples = obs.shape[0]
 
+    @property
+    def logits(self) -> Tensor:
+        """η under its categorical name (the logits (M, N, A) of categorical heads)."""
+        return self.outputs
+
     def jvp(self, v: Tensor) -> Tensor:
-        """(∂logits/∂θ) v: v (D,) → (M, N, A)."""
+        """(∂η/∂θ) v: v (D,) → (M, N, P)."""
+        if self.extra is None:
+            return self._body_jvp(v).view_as(self.outputs)
+        m, n, _ = self.outputs.shape
+        body = self._body_jvp(v).view(m, n, -1)
+        extra = v[self.n_body :].view_as(self.extra).expand(m, n, -1)
+        return torch.cat([body, extra], dim=-1)
+
+    def _body_jvp(self, v: Tensor) -> Tensor:
+        """The body's output tangent (M, N·P_b) for v (D,) (its body part)."""
         chunks = self._split(v)
         tangent: Tensor | None = None
         for k, (w, dw, db) in enumerate(zip(self.weights, *chunks, strict=True)):
@@ -69,10 +104,18 @@ class LinearisedMLP:
             if tangent is not None:
                 out = out + tangent @ w.T
             tangent = out * self.slopes[k] if k < len(self.slopes) else out
-        return tangent.view_as(self.logits)
+        return tangent
 
     def vjp(self, g: Tensor) -> Tensor:
-        """(∂logits/∂θ)ᵀ g: g (M, N, A) → (D,), in `policy.parameters()` order."""
+        """(∂η/∂θ)ᵀ g: g (M, N, P) → (D,), in `policy.parameters()` order."""
+        if self.extra is None:
+            return self._body_vjp(g)
+        split = self.family.body_size
+        body = self._body_vjp(g[..., :split])
+        return torch.cat([body, g[..., split:].sum(0).reshape(-1)])
+
+    def _body_vjp(self, g: Tensor) -> Tensor:
+        """The body parameters' part (n_body,) of the vjp of g (M, N, P_b) on the body output."""
         upstream = g.reshape(self.n_samples, -1)
         grads: list[Tensor] = []
         for k in range(len(self.weights) - 1, -1, -1):
@@ -91,22 +134,10 @@ class LinearisedMLP:
         sizes = []
         for w, b in zip(self.weights, self.biases, strict=True):
             sizes += [w.numel(), b.numel()]
-        parts = torch.split(v, sizes)
+        parts = torch.split(v[: self.n_body], sizes)
         dws = [p.view_as(w) for p, w in zip(parts[0::2], self.weights, strict=True)]
         dbs = list(parts[1::2])
         return dws, dbs
-
-
-def action_scores(logits: Tensor, actions: Tensor) -> Tensor:
-    """∂ log π(aⁿ_m|o_m) / ∂logits_mn = onehot(aⁿ_m) − pₘₙ: logits (M, N, A), actions (M, N) →
-    (M, N, A). ``LinearisedMLP.vjp(w.T[..., None] * scores)`` is Σₙ Jⁿᵀwⁿ in one backward pass."""
-    probs = torch.softmax(logits, dim=-1)
-    return torch.zeros_like(probs).scatter_(-1, actions.unsqueeze(-1), 1.0) - probs
-
-
-def fisher_cotangent(probs: Tensor, u: Tensor) -> Tensor:
-    """(diag p − ppᵀ) u per sample and head: the categorical Fisher in logit space."""
-    return probs * (u - (probs * u).sum(dim=-1, keepdim=True))
 
 
 class ScoreJacobian:
@@ -114,33 +145,48 @@ class ScoreJacobian:
 
     For a layer k with input h_k (M, d_in) and pre-activation z_k = h_k W_kᵀ + b_k, the chain
     rule at the fixed point gives d log π(aⁿ|o) = Σ_k δⁿ_k · (dW_k h_k + db_k), with
-    δⁿ_k = ∂ log π(aⁿ|o) / ∂z_k (M, d_out) one backward pass of the scores (onehot(aⁿ) − pⁿ)
-    at θ_old, stored here once per iteration. Jx and Jᵀw then cost one matrix product per layer
-    each, where a JVP or VJP through the network costs two (the tangent or cotangent also
-    crosses every layer). Memory: |heads| · M · (sum of layer widths) floats.
+    δⁿ_k = ∂ log π(aⁿ|o) / ∂z_k (M, d_out) one backward pass of the body part of the scores
+    ∂log π(aⁿ|o)/∂η (`HeadDistribution.score`: onehot(aⁿ) − pⁿ for categorical heads,
+    (a − μ)/σ² for Gaussian ones) at θ_old, stored here once per iteration. Jx and Jᵀw then
+    cost one matrix product per layer each, where a JVP or VJP through the network costs two
+    (the tangent or cotangent also crosses every layer). Memory: |heads| · M · (sum of layer
+    widths) floats.
+
+    State-independent entries of η (the log σ of Gaussian heads) are their own parameters:
+    the row of Jⁿ on head n's log σ is its score ((a − μ)/σ)² − 1 (stored, (H, M, P − P_b)),
+    zero on the other heads' log σ.
 
     Args:
         lin: the network linearised at θ_old on the iteration's samples.
-        actions: (M, N) int64 sampled actions.
+        actions: (M, N) int64 sampled actions of categorical heads, (M, N, d) of Gaussian ones.
         heads: the heads whose log-probabilities J differentiates (None: all N, in order).
     """
 
     def __init__(
         self, lin: LinearisedMLP, actions: Tensor, heads: Sequence[int] | None = None
     ) -> None:
-        n_samples, n_heads, n_actions = lin.logits.shape
+        n_samples, n_heads, _ = lin.outputs.shape
+        family = lin.family
+        n_actions = family.body_size
         self.heads = tuple(range(n_heads)) if heads is None else tuple(heads)
         if not self.heads or any(not 0 <= n < n_heads for n in self.heads):
             raise ValueError(
                 f"heads {list(self.heads)} must be a non-empty subset of 0..{n_heads - 1}"
             )
-        if actions.shape != (n_samples, n_heads):
-            raise ValueError(f"actions must be {(n_samples, n_heads)}, got {tuple(actions.shape)}")
+        shape = family.action_shape(n_samples, n_heads)
+        if actions.shape != shape:
+            raise ValueError(f"actions must be {shape}, got {tuple(actions.shape)}")
         self.lin, self.n_samples = lin, n_samples
         index = torch.tensor(self.heads)
-        scores = action_scores(lin.logits[:, index], actions[:, index])  # (M, H, A)
-        # the logit-space score of head heads[h] for sample m, placed in its own block
-        upstream = lin.logits.new_zeros(len(self.heads), n_samples, n_heads, n_actions)
+        scores = family.score(lin.outputs[:, index], actions[:, index])  # (M, H, P)
+        self._index = index
+        self.extra_scores: Tensor | None = None
+        """(H, M, P − P_b) the scores of the heads' state-independent entries, or None."""
+        if family.extra_size:
+            self.extra_scores = scores[..., n_actions:].transpose(0, 1).contiguous()
+            scores = scores[..., :n_actions]
+        # the η-space score of head heads[h] for sample m, placed in its own block
+        upstream = lin.outputs.new_zeros(len(self.heads), n_samples, n_heads, n_actions)
         for h, n in enumerate(self.heads):
             upstream[h, :, n] = scores[:, h]
         upstream = upstream.view(len(self.heads), n_samples, n_heads * n_actions)
@@ -167,6 +213,9 @@ class ScoreJacobian:
             else:
                 part = torch.einsum("md,hmd->hm", torch.addmm(db, h_in, dw.T), delta)
             out = part if out is None else out + part
+        if self.extra_scores is not None:
+            x_extra = x[self.lin.n_body :].view_as(self.lin.extra)[self._index]  # (H, P − P_b)
+            out = out + torch.einsum("hmp,hp->hm", self.extra_scores, x_extra)
         return out
 
     def vjp(self, w: Tensor) -> Tensor:
@@ -188,4 +237,8 @@ class ScoreJacobian:
             else:
                 u = torch.einsum("hm,hmd->md", w, delta)
                 parts += [(u.T @ h_in).reshape(-1), u.sum(0)]
+        if self.extra_scores is not None:
+            grad = torch.zeros_like(self.lin.extra)
+            grad.index_add_(0, self._index, torch.einsum("hm,hmp->hp", w, self.extra_scores))
+            parts.append(grad.reshape(-1))
         return torch.cat(parts)

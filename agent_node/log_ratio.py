@@ -13,17 +13,18 @@ import torch
 from torch import Tensor
 from torch.func import jvp, vjp
 
-from agent_node.linearised import LinearisedMLP, ScoreJacobian, action_scores
-from agent_node.policy import FactoredPolicy, head_log_probs, log_probs_of_actions
+from agent_node.linearised import LinearisedMLP, ScoreJacobian
+from agent_node.policy import HeadPolicy, head_log_probs
 
 
 def log_ratios(
-    policy: FactoredPolicy, theta: Tensor, obs: Tensor, actions: Tensor, logp_old: Tensor
+    policy: HeadPolicy, theta: Tensor, obs: Tensor, actions: Tensor, logp_old: Tensor
 ) -> Tensor:
     """Exact log Υⁿ(θ) for every head and sample (eq. 16 without linearisation).
 
     Args:
-        theta: (D,) parameters; obs: (M, obs_dim); actions: (M, N) int64;
+        theta: (D,) parameters; obs: (M, obs_dim); actions: (M, N) int64 (categorical heads)
+            or (M, N, d) float (Gaussian heads);
         logp_old: (N, M) log π(aⁿ|o;θ_old).
     Returns:
         (N, M) log-ratios.
@@ -33,7 +34,7 @@ def log_ratios(
 
 
 def linearised_log_ratios(
-    policy: FactoredPolicy,
+    policy: HeadPolicy,
     theta_old: Tensor,
     obs: Tensor,
     actions: Tensor,
@@ -56,7 +57,7 @@ def linearised_log_ratios(
 
 
 def make_weighted_jacobian_transpose(
-    policy: FactoredPolicy,
+    policy: HeadPolicy,
     theta_old: Tensor,
     obs: Tensor,
     actions: Tensor,
@@ -73,8 +74,8 @@ def make_weighted_jacobian_transpose(
     n_samples = obs.shape[0]
     if closed_form:
         lin = LinearisedMLP(policy, theta_old, obs)
-        logp_old = log_probs_of_actions(lin.logits, actions)
-        scores = action_scores(lin.logits, actions)
+        logp_old = policy.family.log_prob(lin.outputs, actions)
+        scores = policy.family.score(lin.outputs, actions)  # ∂log π(aⁿ)/∂η (M, N, P)
 
         def apply_closed(w: Tensor) -> Tensor:
             # one backward pass: the TRPO baselines use this once per iteration, where the
@@ -96,7 +97,7 @@ def make_weighted_jacobian_transpose(
 
 
 def weighted_jacobian_transpose(
-    policy: FactoredPolicy,
+    policy: HeadPolicy,
     theta_old: Tensor,
     obs: Tensor,
     actions: Tensor,

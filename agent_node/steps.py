@@ -15,6 +15,7 @@ from agent_node.advantages import common_scale
 from agent_node.agent import Agent
 from agent_node.secure_sum import pooled_total
 from run_contract.config import RunConfig
+from run_contract.spaces import ActionSpace
 
 
 def run_obs_dims(cfg: RunConfig) -> list[int]:
@@ -22,17 +23,9 @@ def run_obs_dims(cfg: RunConfig) -> list[int]:
     return [s.obs_dim for s in cfg.agent_spaces()]
 
 
-def run_action_counts(cfg: RunConfig) -> list[int]:
-    """Every agent's number of discrete actions; refuses continuous action spaces, which the
-    policy heads do not model yet."""
-    spaces = cfg.agent_spaces()
-    boxes = [s.name for s in spaces if not s.action.is_discrete]
-    if boxes:
-        raise ValueError(
-            f"agents {boxes} have continuous (Box) actions; matrpo-bus trains discrete "
-            "(Discrete) action spaces only"
-        )
-    return [s.action.size for s in spaces]
+def run_action_spaces(cfg: RunConfig) -> list[ActionSpace]:
+    """Every agent's action space in the run's task (Discrete or Box; `Agent` refuses a mix)."""
+    return [s.action for s in cfg.agent_spaces()]
 
 
 def make_learner(cfg: RunConfig, q: int) -> Agent:
@@ -48,7 +41,7 @@ def make_learner(cfg: RunConfig, q: int) -> Agent:
         update=cfg.update,
         critic=cfg.critic,
         network=cfg.network,
-        n_actions=run_action_counts(cfg),
+        action_spaces=run_action_spaces(cfg),
     )
 
 
@@ -92,7 +85,8 @@ def record_step(
     """Record one step of B episodes in the learner's rollout.
 
     view_obs, view_final_obs: per view a (B, obs_dim_v) array (the observation acted on, and
-    the one after the step before any reset); joint_actions: (B, N); view_rewards: per view a
+    the one after the step before any reset); joint_actions: (B, N) int64, or (B, N, d)
+    float32 for Box actions; view_rewards: per view a
     (B,) float32 array; terminated, truncated: (B,) bool. The centralized learner is trained
     on the team reward, the sum over agents (in agent order)."""
     if agent.role.is_central:

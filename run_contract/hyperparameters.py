@@ -208,6 +208,9 @@ class NetworkConfig:
     it is part of the policy network's definition."""
     policy_history_frames: int = 4
     """k: observations the policy's 'stack' history concatenates (>= 2; others ignore it)."""
+    log_std_init: float = -0.5
+    """initial log σ of every entry of a Gaussian policy head (Box actions; a state-independent
+    parameter of the policy, trained with it); unused for Discrete actions."""
 
     def __post_init__(self) -> None:
         if self.policy_history not in HISTORIES:
