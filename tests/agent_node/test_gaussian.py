@@ -371,6 +371,7 @@ CONFIGS = {
     "network_gn": dataclasses.replace(
         BASE, other_heads="network", primal_cg_iters=20, admm_tol=0.0, admm_patience=0
     ),
+    "copies_autograd": dataclasses.replace(BASE, closed_form_jacobians=False, primal_cg_iters=20),
     "network_fisher_guard": dataclasses.replace(
         BASE, other_heads="network", primal="fisher", guard=True, link_values="exact"
     ),
@@ -469,3 +470,9 @@ def test_agents_with_box_spaces_act_and_update(mode):
             assert not torch.equal(a.theta, old)
             assert 0 < a.stats["trpo/kl"] <= upd.max_kl * (1 + 1e-6)
             assert torch.equal(flat_params(a.policy), a.theta)
+        # a checkpoint holds the log-std with the body
+        twin = Agent(mode, ids[0], obs_dim, N, 8, upd, CriticConfig(), NetworkConfig(hidden=(8,)),
+                     action_spaces=[box] * N)  # fmt: skip
+        assert not torch.equal(twin.theta, agents[0].theta)
+        twin.load_state_dict(agents[0].state_dict())
+        assert torch.equal(twin.theta, agents[0].theta)
