@@ -32,6 +32,7 @@ from agent_node.learner import MatrpoLearner
 from agent_node.log_ratio import log_ratios, make_weighted_jacobian_transpose
 from agent_node.policy import (
     Critic,
+    check_action_spaces,
     flat_params,
     head_params,
     make_policy,
@@ -77,14 +78,7 @@ def action_spaces_of(
     spaces = tuple(action_spaces)
     if len(spaces) != n_agents:
         raise ValueError(f"need {n_agents} action spaces, got {len(spaces)}")
-    if len({s.is_discrete for s in spaces}) > 1:
-        raise ValueError(
-            "all agents of a run must have Discrete action spaces or all Box ones (the heads "
-            f"of a policy are of one family); got kinds {[s.kind.value for s in spaces]}"
-        )
-    sizes = sorted({s.size for s in spaces})
-    if not spaces[0].is_discrete and len(sizes) > 1:
-        raise ValueError(f"Box action spaces of a run must share one size d; got sizes {sizes}")
+    check_action_spaces(spaces)  # over all agents, also those the policy does not model
     return spaces
 
 

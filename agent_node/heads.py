@@ -28,6 +28,12 @@ from torch import Tensor
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
+def log_probs_of_actions(logits: Tensor, actions: Tensor) -> Tensor:
+    """logits (M, N, A), actions (M, N) int64 → (N, M) log π(aⁿ_m | o_m) (categorical heads)."""
+    logp = torch.log_softmax(logits, dim=-1)
+    return logp.gather(-1, actions.unsqueeze(-1)).squeeze(-1).T
+
+
 def kl_of_logits(logits_old: Tensor, logits: Tensor) -> Tensor:
     """Mean over samples of Σₙ KL(softmax(logits_old)ⁿ ‖ softmax(logits)ⁿ); both (M, N, A)."""
     logp_old = torch.log_softmax(logits_old.detach(), dim=-1)
@@ -119,8 +125,7 @@ class CategoricalHeads(HeadDistribution):
 
     def log_prob(self, eta: Tensor, actions: Tensor) -> Tensor:
         """logits (M, N, A), actions (M, N) int64 → (N, M)."""
-        logp = torch.log_softmax(eta, dim=-1)
-        return logp.gather(-1, actions.unsqueeze(-1)).squeeze(-1).T
+        return log_probs_of_actions(eta, actions)
 
     def kl(self, eta_old: Tensor, eta: Tensor) -> Tensor:
         logp_old = torch.log_softmax(eta_old, dim=-1)

@@ -19,8 +19,33 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call
 
-from agent_node.heads import CategoricalHeads, GaussianHeads, HeadDistribution
+from agent_node.heads import (
+    CategoricalHeads,
+    GaussianHeads,
+    HeadDistribution,
+    log_probs_of_actions,
+)
 from run_contract.spaces import ActionSpace
+
+__all__ = [
+    "Critic",
+    "FactoredPolicy",
+    "GaussianPolicy",
+    "HeadParameter",
+    "HeadPolicy",
+    "PAD_LOGIT",
+    "check_action_spaces",
+    "flat_params",
+    "head_log_probs",
+    "head_logits",
+    "head_params",
+    "log_probs_of_actions",
+    "make_policy",
+    "mlp",
+    "sample_actions",
+    "set_flat_params",
+    "unflatten",
+]
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
@@ -60,10 +85,6 @@ class HeadPolicy(nn.Module):
     def shape_params(self, out: Tensor, extra: Tensor | None) -> Tensor:
         """The body's output (..., N·P_b) and the extra parameters (N, P − P_b) → η (..., N, P)."""
         raise NotImplementedError
-
-    def forward(self, obs: Tensor) -> Tensor:
-        extra = dict(self.named_parameters())[self.extra_name] if self.extra_name else None
-        return self.shape_params(self.body(obs), extra)
 
 
 class FactoredPolicy(HeadPolicy):
@@ -174,29 +195,35 @@ class GaussianPolicy(HeadPolicy):
         return self.shape_params(self.body(obs), self.log_std.value)
 
 
+def check_action_spaces(spaces: Sequence[ActionSpace]) -> None:
+    """Refuse what one run's policies cannot model: no spaces, a mix of Discrete and Box
+    spaces (a policy's heads are of one family), or Box spaces of different sizes d."""
+    if not spaces:
+        raise ValueError("need at least one action space")
+    if len({s.is_discrete for s in spaces}) > 1:
+        raise ValueError(
+            "all agents of a run must have Discrete action spaces or all Box ones (a policy's "
+            f"heads are of one family); got kinds {[s.kind.value for s in spaces]}"
+        )
+    sizes = sorted({s.size for s in spaces})
+    if not spaces[0].is_discrete and len(sizes) > 1:
+        raise ValueError(f"Box action spaces of a run must share one size d; got sizes {sizes}")
+
+
 def make_policy(
     obs_dim: int,
     spaces: Sequence[ActionSpace],
     hidden: Sequence[int] = (128, 128),
     log_std_init: float = -0.5,
 ) -> HeadPolicy:
-    """The factored policy with one head per action space in `spaces` (the head family from
-    their kind): `FactoredPolicy` for Discrete spaces, `GaussianPolicy` for Box spaces, which
-    must then all have the same number of entries d. A mix of kinds is refused."""
-    if not spaces:
-        raise ValueError("need at least one action space")
-    kinds = {s.is_discrete for s in spaces}
-    if len(kinds) > 1:
-        raise ValueError(
-            "all agents of a run must have Discrete action spaces or all Box ones; got "
-            f"{[s.kind.value for s in spaces]}"
-        )
-    if kinds == {True}:
+    """The factored policy with one head per action space in `spaces`, its family from their
+    kind (`check_action_spaces`): `FactoredPolicy` over Discrete spaces (heads of different
+    sizes padded), `GaussianPolicy` over Box spaces of one size d (initial log σ
+    `log_std_init`)."""
+    check_action_spaces(spaces)
+    if spaces[0].is_discrete:
         return FactoredPolicy(obs_dim, len(spaces), [s.size for s in spaces], hidden)
-    dims = sorted({s.size for s in spaces})
-    if len(dims) > 1:
-        raise ValueError(f"Box action spaces must all have the same size d; got sizes {dims}")
-    return GaussianPolicy(obs_dim, len(spaces), dims[0], hidden, log_std_init)
+    return GaussianPolicy(obs_dim, len(spaces), spaces[0].size, hidden, log_std_init)
 
 
 class Critic(nn.Module):
@@ -273,12 +300,6 @@ def head_log_probs(policy: HeadPolicy, theta: Tensor, obs: Tensor, actions: Tens
         (N, M) log-probabilities (densities for Gaussian heads).
     """
     return policy.family.log_prob(head_params(policy, theta, obs), actions)
-
-
-def log_probs_of_actions(logits: Tensor, actions: Tensor) -> Tensor:
-    """logits (M, N, A), actions (M, N) int64 → (N, M) log π(aⁿ_m | o_m) (categorical heads)."""
-    logp = torch.log_softmax(logits, dim=-1)
-    return logp.gather(-1, actions.unsqueeze(-1)).squeeze(-1).T
 
 
 def sample_actions(
