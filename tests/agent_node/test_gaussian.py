@@ -476,3 +476,24 @@ def test_agents_with_box_spaces_act_and_update(mode):
         assert not torch.equal(twin.theta, agents[0].theta)
         twin.load_state_dict(agents[0].state_dict())
         assert torch.equal(twin.theta, agents[0].theta)
+
+
+def test_make_learners_take_the_runs_action_spaces():
+    from agent_node.steps import make_learners
+    from run_contract.config import RunConfig
+    from run_contract.spaces import AgentSpace
+
+    box = ActionSpace.box([-1.0] * D_ACT, [1.0] * D_ACT)
+    spaces = tuple(AgentSpace(f"a{q}", 3 + q, box) for q in range(N))
+    network = NetworkConfig(hidden=(4,), log_std_init=-0.25)
+    cfg = RunConfig(env="pkg.envs:make", env_spaces=spaces, network=network)
+    with default_dtype(torch.float32):
+        for mode, heads in (("matrpo", N), ("independent", 1), ("centralized", N)):
+            learners = make_learners(dataclasses.replace(cfg, mode=mode))
+            for a in learners:
+                assert isinstance(a.policy, GaussianPolicy) and a.policy.n_heads == heads
+                assert a.policy.action_dim == D_ACT
+                assert torch.equal(a.policy.log_std.value, torch.full((heads, D_ACT), -0.25))
+        mixed = (*spaces[:-1], AgentSpace("d", 3, ActionSpace.discrete(4)))
+        with pytest.raises(ValueError, match="Discrete action spaces or all Box"):
+            make_learners(dataclasses.replace(cfg, mode="independent", env_spaces=mixed))
