@@ -186,7 +186,8 @@ class ParallelEnvBackend:
         if space.is_discrete:
             return int(value)
         # the policy's Gaussian samples are unbounded: the env gets them clipped to its box
-        return np.clip(np.asarray(value, dtype=np.float32), space.low, space.high)
+        # (in the box's own float32: gymnasium's Box.contains refuses a float64 action)
+        return np.clip(value, space.low, space.high).astype(np.float32)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Step every copy with ``actions`` (B, N[, d]); return rewards (B, N) float32 and

@@ -13,13 +13,17 @@ from run_contract.config import RunConfig
 def random_team_returns(cfg: RunConfig) -> list[tuple[float, float]]:
     """Per iteration of `cfg`: (mean team return over its B episodes, seconds since the start).
 
-    Every agent draws its action uniformly from its own action set, from one generator seeded
+    Every agent draws its action uniformly from its own action set (or its box), from one
+    generator seeded
     by the run seed; the env is reset at every iteration with the run's reset seeds, as the
     learners' rollouts are, so the result is deterministic per task, size and seed.
     """
     env = open_env(cfg)
     rng = np.random.default_rng(cfg.seed)
     counts = np.array(env.n_actions)
+    if env.box is not None:  # (N, d) bounds of the agents' boxes
+        low = np.array([a.low for a in env.action_spaces], dtype=np.float64)
+        high = np.array([a.high for a in env.action_spaces], dtype=np.float64)
     out, start = [], time.perf_counter()
     try:
         for k in range(cfg.iterations):
@@ -28,7 +32,10 @@ def random_team_returns(cfg: RunConfig) -> list[tuple[float, float]]:
             for _ in range(cfg.steps):
                 # column n below agent n's own count (with equal counts the stream is that of
                 # one scalar bound, as the random rows committed before had it)
-                actions = rng.integers(0, counts, size=(cfg.episodes, env.n_agents))
+                if env.box is None:
+                    actions = rng.integers(0, counts, size=(cfg.episodes, env.n_agents))
+                else:
+                    actions = rng.uniform(low, high, size=(cfg.episodes, *low.shape))
                 totals += env.step(actions).rewards.sum(1)
             out.append((float(totals.mean()), time.perf_counter() - start))
     finally:

@@ -168,6 +168,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as err:
         log.error("%s", err)
         return 2
+    if cfg.env:
+        log.error("matrpo-render draws the paper's two tasks; %s is an env factory", cfg.env)
+        return 2
     log.info("render config: %s", render)
     frames, returns = play(cfg, agents, render)
     out = save_gif(frames, args.out or args.run_dir / "team.gif", fps=render.fps)

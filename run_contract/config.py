@@ -297,7 +297,9 @@ class RunConfig:
         return cfg
 
 
-NEUTRAL_FIELDS = frozenset({"env", "env_options", "env_spaces", "tensorboard"})
+NEUTRAL_FIELDS = frozenset(
+    {"env", "env_options", "env_spaces", "tensorboard", "network.log_std_init"}
+)
 """fields whose default is what every config written before them did (train the task, write
 no TensorBoard files): their absence changes nothing, so it is not warned about."""
 _WARNED: set[tuple[str, ...]] = set()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from fake_envs import relay
@@ -146,7 +148,10 @@ def test_box_actions_are_clipped_to_the_box_and_stepped():
     ref = BatchedEnv(spec, 2, 3, FACTORY, **kwargs)
     env.reset(), ref.reset()
     wild = np.random.default_rng(0).normal(0, 2, (2, 2, 5)).astype(np.float32)
-    got, want = env.step(wild), ref.step(np.clip(wild, 0, 1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the env gets an action inside its own Box, float32
+        got = env.step(wild)
+    want = ref.step(np.clip(wild, 0, 1))
     for a, b in zip(got.obs, want.obs, strict=True):
         np.testing.assert_array_equal(a, b)
     assert not np.array_equal(got.obs[0], env.reset()[0])  # it moved

@@ -24,6 +24,13 @@ ENVS = {
         25,
         2,
     ),
+    # continuous actions: mpe2's navigation with Box(0, 1, (5,)) forces, Gaussian heads
+    "spread_continuous": (
+        "mpe2.simple_spread_v4:parallel_env",
+        {"N": 3, "max_cycles": 25, "continuous_actions": True},
+        25,
+        3,
+    ),
     # SISL, not MPE: image views flattened by the factory (supersuit.flatten_v0)
     "pursuit": (
         "examples.pettingzoo_envs:pursuit",
@@ -58,10 +65,19 @@ def test_an_env_factory_trains_over_the_real_processes(tmp_path, name):
     assert (run_dir / "learning_curve.png").stat().st_size > 0
 
 
-@pytest.mark.parametrize("mode", ["matrpo", "centralized"])
-def test_a_heterogeneous_env_over_processes_equals_the_in_process_run(tmp_path, mode):
-    """Different observation and action sizes per agent, each learner on its own process."""
-    run_dir = run_env(tmp_path, "speaker_listener", "--mode", mode)
+@pytest.mark.parametrize(
+    ("name", "mode"),
+    [
+        ("speaker_listener", "matrpo"),
+        ("speaker_listener", "centralized"),
+        ("spread_continuous", "matrpo"),
+        ("spread_continuous", "independent"),
+    ],
+)
+def test_an_env_over_processes_equals_the_in_process_run(tmp_path, name, mode):
+    """Different observation and action sizes per agent (speaker-listener), and continuous
+    actions on Gaussian heads (float actions on the wire), each learner its own process."""
+    run_dir = run_env(tmp_path, name, "--mode", mode)
     torch.set_num_threads(1)
     reference = [a.theta for a in train_inprocess(RunConfig.load(run_dir / "config.json"))]
     names = RunConfig.load(run_dir / "config.json").learner_names()
@@ -69,7 +85,8 @@ def test_a_heterogeneous_env_over_processes_equals_the_in_process_run(tmp_path, 
     for name, ref in zip(names, reference, strict=True):
         state = torch.load(run_dir / name / "checkpoint.pt", weights_only=True)
         # the parameters; logit_pad is the (fixed) padding of the speaker's 3 of 5 actions
-        assert state["policy"]["logit_pad"].shape == (2, 5)
+        if name == "speaker_listener":
+            assert state["policy"]["logit_pad"].shape == (2, 5)
         params = [t for k, t in state["policy"].items() if k != "logit_pad"]
         theta = torch.cat([t.reshape(-1) for t in params])
         assert state["iteration"] == 2
