@@ -3,19 +3,17 @@
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
+
+from run_contract.config import parse_json
 
 
 def json_object(text: str) -> dict[str, Any]:
     """An argparse type: a JSON object (``--env-kwargs``)."""
     try:
-        value = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise argparse.ArgumentTypeError(f"not JSON ({err.msg}): {text!r}") from None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"not a JSON object: {text!r}")
-    return value
+        return parse_json(text, dict)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 class DefaultsHelpFormatter(argparse.HelpFormatter):

@@ -482,24 +482,25 @@ def parse_value(raw: str, hint: Any) -> Any:
     if origin is tuple:
         return _parse_tuple(text, args)
     if origin is dict:
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{raw!r} is not a JSON object ({err.msg})") from None
-        if not isinstance(value, dict):
-            raise ValueError(f"{raw!r} is not a JSON object")
-        return value
+        return parse_json(text, dict)
     raise ValueError(f"{_type_name(hint)} cannot be given on the command line")
+
+
+def parse_json(text: str, kind: type[list] | type[dict]) -> Any:
+    """``text`` as a JSON list or object (``kind``); ValueError naming what it is not."""
+    what = "a JSON list" if kind is list else "a JSON object"
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{text!r} is not {what} ({err.msg})") from None
+    if not isinstance(value, kind):
+        raise ValueError(f"{text!r} is not {what}")
+    return value
 
 
 def _parse_tuple(text: str, args: tuple[Any, ...]) -> tuple[Any, ...]:
     if text.startswith("["):
-        try:
-            items = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{text!r} is not a JSON list ({err.msg})") from None
-        if not isinstance(items, list):
-            raise ValueError(f"{text!r} is not a JSON list")
+        items = parse_json(text, list)
         items = [x if isinstance(x, str) else json.dumps(x) for x in items]
     else:
         inner = text[1:-1] if text.startswith("(") and text.endswith(")") else text
