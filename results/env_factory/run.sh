@@ -8,16 +8,19 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 JOBS=${JOBS:-2}
-sweep() {  # sweep DIR ARGS...: start it, or resume it if a session already started it
-    local dir=results/env_factory/$1; shift
+sweep() {  # sweep DIR ITERATIONS ARGS...: start it, or resume it if a session already started it
+    local dir=results/env_factory/$1 iterations=$2; shift 2
     if [ -f "$dir/manifest.json" ]; then .venv/bin/matrpo-experiment --resume "$dir" --jobs "$JOBS"
     else .venv/bin/matrpo-experiment --env mpe2.simple_spread_v4:parallel_env "$@" \
-        --methods matrpo --max-kl 0.01 --seeds 0 1 2 3 4 --iterations 80 --episodes 80 \
-        --steps 25 --jobs "$JOBS" --out "$dir"; fi
+        --methods matrpo --max-kl 0.01 --seeds 0 1 2 3 4 --iterations "$iterations" \
+        --episodes 80 --steps 25 --jobs "$JOBS" --out "$dir"; fi
 }
 case "${1:-all}" in
-    spread3|all) sweep spread3 --env-kwargs '{"N": 3, "max_cycles": 25}' ;;&
-    # continuous actions (Box(0, 1, (5,)) forces): Gaussian heads
-    continuous|all) sweep spread3_continuous \
-        --env-kwargs '{"N": 3, "max_cycles": 25, "continuous_actions": true}' ;;
+    spread3|all) sweep spread3 80 --env-kwargs '{"N": 3, "max_cycles": 25}' ;;&
+    # continuous actions (Box(0, 1, (5,)) forces): Gaussian heads; at 80 iterations 3 of 5
+    # seeds had left the random policy behind and 2 were still on their way, so twice as long
+    continuous|all)
+        CONT='{"N": 3, "max_cycles": 25, "continuous_actions": true}'
+        sweep spread3_continuous 80 --env-kwargs "$CONT"
+        sweep spread3_continuous_160 160 --env-kwargs "$CONT" ;;
 esac
