@@ -123,7 +123,7 @@ def test_compose_switched_to_tls_as_documented_trains(tmp_path):
 def test_compose_trains_an_env_factory_as_documented(tmp_path):
     """docs/deployment.md's edit for your own environment: the config step reads the env's
     agents and spaces into config.json, and the services train it unchanged."""
-    spread = "mpe2.simple_spread_v4:parallel_env"
+    spread = "mpe2.simple_spread.simple_spread:parallel_env"
     data = compose.with_env(compose.load(variables=SHORT), spread, {"N": 3, "max_cycles": 25})
     processes, volume_dirs = local_plan(data, tmp_path)
     outcome = compose.run(processes, tmp_path / "logs", timeout_s=RUN_TIMEOUT_S)

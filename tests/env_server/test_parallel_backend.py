@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 import pytest
 from fake_envs import relay
-from mpe2 import simple_speaker_listener_v4
+from mpe2.simple_speaker_listener import simple_speaker_listener
 
 from env_server import BatchedEnv, EnvSpecError, copy_seed, inspect_env
 from env_server.batched import FACTORY
@@ -22,7 +22,7 @@ def test_spaces_are_read_off_one_copy():
     assert [s.obs_dim for s in spaces] == [3, 2]
     assert [s.action for s in spaces] == [ActionSpace.discrete(3), ActionSpace.discrete(4)]
     assert inspect_env(SPEC + "relay_aec") == spaces  # an AEC env is converted
-    real = inspect_env("mpe2.simple_speaker_listener_v4:parallel_env")
+    real = inspect_env("mpe2.simple_speaker_listener.simple_speaker_listener:parallel_env")
     assert [(s.obs_dim, s.action.size) for s in real] == [(3, 3), (11, 5)]
 
 
@@ -111,9 +111,9 @@ def test_out_of_range_actions_of_a_smaller_action_space_are_refused():
 def test_a_real_heterogeneous_env_equals_its_own_loop():
     """mpe2 speaker-listener (3 and 5 actions, 3 and 11 observations) through the stepper."""
     n_envs, seed = 2, 5
-    env = BatchedEnv("mpe2.simple_speaker_listener_v4:parallel_env", n_envs, seed, FACTORY,
-                     max_cycles=6)  # fmt: skip
-    refs = [simple_speaker_listener_v4.parallel_env(max_cycles=6) for _ in range(n_envs)]
+    spec = "mpe2.simple_speaker_listener.simple_speaker_listener:parallel_env"
+    env = BatchedEnv(spec, n_envs, seed, FACTORY, max_cycles=6)
+    refs = [simple_speaker_listener.parallel_env(max_cycles=6) for _ in range(n_envs)]
     obs = env.reset()
     ref_obs = [r.reset(seed=copy_seed(seed, b))[0] for b, r in enumerate(refs)]
     rng = np.random.default_rng(1)
@@ -140,7 +140,7 @@ def test_snapshot_and_render_need_a_paper_task():
 def test_box_actions_are_clipped_to_the_box_and_stepped():
     """mpe2's continuous navigation: Box(0, 1, (5,)) per agent; a float (B, N, d) joint action
     reaches each env clipped, as the env's own step of the clipped action would move it."""
-    spec = "mpe2.simple_spread_v4:parallel_env"
+    spec = "mpe2.simple_spread.simple_spread:parallel_env"
     kwargs = {"N": 2, "max_cycles": 5, "continuous_actions": True}
     (space, _) = inspect_env(spec, **kwargs)[:2]
     assert space.action == ActionSpace.box([0.0] * 5, [1.0] * 5)

@@ -16,17 +16,17 @@ from .cluster import launch, run_to_end
 SHORT = ["--iterations", "2", "--episodes", "4", "--admm-activations", "4", "--seed", "2"]
 ENVS = {
     # shared reward, N = 3
-    "spread": ("mpe2.simple_spread_v4:parallel_env", {"N": 3, "max_cycles": 25}, 25, 3),
+    "spread": ("mpe2.simple_spread.simple_spread:parallel_env", {"N": 3, "max_cycles": 25}, 25, 3),
     # heterogeneous observation (3, 11) and action (3, 5) sizes
     "speaker_listener": (
-        "mpe2.simple_speaker_listener_v4:parallel_env",
+        "mpe2.simple_speaker_listener.simple_speaker_listener:parallel_env",
         {"max_cycles": 25},
         25,
         2,
     ),
     # continuous actions: mpe2's navigation with Box(0, 1, (5,)) forces, Gaussian heads
     "spread_continuous": (
-        "mpe2.simple_spread_v4:parallel_env",
+        "mpe2.simple_spread.simple_spread:parallel_env",
         {"N": 3, "max_cycles": 25, "continuous_actions": True},
         25,
         3,

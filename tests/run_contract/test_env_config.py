@@ -13,7 +13,7 @@ SPACES = (
     AgentSpace("speaker_0", 3, ActionSpace.discrete(3)),
     AgentSpace("listener_0", 11, ActionSpace.discrete(5)),
 )
-ENV = "mpe2.simple_speaker_listener_v4:parallel_env"
+ENV = "mpe2.simple_speaker_listener.simple_speaker_listener:parallel_env"
 
 
 def test_an_env_config_round_trips_through_its_file(tmp_path):
