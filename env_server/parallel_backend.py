@@ -154,6 +154,11 @@ class ParallelEnvBackend:
         self.obs_dims = [s.obs_dim for s in self.spaces]
         self.action_spaces = [s.action for s in self.spaces]
         self.n_actions = [s.action.size for s in self.spaces]
+        # float32 bounds per agent, built once (the rollout clips every step)
+        self._bounds = [
+            (np.asarray(a.low, np.float32), np.asarray(a.high, np.float32))
+            for a in self.action_spaces
+        ]
         cycles = getattr(self.envs[0].unwrapped, "max_cycles", None)
         self.max_cycles: int | None = None if cycles is None else int(cycles)
         self.n_envs = n_envs
@@ -182,12 +187,12 @@ class ParallelEnvBackend:
         return [o.copy() for o in self._obs]
 
     def _env_action(self, q: int, value: np.ndarray) -> Any:
-        space = self.action_spaces[q]
-        if space.is_discrete:
+        if self.action_spaces[q].is_discrete:
             return int(value)
         # the policy's Gaussian samples are unbounded: the env gets them clipped to its box
         # (in the box's own float32: gymnasium's Box.contains refuses a float64 action)
-        return np.clip(value, space.low, space.high).astype(np.float32)
+        low, high = self._bounds[q]
+        return np.clip(value, low, high).astype(np.float32)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Step every copy with ``actions`` (B, N[, d]); return rewards (B, N) float32 and

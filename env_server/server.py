@@ -59,7 +59,7 @@ from run_contract.plumbing import (
 )
 from run_contract.roles import agent_name
 from run_contract.rundir import open_private, private_dir, truncate_jsonl
-from run_contract.spaces import blank_joint_actions, box_dim
+from run_contract.spaces import blank_joint_actions
 from run_contract.tensorboard import ScalarWriter
 
 log = logging.getLogger("env_server")
@@ -157,8 +157,8 @@ class EnvServer:
         """actions that arrived for a later (step, chunk) than the one being collected."""
         if self.env.n_agents != self.n:
             raise ValueError(f"env has {self.env.n_agents} agents, config says {self.n}")
-        self.action_spaces = [s.action for s in cfg.agent_spaces()]
-        self.box = box_dim(self.action_spaces)
+        self.action_spaces = self.env.action_spaces
+        self.box = self.env.box
         """d for box action spaces (float32 actions (B, d) per agent), None for discrete."""
         self.action_shape = (self.bc,) if self.box is None else (self.bc, self.box)
         self.action_sub = all_action_keys(self.run)
