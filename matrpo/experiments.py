@@ -512,21 +512,19 @@ def configs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
     for name, values in (("methods", args.methods), ("seeds", args.seeds)):
         if len(set(values)) != len(values):
             raise ValueError(f"--{name} repeats a value: {' '.join(map(str, values))}")
-    env = getattr(args, "env", None)
-    env_kwargs = getattr(args, "env_kwargs", None)
-    if env_kwargs is not None and not env:
-        raise ValueError("--env-kwargs needs --env (the factory they are passed to)")
-    task: dict[str, Any] = (
-        {"env": env, "env_options": env_kwargs or {}}
-        if env
-        else {
-            "task": args.task,
-            "n_agents": args.agents,
-            "hunters": args.hunters,
-            "banks": args.banks,
-        }  # fmt: skip
+    env = getattr(args, "env", None) or ""
+    # with an env factory the task's fields are unused; env_options without env is refused
+    base = RunConfig(
+        task=args.task,
+        n_agents=args.agents,
+        hunters=args.hunters,
+        banks=args.banks,
+        env=env,
+        env_options=getattr(args, "env_kwargs", None) or {},
+        iterations=args.iterations,
+        episodes=args.episodes,
+        steps=args.steps,
     )
-    base = RunConfig(**task, iterations=args.iterations, episodes=args.episodes, steps=args.steps)
     if env:  # the agents and their spaces, read off one copy of the env, once for the sweep
         from env_server import with_env_spaces
 
