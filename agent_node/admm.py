@@ -41,13 +41,15 @@ class PrimalStep:
 
     x: Tensor
     """(D,) the step."""
+    scale: float
+    """x = s / scale."""
     multiplier: float
     """λ ≥ 0 of the trust-region constraint; 0 when the constraint is inactive."""
     on_boundary: bool
     """True when ½xᵀH̄x = δ/N (λ > 0)."""
 
 
-def admm_primal_step(v: Tensor, s: Tensor, n_links: int, beta: float, max_kl: float) -> PrimalStep:
+def admm_primal_step(vs: float, s: Tensor, n_links: int, beta: float, max_kl: float) -> PrimalStep:
     """argmin of the linearised augmented Lagrangian (18) over ½xᵀH̄x ≤ δ/N (problem 28).
 
     With H̄ ≈ (1/M) Σₙ JⁿᵀJⁿ the minimiser is x = s / (λ + |E(q)|β) with s = H̄⁻¹V (eq. 33).
@@ -57,7 +59,7 @@ def admm_primal_step(v: Tensor, s: Tensor, n_links: int, beta: float, max_kl: fl
     x = s / max(|E(q)|β, sqrt(Vᵀs / (2δ/N))).
 
     Args:
-        v: (D,) V of eq. (19).
+        vs: Vᵀs, V of eq. (19) (`gauss_newton_cg` gives it as w·(Js)/M without V).
         s: (D,) H̄⁻¹V (from conjugate gradient).
         n_links: |E(q)| ≥ 1.
         beta: penalty β > 0.
@@ -67,12 +69,12 @@ def admm_primal_step(v: Tensor, s: Tensor, n_links: int, beta: float, max_kl: fl
         raise ValueError(
             f"need n_links >= 1, beta > 0, max_kl > 0; got {n_links}, {beta}, {max_kl}"
         )
-    vs = max(float(torch.dot(v, s)), 0.0)
-    boundary_scale = math.sqrt(vs / (2.0 * max_kl))
+    boundary_scale = math.sqrt(max(vs, 0.0) / (2.0 * max_kl))
     penalty_scale = n_links * beta
     scale = max(penalty_scale, boundary_scale)
     return PrimalStep(
         s / scale,
+        scale,
         boundary_scale - penalty_scale if scale > penalty_scale else 0.0,
         scale > penalty_scale,
     )

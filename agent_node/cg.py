@@ -73,7 +73,59 @@ def conjugate_gradient(
     return CGResult(x, done, rr.sqrt().item() / b_norm, b - r)
 
 
-class KrylovRecycler:
+class _GalerkinSpan:
+    """The last `size` pairs (p, q) of a recycler, each divided by ‖p‖, in ring buffers, with
+    their Gram matrix G[i, j] = p_i·H̄p_j kept up to date one row per `_push` (so a guess costs
+    O(k·D), not the O(k²·D) of a new Gram), and the Galerkin coefficients of a right-hand side.
+    What q is (H̄p, or Jp) and how a Gram row is formed is the subclass's."""
+
+    def __init__(self, size: int, rcond: float) -> None:
+        if size < 1:
+            raise ValueError(f"recycler size must be >= 1, got {size}")
+        self.size, self.rcond = size, rcond
+        self._p: Tensor | None = None
+        self._q: Tensor | None = None
+        self._gram = torch.zeros(size, size, dtype=torch.float64)
+        self._count = 0
+        self._next = 0
+
+    def __len__(self) -> int:
+        return self._count
+
+    def _push(self, p: Tensor, q: Tensor) -> int | None:
+        """Store (p, q)/‖p‖ in the next slot; its index, or None when p = 0 (not stored)."""
+        norm = torch.linalg.vector_norm(p)
+        if norm.item() == 0.0:
+            return None
+        if self._p is None:
+            self._p = p.new_zeros(self.size, p.numel())
+            self._q = q.new_zeros(self.size, q.numel())
+        i = self._next
+        self._p[i] = p.reshape(-1) / norm
+        self._q[i] = q.reshape(-1) / norm
+        self._count = min(self._count + 1, self.size)
+        self._next = (i + 1) % self.size
+        return i
+
+    def _set_gram_row(self, i: int, row: Tensor) -> None:
+        n = self._count
+        self._gram[:n, i] = row.double()
+        self._gram[i, :n] = row.double()
+
+    def _coefficients(self, pb: Tensor) -> Tensor | None:
+        """c with (PᵀH̄P) c = pb (k,), the eigenvalues below rcond·max dropped; None if none
+        is left (or the span is empty)."""
+        if self._count == 0:
+            return None
+        evals, evecs = torch.linalg.eigh(self._gram[: self._count, : self._count])
+        keep = evals > self.rcond * evals.max().clamp_min(0.0)
+        if not bool(keep.any()):
+            return None
+        evals, evecs = evals[keep], evecs[:, keep]
+        return (evecs @ ((evecs.T @ pb.double()) / evals)).to(pb.dtype)
+
+
+class KrylovRecycler(_GalerkinSpan):
     """Galerkin initial guesses for a sequence of solves H xₖ = bₖ with one fixed H.
 
     Within one policy iteration every ADMM activation solves with the same H̄ (θ_old and the
@@ -85,70 +137,159 @@ class KrylovRecycler:
     """
 
     def __init__(self, size: int, rcond: float = 1e-8) -> None:
-        if size < 1:
-            raise ValueError(f"recycler size must be >= 1, got {size}")
-        self.size, self.rcond = size, rcond
-        # ring buffers of the pairs and their Gram matrix G[i, j] = p_i·Hp_j, kept up to
-        # date one row per `add` so that a guess costs O(k·D), not the O(k²·D) of a new Gram
-        self._p: Tensor | None = None
-        self._hp: Tensor | None = None
-        # optional linear images A p of the pairs (e.g. Jp, the log-ratio change), so that the
-        # image of a guess P c is c @ images without a product; None once a pair came without
-        self._img: Tensor | None = None
-        self._img_ok = True
-        self._last_c: Tensor | None = None
-        self._gram = torch.zeros(size, size, dtype=torch.float64)
-        self._count = 0
-        self._next = 0
+        super().__init__(size, rcond)
 
-    def __len__(self) -> int:
-        return self._count
-
-    def add(self, p: Tensor, hp: Tensor, image: Tensor | None = None) -> None:
-        """Remember a direction p (D,) and its product Hp (D,), with its image Ap (any shape,
-        the same for every pair) when known; the oldest leaves when full."""
-        norm = torch.linalg.vector_norm(p)
-        if norm.item() == 0.0:
+    def add(self, p: Tensor, hp: Tensor) -> None:
+        """Remember a direction p (D,) and its product Hp (D,); the oldest leaves when full."""
+        i = self._push(p, hp)
+        if i is None:
             return
-        if self._p is None:
-            self._p = p.new_zeros(self.size, p.numel())
-            self._hp = p.new_zeros(self.size, p.numel())
-        i = self._next
-        self._p[i] = p / norm
-        self._hp[i] = hp / norm
-        if image is None:
-            self._img_ok = False
-        elif self._img_ok:
-            if self._img is None:
-                self._img = image.new_zeros(self.size, image.numel())
-            self._img[i] = image.reshape(-1) / norm
-        self._count = min(self._count + 1, self.size)
-        self._next = (i + 1) % self.size
-        n = self._count
+        n, ps, hps = self._count, self._p, self._q
         # H is symmetric: p_j·Hp_i = p_i·Hp_j; average the two float products
-        col = 0.5 * (self._p[:n] @ self._hp[i] + self._hp[:n] @ self._p[i]).double()
-        self._gram[:n, i] = col
-        self._gram[i, :n] = col
+        self._set_gram_row(i, 0.5 * (ps[:n] @ hps[i] + hps[:n] @ ps[i]))
 
     def initial_guess(self, b: Tensor) -> tuple[Tensor, Tensor] | None:
         """(x₀, H x₀) for H x = b from the remembered span, or None when it is empty."""
+        n = self._count
+        c = self._coefficients(self._p[:n] @ b) if n else None
+        if c is None:
+            return None
+        return c @ self._p[:n], c @ self._q[:n]
+
+
+class GaussNewtonRecycler(_GalerkinSpan):
+    """`KrylovRecycler` for the solves (G + εI) sₖ = Jᵀwₖ/M of `gauss_newton_cg`, G = JᵀJ/M.
+
+    It keeps the pairs (p, Jp) instead of (p, H̄p): PᵀH̄P = (JP)(JP)ᵀ/M + εPPᵀ, the projected
+    right-hand side PᵀV = (JP)w/M and the guess's image Jx₀ = (JP)ᵀc all come from the images,
+    so a guess needs neither V nor a product (and CG's last direction needs no H̄p to be kept).
+
+    Args:
+        size: pairs kept.
+        damping: ε of H̄ = G + εI.
+        rcond: eigenvalues of PᵀH̄P below rcond·max are dropped.
+    """
+
+    def __init__(self, size: int, damping: float, rcond: float = 1e-8) -> None:
+        if damping < 0:
+            raise ValueError(f"damping must be >= 0, got {damping}")
+        super().__init__(size, rcond)
+        self.damping = damping
+        self._image_shape: tuple[int, ...] | None = None
+
+    def add(self, p: Tensor, jp: Tensor) -> None:
+        """Remember a direction p (D,) and its image Jp (H, M); the oldest leaves when full."""
+        if self._image_shape is not None and tuple(jp.shape) != self._image_shape:
+            raise ValueError(f"image must be {self._image_shape}, got {tuple(jp.shape)}")
+        i = self._push(p, jp)
+        if i is None:
+            return
+        self._image_shape = tuple(jp.shape)
+        n, ps, images = self._count, self._p, self._q
+        m = jp.shape[-1]
+        self._set_gram_row(i, images[:n] @ images[i] / m + self.damping * (ps[:n] @ ps[i]))
+
+    def initial_guess(self, w: Tensor) -> tuple[Tensor, Tensor] | None:
+        """(x₀ (D,), Jx₀ (H, M)) for (G + εI) s = Jᵀw/M, w (H, M), or None when empty."""
         if self._count == 0:
             return None
-        n = self._count
-        p, hp = self._p[:n], self._hp[:n]  # (k, D)
-        evals, evecs = torch.linalg.eigh(self._gram[:n, :n])
-        keep = evals > self.rcond * evals.max().clamp_min(0.0)
-        if not bool(keep.any()):
+        if tuple(w.shape) != self._image_shape:
+            raise ValueError(f"weights must be {self._image_shape}, got {tuple(w.shape)}")
+        n, images = self._count, self._q[: self._count]
+        c = self._coefficients(images @ w.reshape(-1) / w.shape[-1])
+        if c is None:
             return None
-        evals, evecs = evals[keep], evecs[:, keep]
-        c = evecs @ ((evecs.T @ (p @ b).double()) / evals)
-        c = c.to(b.dtype)
-        self._last_c = c
-        return c @ p, c @ hp
+        return c @ self._p[:n], (c @ images).view(self._image_shape)
 
-    def image_of_last_guess(self) -> Tensor | None:
-        """A x₀ (flat) of the last `initial_guess` x₀ = P c, from the pairs' images; None when
-        some pair came without one (or there was no guess)."""
-        if self._last_c is None or self._img is None or not self._img_ok:
-            return None
-        return self._last_c @ self._img[: self._count]
+
+@dataclass(frozen=True)
+class GaussNewtonSolve:
+    """Solution and diagnostics of one `gauss_newton_cg` solve."""
+
+    x: Tensor
+    """(D,) approximate solution s."""
+    image: Tensor
+    """(H, M) J x, the log-ratio change of the step x (eq. 17), without a product of its own."""
+    iterations: int
+    """CG directions taken (one JVP each; each but the last one VJP as well)."""
+    residual: float
+    """‖V − H̄x‖ / ‖V‖ at exit when the solve computed it (it stopped on `tol`, or V = 0);
+    NaN when it stopped at `iters`: the last direction skips the product H̄p that the exit
+    residual would cost."""
+
+
+def gauss_newton_cg(
+    jvp: Callable[[Tensor], Tensor],
+    vjp: Callable[[Tensor], Tensor],
+    w: Tensor,
+    damping: float,
+    iters: int,
+    tol: float = 1e-10,
+    x0: Tensor | None = None,
+    image0: Tensor | None = None,
+    record: Callable[[Tensor, Tensor], None] | None = None,
+) -> GaussNewtonSolve:
+    """Solve (G + εI) s = V with G = (1/M) JᵀJ (eq. 32) and V = (1/M) Jᵀw (eq. 19) by CG.
+
+    The ADMM primal step's system (eq. 33), with its products taken through the sample space:
+    r₀ = V − H̄x₀ = Jᵀ(w − Jx₀)/M − εx₀ is one VJP; each direction p costs its JVP Jp, which
+    gives p·H̄p = ‖Jp‖²/M + ε‖p‖² (the step length) and the image Jx = Jx₀ + Σ αₖJpₖ; only
+    a direction that another follows needs H̄p, one more VJP. Hence 2·iters products where
+    `conjugate_gradient` on H̄ with V formed costs 1 + 2·iters, along the same iterates (in
+    exact arithmetic). Vᵀs = w·(Js)/M, the closed form's scale, comes from the image.
+
+    The stop is `conjugate_gradient`'s, ‖r‖ ≤ tol·‖V‖. From a start with iters = 1 it is not
+    tested (‖V‖ would cost the VJP the single direction saves: that direction is taken); from
+    a start with iters > 1, ‖V‖ costs one more VJP (2·iters + 1 products).
+
+    Args:
+        jvp: x (D,) → Jx (H, M).
+        vjp: u (H, M) → Jᵀu (D,), unscaled.
+        w: (H, M) the weights of V.
+        damping: ε ≥ 0 (ε > 0 makes H̄ positive definite).
+        iters: maximum directions.
+        tol: stop once ‖r‖ ≤ tol·‖V‖.
+        x0, image0: a start (D,) and its image Jx₀ (H, M), e.g. `GaussNewtonRecycler`'s
+            guess or the previous solution (both or neither).
+        record: called with every direction p and its image Jp (for recycling).
+    """
+    if (x0 is None) != (image0 is None):
+        raise ValueError("give x0 and its image image0 together, or neither")
+    if damping < 0 or iters < 0:
+        raise ValueError(f"need damping >= 0 and iters >= 0, got {damping} and {iters}")
+    m = w.shape[-1]
+    if x0 is None:
+        r = vjp(w) / m
+        x, image = torch.zeros_like(r), torch.zeros_like(w)
+        v_norm = torch.linalg.vector_norm(r).item()
+    else:
+        if image0.shape != w.shape:
+            raise ValueError(f"image0 must be {tuple(w.shape)}, got {tuple(image0.shape)}")
+        r = vjp(w - image0) / m - damping * x0
+        x, image = x0.clone(), image0.clone()
+        v_norm = torch.linalg.vector_norm(vjp(w)).item() / m if iters > 1 else None
+    if v_norm == 0.0:
+        return GaussNewtonSolve(torch.zeros_like(r), torch.zeros_like(w), 0, 0.0)
+    threshold = -1.0 if v_norm is None else (tol * v_norm) ** 2
+    rr = torch.dot(r, r)
+    if rr.item() <= threshold:
+        return GaussNewtonSolve(x, image, 0, rr.sqrt().item() / v_norm)
+    p = r
+    done = 0
+    while done < iters:
+        jp = jvp(p)
+        if record is not None:
+            record(p, jp)
+        alpha = rr / (torch.dot(jp.reshape(-1), jp.reshape(-1)) / m + damping * torch.dot(p, p))
+        x = x + alpha * p
+        image = image + alpha * jp
+        done += 1
+        if done == iters:
+            break
+        r = r - alpha * (vjp(jp) / m + damping * p)
+        rr_new = torch.dot(r, r)
+        if rr_new.item() <= threshold:
+            return GaussNewtonSolve(x, image, done, rr_new.sqrt().item() / v_norm)
+        p = r + (rr_new / rr) * p
+        rr = rr_new
+    return GaussNewtonSolve(x, image, done, float("nan"))

@@ -20,7 +20,8 @@ from torch.func import jvp, vjp
 
 from agent_node.heads import kl_of_logits
 from agent_node.linearised import LinearisedMLP, ScoreJacobian
-from agent_node.policy import HeadPolicy, head_log_probs, head_params
+from agent_node.log_ratio import AutogradJacobian
+from agent_node.policy import HeadPolicy, head_params
 
 __all__ = [
     "fisher_vector_product",
@@ -136,45 +137,23 @@ def make_gauss_newton_product(
     Returns:
         gvp: v (D,) → (D,).
     """
-    if damping < 0:
-        raise ValueError(f"damping must be >= 0, got {damping}")
-    if closed_form:
-        return gauss_newton_product(
-            ScoreJacobian(LinearisedMLP(policy, theta_old, obs), actions, heads), damping
-        )
-    mask = head_mask(policy.n_heads, heads)
-    n_samples = obs.shape[0]
-
-    def logp_of(th: Tensor) -> Tensor:
-        return head_log_probs(policy, th, obs, actions)
-
-    _, vjp_fn = vjp(logp_of, theta_old)
-
-    def gvp(v: Tensor) -> Tensor:
-        _, jv = jvp(logp_of, (theta_old,), (v,))
-        (gv,) = vjp_fn((jv if mask is None else jv * mask) / n_samples)
-        return gv + damping * v
-
-    return gvp
+    jac = (
+        ScoreJacobian(LinearisedMLP(policy, theta_old, obs), actions, heads)
+        if closed_form
+        else AutogradJacobian(policy, theta_old, obs, actions, heads)
+    )
+    return gauss_newton_product(jac, damping)
 
 
 def gauss_newton_product(
-    jac: ScoreJacobian,
-    damping: float,
-    on_image: Callable[[Tensor, Tensor], None] | None = None,
+    jac: ScoreJacobian | AutogradJacobian, damping: float
 ) -> Callable[[Tensor], Tensor]:
-    """v ↦ (G + damping·I) v, G = (1/M) Σ_{n ∈ jac.heads} JⁿᵀJⁿ (eq. 32); v (D,) → (D,).
-
-    ``on_image(v, Jv)`` receives each product's Jv (|heads|, M), the log-ratio change the
-    direction v makes, which the product computes anyway."""
+    """v ↦ (G + damping·I) v, G = (1/M) Σ_{n ∈ jac.heads} JⁿᵀJⁿ (eq. 32); v (D,) → (D,)."""
     if damping < 0:
         raise ValueError(f"damping must be >= 0, got {damping}")
 
     def gvp(v: Tensor) -> Tensor:
-        jv = jac.jvp(v)
-        if on_image is not None:
-            on_image(v, jv)
-        return jac.vjp(jv) / jac.n_samples + damping * v
+        return jac.vjp(jac.jvp(v)) / jac.n_samples + damping * v
 
     return gvp
 

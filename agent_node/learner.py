@@ -28,15 +28,17 @@ from agent_node.admm import (
     local_lagrangian,
     solve_trust_region,
 )
-from agent_node.cg import CGResult, KrylovRecycler, conjugate_gradient
-from agent_node.fisher import (
-    gauss_newton_product,
-    head_mask,
-    make_fisher_vector_product,
-    make_gauss_newton_product,
+from agent_node.cg import (
+    CGResult,
+    GaussNewtonRecycler,
+    GaussNewtonSolve,
+    KrylovRecycler,
+    conjugate_gradient,
+    gauss_newton_cg,
 )
+from agent_node.fisher import gauss_newton_product, head_mask, make_fisher_vector_product
 from agent_node.linearised import LinearisedMLP, ScoreJacobian
-from agent_node.log_ratio import linearised_log_ratios, make_weighted_jacobian_transpose
+from agent_node.log_ratio import AutogradJacobian
 from agent_node.policy import HeadPolicy, head_params
 from run_contract.hyperparameters import UpdateConfig
 from topology import Edge, incidence_sign
@@ -121,52 +123,23 @@ class MatrpoLearner:
         if self._net_mask is not None:
             self._net_mask = self._net_mask.to(adv.dtype)
         fisher = cfg.primal in ("fisher", "exact")
-        gauss_newton = cfg.primal in ("gauss_newton", "exact")
-        self._jac: ScoreJacobian | None = None
-        self._track_images = False
-        self._seen_image: tuple[Tensor, Tensor] | None = None
-        self._step_image: Tensor | None = None
-        """Jx (|heads|, M) of the last primal step's x, when the CG products gave it."""
+        self._jac: ScoreJacobian | AutogradJacobian
         if cfg.closed_form_jacobians:
             # one forward pass at θ_old serves V, Jx and G: the heads' scores δ_k per layer
             lin = LinearisedMLP(policy, self.theta_old, obs)
             self._jac = ScoreJacobian(lin, actions, net_heads)
             self.logp_old = policy.family.log_prob(lin.outputs, actions)
-            self._jt = self._net_transpose
-            # linear link values from the CG's own products: each Gauss-Newton product computes
-            # Jp for its direction anyway, and Jx is their combination (no product of its own)
-            self._track_images = (
-                cfg.primal == "gauss_newton" and cfg.link_values == "linear" and not cfg.guard
-            )
-            self._gvp = (
-                gauss_newton_product(
-                    self._jac,
-                    cfg.gn_damping,
-                    on_image=self._remember_image if self._track_images else None,
-                )
-                if gauss_newton
-                else None
-            )
             params_old = lin.outputs
         else:
-            self.logp_old, self._jt = make_weighted_jacobian_transpose(
-                policy, self.theta_old, obs, actions, closed_form=False
-            )
-            self._gvp = (
-                make_gauss_newton_product(
-                    policy,
-                    self.theta_old,
-                    obs,
-                    actions,
-                    damping=cfg.gn_damping,
-                    closed_form=False,
-                    heads=net_heads,
-                )
-                if gauss_newton
-                else None
-            )
+            self._jac = AutogradJacobian(policy, self.theta_old, obs, actions, net_heads)
+            self.logp_old = self._jac.logp_old
             with torch.no_grad():
                 params_old = head_params(policy, self.theta_old, obs)
+        self._gvp = (
+            gauss_newton_product(self._jac, cfg.gn_damping) if cfg.primal == "exact" else None
+        )
+        self._step_image: Tensor | None = None
+        """J x (|heads|, M) of the last primal step's x ('gauss_newton': from its solve)."""
         # θ ↦ (log π(aⁿ|o;θ) (N, M), per-head KL from θ_old (M, N)), old side precomputed
         self._evaluator = policy.family.evaluator(params_old, actions)
         self._fvp = (
@@ -188,9 +161,14 @@ class MatrpoLearner:
         self.u = torch.zeros(n_heads, n_samples, dtype=adv.dtype)
         """the copies' log-ratios (N, M), row q unused; stays 0 with other_heads='network'."""
         self.solution = warm_start.clone() if warm_start is not None else None
-        self._recycler = (
-            KrylovRecycler(cfg.cg_recycle) if cfg.cg_recycle > 0 and cfg.primal != "exact" else None
-        )
+        self._solution_image: Tensor | None = None
+        """J of `solution` (|heads|, M) once a Gauss-Newton solve made it (a warm start from
+        the previous iteration has none: its J was another θ_old's)."""
+        self._recycler: KrylovRecycler | GaussNewtonRecycler | None = None
+        if cfg.cg_recycle > 0 and cfg.primal == "fisher":
+            self._recycler = KrylovRecycler(cfg.cg_recycle)
+        elif cfg.cg_recycle > 0 and cfg.primal == "gauss_newton":
+            self._recycler = GaussNewtonRecycler(cfg.cg_recycle, cfg.gn_damping)
         self._pending: dict[Edge, tuple[Tensor, ActivationStats]] = {}
         self._evaluated: list[tuple[Tensor, Tensor, float, float]] = []
         self._stops = {e: LinkStop(cfg.admm_tol, cfg.admm_patience) for e in self.links}
@@ -240,13 +218,13 @@ class MatrpoLearner:
 
     def _linear_log_ratios(self, x: Tensor) -> Tensor:
         """Jⁿx (N, M) of the network's heads (rows of other heads 0: the copies fill them)."""
-        if self._jac is None:
-            return linearised_log_ratios(
-                self.policy, self.theta_old, self.obs, self.actions, x, closed_form=False
-            )
+        return self._placed(self._jac.jvp(x))
+
+    def _placed(self, image: Tensor) -> Tensor:
+        """(N, M) with the network's heads' rows from `image` (|heads|, M), the others 0."""
         lr = torch.zeros_like(self.logp_old)
         with torch.no_grad():
-            lr[list(self._jac.heads)] = self._jac.jvp(x)
+            lr[list(self._jac.heads)] = image
         return lr
 
     def kl(self, theta: Tensor) -> float:
@@ -257,47 +235,52 @@ class MatrpoLearner:
         lr = self._evaluate(theta)[0]
         return local_lagrangian(self.adv, lr, self.y, self.z, self.signs, self.cfg.beta)
 
-    def _remember_image(self, p: Tensor, jp: Tensor) -> None:
-        self._seen_image = (p, jp)
-
-    def _solve(self, v: Tensor) -> tuple[CGResult, Tensor | None]:
-        """H̄⁻¹V by CG, started from the recycled span, the previous solution or zero; with
-        `_track_images`, also J of the solution (flat), else None."""
+    def _fisher_solve(self, v: Tensor) -> CGResult:
+        """H̄⁻¹V with the Fisher H̄ by CG, started from the recycled span, the previous solution
+        or zero."""
         cfg, recycler = self.cfg, self._recycler
         guess = recycler.initial_guess(v) if recycler is not None else None
-        image0: Tensor | None = None
-        if guess is None:
-            guess = (self.solution if cfg.warm_start else None, None)
-            if guess[0] is None and self._track_images:
-                image0 = v.new_zeros(len(self._jac.heads) * self._jac.n_samples)
-        elif self._track_images:
-            image0 = recycler.image_of_last_guess()
-        x0, hx0 = guess
-        directions: list[tuple[Tensor, Tensor, Tensor | None]] = []
-
-        def record(p: Tensor, hp: Tensor) -> None:
-            seen = self._seen_image
-            jp = seen[1] if seen is not None and seen[0] is p else None
-            directions.append((p, hp, jp))
-            if recycler is not None:
-                recycler.add(p, hp, image=jp)
-
-        matvec = self._fvp if cfg.primal == "fisher" else self._gvp
+        x0, hx0 = guess if guess is not None else (self.solution if cfg.warm_start else None, None)
         solve = conjugate_gradient(
-            matvec, v, cfg.primal_cg_iters, cfg.cg_tol, x0=x0, hx0=hx0, record=record
+            self._fvp,
+            v,
+            cfg.primal_cg_iters,
+            cfg.cg_tol,
+            x0=x0,
+            hx0=hx0,
+            record=recycler.add if recycler is not None else None,
         )
-        image = None
-        if image0 is not None and all(jp is not None for _, _, jp in directions):
-            # CG's directions are H̄-conjugate: x − x₀ = Σ α_k p_k, α_k = hp_k·(x − x₀)/(p_k·hp_k)
-            moved = solve.x if x0 is None else solve.x - x0
-            image = image0.clone()
-            for p, hp, jp in directions:
-                image += (torch.dot(hp, moved) / torch.dot(p, hp)) * jp.reshape(-1)
         if recycler is not None:
-            recycler.add(solve.x, solve.hx, image=image)
-        return solve, image
+            recycler.add(solve.x, solve.hx)
+        return solve
 
-    def _primal(self, w: Tensor) -> tuple[Tensor, Tensor, CGResult, bool, int]:
+    def _gauss_newton_solve(self, w: Tensor) -> GaussNewtonSolve:
+        """(G + εI)⁻¹V for V = (1/M) Σₙ Jⁿᵀwⁿ over the network's heads (`gauss_newton_cg`, V
+        never formed), started from the recycled span, the previous solution or zero."""
+        cfg, recycler, jac = self.cfg, self._recycler, self._jac
+        wh = w[list(jac.heads)]
+        guess = recycler.initial_guess(wh) if recycler is not None else None
+        if guess is None and cfg.warm_start and self.solution is not None:
+            image = self._solution_image
+            guess = (self.solution, jac.jvp(self.solution) if image is None else image)
+        x0, image0 = guess if guess is not None else (None, None)
+        solve = gauss_newton_cg(
+            jac.jvp,
+            jac.vjp,
+            wh,
+            cfg.gn_damping,
+            cfg.primal_cg_iters,
+            cfg.cg_tol,
+            x0=x0,
+            image0=image0,
+            record=recycler.add if recycler is not None else None,
+        )
+        if recycler is not None:
+            recycler.add(solve.x, solve.image)
+        self._solution_image = solve.image
+        return solve
+
+    def _primal(self, w: Tensor) -> tuple[Tensor, Tensor, CGResult | GaussNewtonSolve, bool, int]:
         """The primal step (x (D,), copies u (N, M), the last CG solve, on_boundary, solves)."""
         cfg = self.cfg
         penalty = len(self.links) * cfg.beta
@@ -307,15 +290,21 @@ class MatrpoLearner:
             u = w * (1.0 - self._net_mask) / penalty
         else:
             w_net, u = w, self.u  # no copies: u stays zero
-        v = self._jt(w_net)
-        if cfg.primal != "exact":
-            solve, image = self._solve(v)
+        n_links = len(self.links)
+        if cfg.primal == "gauss_newton":
+            solve = self._gauss_newton_solve(w_net)
+            # Vᵀs = (1/M) Σₙ wⁿ·Jⁿs, from the solve's image
+            vs = float((w_net[list(self._jac.heads)] * solve.image).sum()) / self._jac.n_samples
+            step = admm_primal_step(vs, solve.x, n_links, cfg.beta, cfg.max_kl)
+            self.solution, self._step_image = solve.x, solve.image / step.scale
+            return step.x, u, solve, step.on_boundary, 1
+        v = self._net_transpose(w_net)
+        if cfg.primal == "fisher":
+            solve = self._fisher_solve(v)
             self.solution = solve.x
-            step = admm_primal_step(v, solve.x, len(self.links), cfg.beta, cfg.max_kl)
-            self._step_image = None
-            if image is not None:  # step.x is a positive multiple of the solution
-                ratio = torch.linalg.vector_norm(step.x) / torch.linalg.vector_norm(solve.x)
-                self._step_image = (ratio * image).view(len(self._jac.heads), -1)
+            step = admm_primal_step(
+                float(torch.dot(v, solve.x)), solve.x, n_links, cfg.beta, cfg.max_kl
+            )
             return step.x, u, solve, step.on_boundary, 1
         solves: list[CGResult] = []
 
@@ -387,9 +376,8 @@ class MatrpoLearner:
         if cfg.link_values == "exact":
             lr = self._evaluate(self.theta)[0]
         else:
-            if self._step_image is not None:  # from the CG's products (guard off)
-                lr = torch.zeros_like(self.logp_old)
-                lr[list(self._jac.heads)] = self._step_image
+            if self._step_image is not None and not cfg.guard:  # θ − θ_old is the step x
+                lr = self._placed(self._step_image)
             else:
                 lr = self._linear_log_ratios(self.theta - self.theta_old)
             if self.copies:

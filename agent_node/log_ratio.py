@@ -7,7 +7,7 @@ V = (1/M) Σₙ Jⁿᵀwⁿ (one vector-Jacobian product). Neither ever forms J�
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -107,3 +107,57 @@ def weighted_jacobian_transpose(
     """V = (1/M) Σₙ Jⁿᵀwⁿ by one backward pass through the network. w: (N, M) → (D,)."""
     _, apply = make_weighted_jacobian_transpose(policy, theta_old, obs, actions, closed_form)
     return apply(w)
+
+
+class AutogradJacobian:
+    """`ScoreJacobian`'s products by torch.func through the module (the check of its closed
+    form: same products, slower): Jⁿ (M, D) for heads n ∈ `heads`, the Jacobian at θ_old of
+    log π(aⁿ_m|o_m).
+
+    Args:
+        theta_old: (D,) the linearisation point; obs: (M, obs_dim); actions: (M, N) int64 or
+            (M, N, d) float (Gaussian heads).
+        heads: the heads whose log-probabilities J differentiates (None: all N, in order).
+    """
+
+    def __init__(
+        self,
+        policy: HeadPolicy,
+        theta_old: Tensor,
+        obs: Tensor,
+        actions: Tensor,
+        heads: Sequence[int] | None = None,
+    ) -> None:
+        n_heads = policy.n_heads
+        self.heads = tuple(range(n_heads)) if heads is None else tuple(heads)
+        if not self.heads or any(not 0 <= n < n_heads for n in self.heads):
+            raise ValueError(
+                f"heads {list(self.heads)} must be a non-empty subset of 0..{n_heads - 1}"
+            )
+        self.n_samples = obs.shape[0]
+        self._index = torch.tensor(self.heads)
+        self._theta_old = theta_old.detach()
+
+        def logp_of(th: Tensor) -> Tensor:
+            return head_log_probs(policy, th, obs, actions)
+
+        self._logp_of = logp_of
+        logp_old, self._vjp = vjp(logp_of, self._theta_old)
+        self.logp_old = logp_old.detach()
+        """(N, M) log π(aⁿ|o;θ_old) of every head."""
+
+    def jvp(self, x: Tensor) -> Tensor:
+        """Jⁿx for the heads: x (D,) → (H, M)."""
+        _, jx = jvp(self._logp_of, (self._theta_old,), (x,))
+        return jx[self._index].detach()
+
+    def vjp(self, w: Tensor) -> Tensor:
+        """Σₙ Jⁿᵀwⁿ (unscaled) for w (H, M) → (D,)."""
+        if w.shape != (len(self.heads), self.n_samples):
+            raise ValueError(
+                f"weights must be {(len(self.heads), self.n_samples)}, got {tuple(w.shape)}"
+            )
+        full = self.logp_old.new_zeros(self.logp_old.shape)
+        full[self._index] = w
+        (g,) = self._vjp(full)
+        return g.detach()

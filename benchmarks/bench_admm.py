@@ -262,6 +262,14 @@ def activation_ratios(
         jt(w)
         return 1e3 * statistics.median(timed(lambda: jt(w), 1) for _ in range(7))
 
+    def warm_up() -> None:
+        """One untimed ADMM phase of the first configuration: the first timed row of a run
+        was slower than the same configuration later (allocations, first products)."""
+        cfg = configured(base, next(iter(VARIANTS.values())))
+        learners = {a.q: a.learner(incident_edges(graph, a.q), cfg.update) for a in agents}
+        inprocess.run_admm(learners, schedule(graph, cfg.schedule, 10, cfg.seed, 0))
+
+    warm_up()
     rows = []
     for name, spec in VARIANTS.items():
         before = vjp_ms()

@@ -53,12 +53,14 @@ class UpdateConfig:
     (results/admm_variants, nav N=3, 5 seeds): 1 and 2 end above 10 (−185.3 ± 15.8 and
     −187.4 ± 9.8 against −208.0 ± 13.7), at a fraction of the cost: a truncated solve keeps
     the step in the directions the samples determine well; 1 with linear link values makes
-    a primal step about two backward passes. A config saved before this field
+    a 'gauss_newton' primal step one VJP and one JVP (`cg.gauss_newton_cg`). A config saved
+    before this field
     existed loads with its cg_iters here (RunConfig.from_dict)."""
     cg_tol: float = 0.02
-    """stop CG once the relative residual is below this (warm-started solves often need 2–4
-    iterations; measured: 0.02 instead of 1e-10 left the end-of-ADMM residual and KL unchanged
-    within noise, nav N=3, M=10k)."""
+    """stop CG once the relative residual ‖b − Hx‖/‖b‖ is below this (warm-started solves often
+    need 2–4 iterations; measured: 0.02 instead of 1e-10 left the end-of-ADMM residual and KL
+    unchanged within noise, nav N=3, M=10k). A 'gauss_newton' primal step with
+    primal_cg_iters = 1 from a recycled or warm start does not test it (`cg.gauss_newton_cg`)."""
     cg_damping: float = 0.1
     """multiple of the identity added to the Fisher matrix. The authors' 1e-2 with a stride-5
     Fisher let the exact KL of the step overshoot δ/N by 1.5–4× (measured, nav N=3, M=10k);
@@ -71,12 +73,13 @@ class UpdateConfig:
     warm_start: bool = True
     """start each CG solve from the agent's previous solution."""
     cg_recycle: int = 40
-    """> 0: start each CG solve from the Galerkin projection onto the last `cg_recycle` CG
-    directions and solutions of this iteration (same H̄ for every activation; supersedes
-    `warm_start` once a first solve has run); 0 = off."""
+    """> 0: start each CG solve of the 'gauss_newton' and 'fisher' primal steps from the
+    Galerkin projection onto the last `cg_recycle` CG directions and solutions of this
+    iteration (same H̄ for every activation; supersedes `warm_start` once a first solve has
+    run; `cg.GaussNewtonRecycler`, `cg.KrylovRecycler`); 0 = off."""
     link_values: str = "linear"
-    """'linear': r = Jx, the paper's model of the log-ratio (eqs. 17/19), from the CG's own
-    Gauss-Newton products (no product of its own); 'exact': the exact log-ratio at the new θ
+    """'linear': r = Jx, the paper's model of the log-ratio (eqs. 17/19), from the
+    'gauss_newton' solve's own products (no product of its own; other primal steps: one JVP); 'exact': the exact log-ratio at the new θ
     (one forward pass per step). Measured (results/admm_variants, 5 seeds): −184.7 ± 15.0
     linear against −185.3 ± 15.8 exact, both with one CG iteration."""
     guard: bool = False

@@ -60,7 +60,8 @@ def closed_form(jac, adv, y, z, signs, beta, max_kl):
     h = torch.einsum("nmd,nme->de", jac, jac) / M
     w = admm_weights(adv, y, z, signs, beta)
     v = torch.einsum("nmd,nm->d", jac, w) / M
-    return admm_primal_step(v, torch.linalg.solve(h, v), L, beta, max_kl), h
+    s = torch.linalg.solve(h, v)
+    return admm_primal_step(float(v @ s), s, L, beta, max_kl), h
 
 
 def test_weights_match_the_papers_expression():
@@ -96,7 +97,7 @@ def test_primal_step_inside_when_penalty_dominates():
 def test_primal_step_validates_arguments():
     v = torch.ones(3)
     with pytest.raises(ValueError, match="beta"):
-        admm_primal_step(v, v, 1, 0.0, 0.1)
+        admm_primal_step(1.0, v, 1, 0.0, 0.1)
 
 
 def test_link_update_keeps_z_antisymmetric_and_y_identical_exactly():

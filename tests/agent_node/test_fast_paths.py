@@ -99,11 +99,17 @@ def test_krylov_recycling_leaves_residual_and_kl_unchanged_with_fewer_fisher_pro
     assert r_calls < w_calls, (r_calls, w_calls)
 
 
-def test_closed_form_jacobians_give_the_same_parameters():
+@pytest.mark.parametrize(
+    "upd", [BASE, UpdateConfig(max_kl=0.003, beta=1.0)], ids=["paper_step", "default"]
+)
+def test_closed_form_jacobians_give_the_same_parameters(upd):
+    """ScoreJacobian's closed form against torch.func through the module (AutogradJacobian),
+    for the paper's step and for the default sample-space Gauss-Newton solve."""
     _, agents = prepared(3)
-    _, _, fast = run(agents, BASE, "cyclic", 9)
-    _, _, slow = run(agents, dataclasses.replace(BASE, closed_form_jacobians=False), "cyclic", 9)
+    _, _, fast = run(agents, upd, "cyclic", 9)
+    _, _, slow = run(agents, dataclasses.replace(upd, closed_form_jacobians=False), "cyclic", 9)
     for q in fast:
+        assert not torch.equal(fast[q].theta, fast[q].theta_old), q  # it moved
         assert torch.allclose(fast[q].theta, slow[q].theta, atol=1e-4), q
 
 

@@ -1,4 +1,5 @@
-"""Fisher-vector products against the explicit KL Hessian; CG against a dense solve."""
+"""Fisher-vector products against the explicit KL Hessian; CG, the sample-space Gauss-Newton
+CG and the recyclers against dense solves."""
 
 from __future__ import annotations
 
@@ -6,7 +7,12 @@ import pytest
 import torch
 from torch.autograd.functional import hessian
 
-from agent_node.cg import KrylovRecycler, conjugate_gradient
+from agent_node.cg import (
+    GaussNewtonRecycler,
+    KrylovRecycler,
+    conjugate_gradient,
+    gauss_newton_cg,
+)
 from agent_node.fisher import fisher_vector_product, make_fisher_vector_product, mean_kl
 from agent_node.policy import head_logits
 
@@ -161,3 +167,121 @@ def test_recycled_solves_of_slowly_changing_systems_need_fewer_products():
             true = torch.linalg.vector_norm(b - h @ out.x) / torch.linalg.vector_norm(b)
             assert float(true) <= 1.01e-3
     assert spent["recycled"] < spent["warm"], spent
+
+
+class DenseJacobian:
+    """An explicit J (H, M, D) with counted products: the reference for `gauss_newton_cg`."""
+
+    def __init__(self, heads: int = 2, samples: int = 30, dim: int = 12, seed: int = 0) -> None:
+        gen = torch.Generator().manual_seed(seed)
+        self.j = torch.randn(heads, samples, dim, generator=gen, dtype=torch.float64)
+        self.m = samples
+        self.calls = {"jvp": 0, "vjp": 0}
+
+    def jvp(self, x):
+        self.calls["jvp"] += 1
+        return torch.einsum("hmd,d->hm", self.j, x)
+
+    def vjp(self, w):
+        self.calls["vjp"] += 1
+        return torch.einsum("hmd,hm->d", self.j, w)
+
+    def h(self, damping):
+        g = torch.einsum("hmd,hme->de", self.j, self.j) / self.m
+        return g + damping * torch.eye(g.shape[0], dtype=g.dtype)
+
+    def v(self, w):
+        return torch.einsum("hmd,hm->d", self.j, w) / self.m
+
+
+@pytest.mark.parametrize("iters", [1, 2, 5])
+@pytest.mark.parametrize("start", ["zero", "warm"])
+def test_gauss_newton_cg_takes_cgs_path_on_the_dense_system_with_two_products_per_direction(
+    iters, start
+):
+    jac, eps = DenseJacobian(seed=1), 1e-2
+    gen = torch.Generator().manual_seed(2)
+    w = torch.randn(2, jac.m, generator=gen, dtype=torch.float64)
+    h, v = jac.h(eps), jac.v(w)
+    x0 = torch.randn(12, generator=gen, dtype=torch.float64) if start == "warm" else None
+    image0 = None if x0 is None else torch.einsum("hmd,d->hm", jac.j, x0)
+    out = gauss_newton_cg(jac.jvp, jac.vjp, w, eps, iters, tol=0.0, x0=x0, image0=image0)
+    ref = conjugate_gradient(lambda p: h @ p, v, iters, tol=0.0, x0=x0)
+    assert out.iterations == ref.iterations == iters
+    assert torch.allclose(out.x, ref.x, rtol=1e-9, atol=1e-12)
+    assert torch.allclose(out.image, torch.einsum("hmd,d->hm", jac.j, out.x), atol=1e-10)
+    # r₀ is one VJP; each direction a JVP, each but the last a VJP: 2·iters, not 1 + 2·iters
+    # (+ ‖V‖ for the stop, from a start with more than one direction)
+    assert jac.calls == {"jvp": iters, "vjp": iters + (start == "warm" and iters > 1)}
+    assert out.residual != out.residual  # NaN: stopped at the cap, its residual not computed
+
+
+def test_gauss_newton_cg_converges_to_the_dense_solution_and_reports_the_residual_on_tol():
+    jac, eps = DenseJacobian(seed=3), 1e-2
+    w = torch.randn(2, jac.m, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    h, v = jac.h(eps), jac.v(w)
+    full = gauss_newton_cg(jac.jvp, jac.vjp, w, eps, iters=100, tol=1e-10)
+    assert full.iterations <= 13  # 12 unknowns (+1 for rounding)
+    assert torch.allclose(full.x, torch.linalg.solve(h, v), rtol=1e-7, atol=1e-10)
+    loose = gauss_newton_cg(jac.jvp, jac.vjp, w, eps, iters=100, tol=0.3)
+    true = torch.linalg.vector_norm(v - h @ loose.x) / torch.linalg.vector_norm(v)  # x₀ = 0
+    assert 1 <= loose.iterations < full.iterations
+    assert loose.residual == pytest.approx(float(true), rel=1e-6) and loose.residual <= 0.3
+    # a start at the solution needs no direction, as conjugate_gradient's
+    exact = torch.linalg.solve(h, v)
+    image = torch.einsum("hmd,d->hm", jac.j, exact)
+    done = gauss_newton_cg(jac.jvp, jac.vjp, w, eps, 5, 1e-6, x0=exact, image0=image)
+    assert done.iterations == 0 and torch.equal(done.x, exact) and done.residual <= 1e-6
+    ref = conjugate_gradient(lambda p: h @ p, v, 5, 1e-6, x0=exact)
+    assert ref.iterations == 0
+    # with one direction from a start the stop is not tested: the direction is taken
+    once = gauss_newton_cg(jac.jvp, jac.vjp, w, eps, 1, 1e-6, x0=exact, image0=image)
+    assert once.iterations == 1 and torch.allclose(once.x, exact, atol=1e-9)
+    zero = gauss_newton_cg(jac.jvp, jac.vjp, torch.zeros_like(w), eps, 3)
+    assert zero.iterations == 0 and zero.residual == 0.0 and not zero.x.any()
+
+
+def test_gauss_newton_cg_refuses_a_start_without_its_image():
+    jac = DenseJacobian()
+    w = torch.zeros(2, jac.m, dtype=torch.float64)
+    with pytest.raises(ValueError, match="together"):
+        gauss_newton_cg(jac.jvp, jac.vjp, w, 1e-2, 1, x0=torch.zeros(12, dtype=torch.float64))
+    with pytest.raises(ValueError, match="image0 must be"):
+        gauss_newton_cg(
+            jac.jvp,
+            jac.vjp,
+            w,
+            1e-2,
+            1,
+            x0=torch.zeros(12, dtype=torch.float64),
+            image0=torch.zeros(1, jac.m, dtype=torch.float64),
+        )
+
+
+def test_gauss_newton_recycler_gives_the_dense_galerkin_guess_from_images_alone():
+    jac, eps, k = DenseJacobian(seed=5, dim=20), 1e-2, 6
+    gen = torch.Generator().manual_seed(6)
+    recycler = GaussNewtonRecycler(size=k, damping=eps)
+    w = torch.randn(2, jac.m, generator=gen, dtype=torch.float64)
+    assert recycler.initial_guess(w) is None
+    basis = torch.randn(k + 2, 20, generator=gen, dtype=torch.float64)
+    for p in basis:
+        recycler.add(2.5 * p, 2.5 * torch.einsum("hmd,d->hm", jac.j, p))  # scale must not matter
+    assert len(recycler) == k  # the oldest two left
+    jac.calls.update(jvp=0, vjp=0)
+    x0, image0 = recycler.initial_guess(w)
+    assert jac.calls == {"jvp": 0, "vjp": 0}
+    h, v = jac.h(eps), jac.v(w)
+    p = basis[-k:].T  # (D, k): the H̄-norm-best point of the span, densely
+    ref = p @ torch.linalg.solve(p.T @ h @ p, p.T @ v)
+    assert torch.allclose(x0, ref, rtol=1e-8, atol=1e-10)
+    assert torch.allclose(image0, torch.einsum("hmd,d->hm", jac.j, ref), rtol=1e-8, atol=1e-10)
+    # the same guess as the parameter-space recycler given the pairs (p, H̄p)
+    krylov = KrylovRecycler(size=k)
+    for q in basis:
+        krylov.add(q, h @ q)
+    assert torch.allclose(krylov.initial_guess(v)[0], x0, rtol=1e-7, atol=1e-10)
+    with pytest.raises(ValueError, match="weights must be"):
+        recycler.initial_guess(w[:1])
+    with pytest.raises(ValueError, match="image must be"):
+        recycler.add(basis[0], w[:1])

@@ -325,9 +325,10 @@ def test_link_stop_by_tolerance_and_by_patience():
 @pytest.mark.parametrize("cg_iters", [1, 3])
 @pytest.mark.parametrize("other_heads", ["copies", "network"])
 def test_linear_link_values_from_the_cg_products_equal_a_jacobian_product(cg_iters, other_heads):
-    """With link_values = linear the sent Jx is combined from the Jp that CG's Gauss-Newton
-    products computed and the recycled span's stored images: it must equal J(θ − θ_old) by a
-    product of its own, round after round (recycled guesses, several CG directions)."""
+    """With link_values = linear the sent Jx is the image that the Gauss-Newton solve carries
+    (the recycled start's from the stored images, plus each direction's Jp): it must equal
+    J(θ − θ_old) by a product of its own, round after round (recycled guesses, several CG
+    directions)."""
     cfg = UpdateConfig(
         primal="gauss_newton",
         other_heads=other_heads,
