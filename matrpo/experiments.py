@@ -12,7 +12,8 @@ torch thread each), and writes
                             admm_residual,kl,acting_kl,update_s: every finished run's rows
                             (rewritten, atomically,
                             as each run finishes, so it can be committed at any time)
-    <out>/commands.txt      each session's exact command line, the machine and its wall time
+    <out>/commands.txt      each session's exact command line, the machine, the code (git
+                            commit) and its wall time
     <out>/learning_curves.png  mean and 95% confidence band per method (Student t over seeds)
     <out>/summary.txt       final returns per method and the gap MATRPO closes
     <out>/runs/<method>_seed<s>/  config.json, rows.jsonl (the rows so far) and each learner's
@@ -42,6 +43,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import importlib.metadata
 import io
 import logging
 import multiprocessing
@@ -49,6 +51,7 @@ import os
 import platform
 import shlex
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -574,6 +577,30 @@ def machine() -> str:
     )
 
 
+def code_version() -> str:
+    """The commit this code runs from, "<sha> with local changes" when tracked files outside
+    results/ differ from it, or the installed package's version outside a git checkout:
+    commands.txt records it per session, so that every result can be traced to its code."""
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-C", str(root), *args], capture_output=True, text=True, timeout=30, check=True
+        ).stdout.strip()
+
+    try:
+        if Path(git("rev-parse", "--show-toplevel")).resolve() != root:
+            raise subprocess.SubprocessError("not this package's checkout")
+        sha = git("rev-parse", "--short=12", "HEAD")
+        changed = git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!results")
+    except (OSError, subprocess.SubprocessError):
+        try:
+            return f"matrpo-bus {importlib.metadata.version('matrpo-bus')} (not a git checkout)"
+        except importlib.metadata.PackageNotFoundError:
+            return "unknown (not a git checkout, not installed)"
+    return f"{sha} with local changes" if changed else sha
+
+
 def sweep_rows(out: Path, manifest: dict[str, Any]) -> list[dict]:
     """The rows of every finished run of the sweep, in the manifest's order.
 
@@ -708,12 +735,13 @@ def run_sweep(
             lines = [command]
             if manifest["overrides"]:
                 lines.append("overrides: " + " ".join(manifest["overrides"]))
-            (out / "commands.txt").write_text("\n".join([*lines, f"machine: {machine()}", ""]))
+            lines += [f"machine: {machine()}", f"code: {code_version()}", ""]
+            (out / "commands.txt").write_text("\n".join(lines))
         else:
             for run in run_dirs:
                 run.check_config()
             with (out / "commands.txt").open("a") as f:
-                f.write(f"resumed: {command}\nmachine: {machine()}\n")
+                f.write(f"resumed: {command}\nmachine: {machine()}\ncode: {code_version()}\n")
         manifest["jobs"] = jobs
         sweep.save_manifest(out, manifest)
         write_returns(out, sweep_rows(out, manifest))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -79,8 +81,28 @@ def test_runner_writes_rows_equal_to_direct_runs_and_a_plot(tmp_path):
     random_rows = [r for r in rows if r["method"] == "random"]
     assert len(random_rows) == 4 and all(float(r["team_return"]) < 0 for r in random_rows)
     assert (tmp_path / "learning_curves.png").stat().st_size > 10_000
-    assert "matrpo-experiment" in (tmp_path / "commands.txt").read_text()
+    commands = (tmp_path / "commands.txt").read_text()
+    assert "matrpo-experiment" in commands
+    assert f"code: {expected_code_version()}" in commands
     assert "MATRPO closes" not in (tmp_path / "summary.txt").read_text()  # no centralized run
+
+
+def expected_code_version() -> str:
+    """The checkout's HEAD by git itself (with the suffix when tracked source differs), or the
+    installed version where the tests do not run from a git checkout."""
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return "matrpo-bus "
+    head = subprocess.run(
+        ["git", "-C", str(root), "log", "-1", "--format=%h", "--abbrev=12"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    diff = subprocess.run(
+        ["git", "-C", str(root), "diff", "HEAD", "--quiet", "--", ".", ":!results"], check=False
+    )
+    return head if diff.returncode == 0 else f"{head} with local changes"
 
 
 def test_final_returns_and_gap():
