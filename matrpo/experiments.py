@@ -280,7 +280,7 @@ def row(
     }
 
 
-def student_t_quantile(p: float, dof: int) -> float:
+def student_t_quantile(p: float, dof: float) -> float:
     """Two-sided Student t quantile (scipy), for confidence bands over few seeds."""
     from scipy import stats
 

@@ -11,10 +11,11 @@ on this machine (`runs/` is not committed).
 Per setting: the mean team return over seeds with its 95% Student-t band against environment
 steps, the random policy as a dashed line (one panel each); and a table of the final return
 (per seed the mean of the last 10% of iterations, then mean ± 95% half-width over seeds), the
-share of the random → centralized gap, and whether the MATRPO and independent intervals are
-separated. A run's label is its method, with its sweep's folder name when that is not
-`matrpo` or `baselines` (e.g. a paper-faithful MATRPO row). Below, every run: seeds,
-iterations, final return, wall time and the machine.
+share of the random → centralized gap, whether the MATRPO and independent intervals are
+separated, and MATRPO − centralized with its 95% Welch interval (the paper's claim: MATRPO
+is about as good as centralized TRPO). A run's label is its method, with its sweep's folder
+name when that is not `matrpo` or `baselines` (e.g. a paper-faithful MATRPO row). Below, every
+run: seeds, iterations, final return, wall time and the machine.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matrpo.experiments import confidence_band, plot_methods
+from matrpo.experiments import confidence_band, plot_methods, student_t_quantile
 
 HERE = Path(__file__).resolve().parent
 SETTINGS = {
@@ -113,6 +114,19 @@ def interval(values: Sequence[float]) -> tuple[float, float, int]:
     return float(mean[0]), (float(half[0]) if len(values) > 1 else math.nan), len(values)
 
 
+def welch_difference(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
+    """mean(a) − mean(b) and its 95% half-width (Welch: unequal variances, Welch–Satterthwaite
+    degrees of freedom); NaN half-width below two values on a side or with no spread."""
+    if len(a) < 2 or len(b) < 2:
+        return float(np.mean(a)) - float(np.mean(b)), math.nan
+    va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
+    if va + vb == 0:
+        return float(np.mean(a) - np.mean(b)), math.nan
+    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    half = student_t_quantile(0.975, dof) * math.sqrt(va + vb)
+    return float(np.mean(a) - np.mean(b)), float(half)
+
+
 def fmt(x: float, digits: int = 1) -> str:
     return "–" if math.isnan(x) else f"{x:.{digits}f}"
 
@@ -140,6 +154,16 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
             f"MATRPO vs independent: intervals {'separated' if apart else 'overlap'} "
             f"({fmt(mat[0])} ± {fmt(mat[1])} against {fmt(ind[0])} ± {fmt(ind[1])})."
         )
+    central = [p["final"] for p in done if p["label"] == "centralized"]
+    for lab in finals:
+        mine = [p["final"] for p in done if p["label"] == lab]
+        if not lab.startswith("matrpo") or len(mine) < 2 or len(central) < 2:
+            continue
+        diff, half = welch_difference(mine, central)
+        verdict = (
+            "not below centralized within the interval" if diff + half >= 0 else "below centralized"
+        )
+        lines += ["", f"{lab} − centralized: {diff:+.1f} ± {fmt(half)} (Welch 95%): {verdict}."]
     return lines
 
 

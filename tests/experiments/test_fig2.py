@@ -79,6 +79,8 @@ def test_final_returns_gap_and_separation_from_the_sweeps(tmp_path):
     table = "\n".join(fig2.setting_table(planned))
     assert "| matrpo | 2 / 3 | -11.0 ± 12.7 | 89% |" in table  # t(0.975, 1) · 1 = 12.7
     assert "intervals separated" in table
+    # Welch: var(−10, −12)/2 = 1 against centralized's 0, so 1 degree of freedom: t · 1 = 12.7
+    assert "matrpo − centralized: -11.0 ± 12.7 (Welch 95%): not below centralized" in table
     assert {r["label"] for r in rows} == {"random", "centralized", "independent", "matrpo"}
 
 
@@ -106,3 +108,18 @@ def test_an_unfinished_random_run_gives_way_to_a_finished_one_of_another_sweep(t
     (random_run,) = planned
     assert random_run["sweep"] == "b" and random_run["final"] == 3.0
     assert len(rows) == 10
+
+
+def test_welch_difference_against_the_textbook_formula():
+    fig2 = load_fig2()
+    a, b = [1.0, 2.0, 4.0, 7.0], [0.0, 0.5, 0.2]
+    diff, half = fig2.welch_difference(a, b)
+    # independent: s²/n per side, Welch–Satterthwaite ν, scipy's t quantile
+    from scipy import stats
+
+    sa = sum((x - 3.5) ** 2 for x in a) / 3 / 4
+    sb = sum((x - 0.7 / 3) ** 2 for x in b) / 2 / 3
+    nu = (sa + sb) ** 2 / (sa**2 / 3 + sb**2 / 2)
+    assert diff == pytest.approx(3.5 - 0.7 / 3)
+    assert half == pytest.approx(stats.t.ppf(0.975, nu) * math.sqrt(sa + sb))
+    assert math.isnan(fig2.welch_difference([1.0], b)[1])
