@@ -3,7 +3,9 @@ final KL line search and the link stopping rule, against dense references on tin
 
 from __future__ import annotations
 
+import gc
 import math
+import weakref
 
 import pytest
 import torch
@@ -353,3 +355,34 @@ def test_linear_link_values_from_the_cg_products_equal_a_jacobian_product(cg_ite
         for edge in ((0, 1), (0, 2)):
             learner.complete(edge, -0.8 * sent[edge])
     assert tracked >= 5  # the images were used (the first step may start from nothing)
+
+
+@pytest.mark.parametrize("primal", ["gauss_newton", "fisher", "exact"])
+@pytest.mark.parametrize("closed_form", [True, False])
+def test_a_finished_learner_is_freed_without_the_cycle_collector(primal, closed_form):
+    """Every policy iteration builds new learners holding the iteration's per-layer scores
+    (|heads|·M·widths floats). A reference cycle through the learner (e.g. a product closure
+    holding a bound method of it) would leave each iteration's tensors to the cycle collector,
+    which runs on object counts, not bytes: a training worker grew from 0.6 to 2.2 GB over 30
+    paper-size iterations that way. Reference counting alone must free a learner."""
+    cfg = UpdateConfig(primal=primal, closed_form_jacobians=closed_form, cg_recycle=4)
+
+    def used_learner() -> MatrpoLearner:
+        learner = learner_with_state(cfg, seed=6)
+        for _ in range(2):
+            sent = learner.step([(0, 1), (0, 2)])
+            for edge in ((0, 1), (0, 2)):
+                learner.complete(edge, -0.5 * sent[edge])
+        learner.finalize()
+        return learner
+
+    # a first learner: torch.func imports a module lazily on its first use, and the frames
+    # of that one-time import hold the caller's locals until the collector runs
+    used_learner()
+    gc.collect()
+    gc.disable()
+    try:
+        alive = weakref.ref(used_learner())
+        assert alive() is None
+    finally:
+        gc.enable()
