@@ -14,6 +14,7 @@ Three roles share the class:
 from __future__ import annotations
 
 import logging
+import math
 import pickle
 import random
 import time
@@ -338,7 +339,8 @@ class Agent:
         if hist:
             self.stats["admm/residual_first"] = hist[0].residual
             self.stats["admm/residual_last"] = hist[-1].residual
-            self.stats["cg/residual"] = hist[-1].cg_residual
+            if math.isfinite(hist[-1].cg_residual):  # unknown after a capped Gauss-Newton solve
+                self.stats["cg/residual"] = hist[-1].cg_residual
             self.stats["cg/iterations"] = float(np.mean([h.cg_iterations for h in hist]))
             self.stats["admm/guard_fraction"] = float(np.mean([h.guard_fraction for h in hist]))
             self.stats["admm/on_boundary"] = float(np.mean([h.on_boundary for h in hist]))

@@ -75,13 +75,16 @@ def test_multiprocess_run_equals_inprocess_run(tmp_path, kind, chunks):
             "admm/activations",
             "admm/residual_first",
             "admm/residual_last",
-            "cg/residual",
+            "cg/iterations",
             "critic/loss",
             "time/rollout_s",
             "time/update_s",
         ):
             assert key in metrics[-1], key
         assert metrics[-1]["trpo/kl"] > 0 and metrics[-1]["admm/activations"] > 0
+        # strict JSON: no NaN (a capped Gauss-Newton solve's residual is left out, not NaN)
+        for line in (run_dir / f"agent_{q}" / "metrics.jsonl").open():
+            json.loads(line, parse_constant=lambda c: pytest.fail(f"{c} in metrics.jsonl"))
     assert (run_dir / "learning_curve.png").stat().st_size > 0
     assert processes_mentioning(str(run_dir)) == []
 
