@@ -30,9 +30,11 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import itertools
 import json
 import os
 import re
+import statistics
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -287,12 +289,13 @@ def lock_holder(path: Path) -> str | None:
 def status(out: Path) -> str:
     """What `matrpo-experiment --status DIR` prints: runs done, running and unfinished, the
     iterations left and the time they will take at the seconds per iteration each method
-    has measured so far. Reads files only; starts nothing."""
+    has measured so far (the median of its iterations' wall-time steps, so that a paused or
+    suspended session does not count as training time). Reads files only; starts nothing."""
     out = Path(out)
     manifest = load_manifest(out)
     entries = manifest["runs"]
     table, left, measured = [], {}, {}
-    per_method: dict[str, list[float]] = {}
+    per_method: dict[str, list[float]] = {}  # every iteration's seconds, per method
     counts = {"done": 0, "running": 0, "unfinished": 0, "not started": 0, "failed": 0}
     for entry in entries:
         run = RunDir(out / RUNS / entry["name"], run_config(entry), entry["method"])
@@ -308,17 +311,15 @@ def status(out: Path) -> str:
         else:
             state = "unfinished" if rows else "not started"
         counts[state] += 1
-        seconds = float(rows[-1]["wall_s"]) if rows else None
-        sums = per_method.setdefault(entry["method"], [0.0, 0])
-        if rows:
-            sums[0] += seconds
-            sums[1] += len(rows)
+        walls = [0.0, *(float(r["wall_s"]) for r in rows)]
+        steps = [b - a for a, b in itertools.pairwise(walls)]
+        per_method.setdefault(entry["method"], []).extend(steps)
         left[entry["name"]] = (entry["method"], total - done)
-        per_iter = f"{seconds / len(rows):9.2f}" if rows else f"{'–':>9s}"
+        per_iter = f"{statistics.median(steps):9.2f}" if steps else f"{'–':>9s}"
         table.append(f"  {entry['name']:24s} {state:12s} {done:>6d}/{total:<6d} {per_iter}")
-    for method, (seconds, n) in per_method.items():
-        if n:
-            measured[method] = seconds / n
+    for method, steps in per_method.items():
+        if steps:
+            measured[method] = statistics.median(steps)
     holder = lock_holder(out / RUNS / SWEEP_LOCK)
     lines = [f"sweep {out}: {manifest['command']}"]
     if manifest.get("overrides"):

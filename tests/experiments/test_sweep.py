@@ -367,6 +367,22 @@ def test_status_estimates_the_hours_left_from_each_method_s_seconds_per_iteratio
     assert "matrpo-experiment --resume" in text
 
 
+def test_status_does_not_count_a_paused_session_as_training_time(tmp_path):
+    cfg = dataclasses.replace(tiny("matrpo"), iterations=10)
+    manifest = sweep.new_manifest("matrpo-experiment ...", [], [("matrpo", cfg)], "here")
+    sweep.save_manifest(tmp_path, manifest)
+    run = sweep.RunDir(tmp_path / "runs" / "matrpo_seed0", cfg, "matrpo")
+    run.path.mkdir(parents=True)
+    # 10 s per iteration, but the process was suspended for 600 s during iteration 2
+    walls = [10.0, 20.0, 620.0, 630.0, 640.0]
+    rows = [{"iteration": k, "wall_s": w} for k, w in enumerate(walls)]
+    run.rows_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    text = sweep.status(tmp_path)
+    assert "     10.00" in text  # the run's s/iter: the median step, not 640 / 5 = 128
+    # 5 iterations left at 10 s, not at 128 s
+    assert "estimated time left: 0.01 h of run time" in text
+
+
 def test_a_sweep_entry_written_before_a_field_existed_is_named_on_resume(caplog, monkeypatch):
     from run_contract import config as config_module
 
