@@ -211,11 +211,12 @@ class GaussNewtonSolve:
     image: Tensor
     """(H, M) J x, the log-ratio change of the step x (eq. 17), without a product of its own."""
     iterations: int
-    """CG directions taken (one JVP each; each but the last one VJP as well)."""
+    """CG directions taken (one JVP each, and one VJP each where another direction or the
+    `tol` test followed)."""
     residual: float
-    """‖V − H̄x‖ / ‖V‖ at exit when the solve computed it (it stopped on `tol`, or V = 0);
-    NaN when it stopped at `iters`: the last direction skips the product H̄p that the exit
-    residual would cost."""
+    """‖V − H̄x‖ / ‖V‖ at exit when the solve computed it (it stopped on `tol`, the start was
+    exact, or V = 0); NaN when it stopped at `iters` without knowing ‖V‖ or the exit residual:
+    the last direction skips the product H̄p that the exit residual would cost."""
 
 
 def gauss_newton_cg(
@@ -272,15 +273,21 @@ def gauss_newton_cg(
         return GaussNewtonSolve(torch.zeros_like(r), torch.zeros_like(w), 0, 0.0)
     threshold = -1.0 if v_norm is None else (tol * v_norm) ** 2
     rr = torch.dot(r, r)
-    if rr.item() <= threshold:
-        return GaussNewtonSolve(x, image, 0, rr.sqrt().item() / v_norm)
+    if rr.item() == 0.0:  # the start solves the system exactly: no direction to take
+        return GaussNewtonSolve(x, image, 0, 0.0)
+    if rr.item() <= threshold or iters == 0:
+        residual = float("nan") if v_norm is None else rr.sqrt().item() / v_norm
+        return GaussNewtonSolve(x, image, 0, residual)
     p = r
     done = 0
     while done < iters:
         jp = jvp(p)
         if record is not None:
             record(p, jp)
-        alpha = rr / (torch.dot(jp.reshape(-1), jp.reshape(-1)) / m + damping * torch.dot(p, p))
+        php = torch.dot(jp.reshape(-1), jp.reshape(-1)) / m + damping * torch.dot(p, p)
+        if php.item() <= 0.0:  # p in the null space of an undamped H̄: no step along it
+            break
+        alpha = rr / php
         x = x + alpha * p
         image = image + alpha * jp
         done += 1

@@ -79,7 +79,8 @@ class UpdateConfig:
     run; `cg.GaussNewtonRecycler`, `cg.KrylovRecycler`); 0 = off."""
     link_values: str = "linear"
     """'linear': r = Jx, the paper's model of the log-ratio (eqs. 17/19), from the
-    'gauss_newton' solve's own products (no product of its own; other primal steps: one JVP);
+    'gauss_newton' solve's own products (no product of its own; with `guard`, or another
+    primal step: one JVP);
     'exact': the exact log-ratio at the new θ (one forward pass per step). Measured
     (results/admm_variants, 5 seeds): −184.7 ± 15.0 linear against −185.3 ± 15.8 exact, both
     with one CG iteration."""

@@ -241,6 +241,26 @@ def test_gauss_newton_cg_converges_to_the_dense_solution_and_reports_the_residua
     assert zero.iterations == 0 and zero.residual == 0.0 and not zero.x.any()
 
 
+def test_gauss_newton_cg_from_an_exact_start_or_a_null_direction_takes_no_nan_step():
+    """r₀ = 0 from a start (e.g. a zero solution and zero weights) must return the start, not
+    0/0; an undamped H̄ with a direction in its null space must stop, not divide by zero."""
+    jac = DenseJacobian(seed=7)
+    zero_w, zero_x = (
+        torch.zeros(2, jac.m, dtype=torch.float64),
+        torch.zeros(12, dtype=torch.float64),
+    )
+    for iters in (0, 1, 3):
+        out = gauss_newton_cg(
+            jac.jvp, jac.vjp, zero_w, 1e-2, iters, x0=zero_x, image0=torch.zeros_like(zero_w)
+        )
+        assert out.iterations == 0 and not out.x.isnan().any() and not out.x.any(), iters
+        assert out.residual == 0.0 and not out.image.any()
+    # without damping, a direction whose image vanishes (rounding can make one) has p·H̄p = 0
+    w = torch.randn(2, jac.m, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    out = gauss_newton_cg(lambda p: torch.zeros_like(w), jac.vjp, w, 0.0, 3)
+    assert out.iterations == 0 and not out.x.any() and not out.image.any()
+
+
 def test_gauss_newton_cg_refuses_a_start_without_its_image():
     jac = DenseJacobian()
     w = torch.zeros(2, jac.m, dtype=torch.float64)

@@ -386,3 +386,21 @@ def test_a_finished_learner_is_freed_without_the_cycle_collector(primal, closed_
         assert alive() is None
     finally:
         gc.enable()
+
+
+@pytest.mark.parametrize("other_heads", ["copies", "network"])
+@pytest.mark.parametrize("cg_recycle", [0, 40])
+def test_zero_advantages_leave_theta_at_theta_old_without_nan(other_heads, cg_recycle):
+    """All-zero advantages and duals make V = 0 in every round: the step must be zero, and
+    the second round's warm start (the zero solution) must not divide 0 by 0."""
+    cfg = UpdateConfig(other_heads=other_heads, cg_recycle=cg_recycle)
+    policy, theta, obs, actions = tiny_problem(3, n_samples=20)
+    adv = torch.zeros(obs.shape[0])
+    learner = MatrpoLearner(0, policy, theta, obs, actions, adv, [(0, 1), (0, 2)], cfg)
+    for _ in range(3):
+        sent = learner.step([(0, 1), (0, 2)])
+        for edge, r in sent.items():
+            assert torch.isfinite(r).all() and not r.any(), edge
+            learner.complete(edge, torch.zeros_like(r))
+        assert torch.equal(learner.theta, learner.theta_old)
+    assert torch.equal(learner.finalize(), learner.theta_old)
