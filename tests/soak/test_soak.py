@@ -22,9 +22,11 @@ What is asserted, and why it is honest:
 - no process is left behind after either part;
 - memory: every process stays below 1.5 GB, and the resumed part (which runs more iterations
   than the first) shows no steady growth: each process's peak in the resumed part is at most
-  1.25 x its peak in the first part + 50 MB, and the resident set of each process but the
-  launcher during the last 5 resumed iterations is at most 20 MB above its maximum during
-  resumed iterations 3-8 (after start-up; ~25 iterations apart, so about 1 MB per iteration).
+  1.25 x its peak in the first part + 50 MB (the launcher: its resident set while iterations
+  run, as only the completed part plots the learning curve), and the resident set of each
+  process but the launcher during the last 5 resumed iterations is at most 20 MB above its
+  maximum during resumed iterations 3-8 (after start-up; ~25 iterations apart, so about 1 MB
+  per iteration).
 
 Not sent: a well-formed LinkMsg of the activation in progress on agent_1's own link key, which
 the receivers would accept (a documented limit: authorisation is per key, not per content).
@@ -156,6 +158,13 @@ def check_growth(first: dict[str, Peak], resumed: dict[str, Peak]) -> None:
     processes' code; and within it, the late iterations use no more than the early ones."""
     for name in PROCESSES:
         a, b = first[name].hwm_kb / 1024, resumed[name].hwm_kb / 1024
+        if name == "launcher":
+            # only a completed run plots (matplotlib, scipy: about 90 MB) after its last
+            # iteration, and the first part is stopped by the kill: compare the resumed part's
+            # resident set while iterations were still running
+            series = resumed[name].rss_series
+            last = max(d for _, _, d in series)
+            b = max(kb for _, kb, d in series if d < last) / 1024
         assert b <= 1.25 * a + 50, f"{name}: peak {a:.0f} MB, then {b:.0f} MB after resume"
     for name in PROCESSES[1:]:  # the launcher plots (imports matplotlib) after the last one
         early, late = early_late_mb(resumed[name].rss_series)
