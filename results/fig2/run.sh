@@ -2,16 +2,26 @@
 # The paper's Fig. 2 at the paper's budget (Table I: 500 iterations x 10k steps, 5 seeds):
 # navigation N = 3 and 6, treasure collection N = 8 (6 + 2) and N = 12 (9 + 3), in the order
 # of issue 15. Per setting one sweep of the baselines (random, centralized and independent
-# TRPO) and one of MATRPO with the defaults; last, the paper-faithful MATRPO (the first ADMM
+# TRPO) and one of MATRPO with the defaults; then the paper-faithful MATRPO (the first ADMM
 # step) as a second row. Table I's delta/N, K and beta come from matrpo-experiment's defaults.
 # Each sweep resumes where a session stopped it (matrpo-experiment --resume): rerun this file.
-# JOBS runs at a time (default 2, one torch thread each). Regenerate the figure and tables
-# with .venv/bin/python results/fig2/fig2.py at any time.
+# Stop it with SIGTERM or SIGINT to its process group (kill -TERM -PGID): every run keeps its
+# last finished iteration.
+#
+# LANES=2 (the default) runs two lanes side by side, one run at a time each (one torch thread
+# per run): the baselines and then the paper-faithful rows in one, MATRPO in the other, each
+# in the settings' order. A sweep of 5 runs at two at a time leaves a core idle while its last
+# run finishes alone (up to an hour for MATRPO); two lanes keep both cores busy until one lane
+# is done. LANES=1 runs the sweeps in turn, setting by setting, with JOBS runs at a time.
+# FIG2_OUT and FIG2_BUDGET replace the output folder and the budget, to try the script small.
+# Regenerate the figure and tables with .venv/bin/python results/fig2/fig2.py at any time.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-OUT=results/fig2
+OUT=${FIG2_OUT:-results/fig2}
+BUDGET=${FIG2_BUDGET:-"--seeds 0 1 2 3 4 --iterations 500 --episodes 100 --steps 100"}
+LANES=${LANES:-2}
 JOBS=${JOBS:-2}
-BUDGET="--seeds 0 1 2 3 4 --iterations 500 --episodes 100 --steps 100"
+[ "$LANES" = 1 ] || JOBS=1
 sweep() {  # sweep DIR ARGS...: start it, or resume it if a session already started it
     local dir=$OUT/$1; shift
     if [ -f "$dir/manifest.json" ]; then .venv/bin/matrpo-experiment --resume "$dir" --jobs "$JOBS"
@@ -21,17 +31,29 @@ NAV3="--task navigation --agents 3"
 NAV6="--task navigation --agents 6"
 TR8="--task treasure --hunters 6 --banks 2"
 TR12="--task treasure --hunters 9 --banks 3"
-sweep nav3/baselines --methods centralized independent $NAV3
-sweep nav3/matrpo --methods matrpo $NAV3
-sweep nav6/baselines --methods centralized independent $NAV6
-sweep nav6/matrpo --methods matrpo $NAV6
-sweep treasure8/baselines --methods centralized independent $TR8
-sweep treasure8/matrpo --methods matrpo $TR8
-sweep treasure12/baselines --methods centralized independent $TR12
-sweep treasure12/matrpo --methods matrpo $TR12
 # the first ADMM step spelled out (results/admm_variants' "today")
 PAPER="--set schedule=cyclic --set update.primal=fisher --set update.other_heads=network --set update.guard=true --set update.final_line_search=false --set update.cg_recycle=0 --set update.primal_cg_iters=10 --set update.link_values=exact --set update.admm_tol=0 --set update.admm_patience=0 --set update.guard_keeps_previous=true"
-sweep nav3/matrpo_paper --methods matrpo $NAV3 $PAPER
-sweep nav6/matrpo_paper --methods matrpo $NAV6 $PAPER
-sweep treasure8/matrpo_paper --methods matrpo $TR8 $PAPER
-sweep treasure12/matrpo_paper --methods matrpo $TR12 $PAPER
+baselines() { sweep "$1/baselines" --methods centralized independent $2; }
+matrpo() { sweep "$1/matrpo" --methods matrpo $2; }
+paper_rows() {
+    sweep nav3/matrpo_paper --methods matrpo $NAV3 $PAPER
+    sweep nav6/matrpo_paper --methods matrpo $NAV6 $PAPER
+    sweep treasure8/matrpo_paper --methods matrpo $TR8 $PAPER
+    sweep treasure12/matrpo_paper --methods matrpo $TR12 $PAPER
+}
+if [ "$LANES" = 1 ]; then
+    baselines nav3 "$NAV3"; matrpo nav3 "$NAV3"
+    baselines nav6 "$NAV6"; matrpo nav6 "$NAV6"
+    baselines treasure8 "$TR8"; matrpo treasure8 "$TR8"
+    baselines treasure12 "$TR12"; matrpo treasure12 "$TR12"
+    paper_rows
+else
+    (baselines nav3 "$NAV3"; baselines nav6 "$NAV6"; baselines treasure8 "$TR8"
+     baselines treasure12 "$TR12"; paper_rows) & first=$!
+    (matrpo nav3 "$NAV3"; matrpo nav6 "$NAV6"; matrpo treasure8 "$TR8"
+     matrpo treasure12 "$TR12") & second=$!
+    status=0
+    wait "$first" || status=$?
+    wait "$second" || status=$?
+    exit "$status"
+fi
