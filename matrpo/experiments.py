@@ -493,8 +493,10 @@ def build_parser(only_given: bool = False) -> argparse.ArgumentParser:
     add(
         "--status",
         type=Path,
+        nargs="+",
         metavar="DIR",
-        help="print the progress of the sweep in DIR and exit, starting nothing (default: off)",
+        help="print the progress of the sweep in each DIR (e.g. results/fig2/*/*) and exit, "
+        "starting nothing (default: off)",
     )
     add("--log-level", default="WARNING", help="python log level")
     return p
@@ -671,7 +673,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"--status DIR takes no other arguments; given: {_flags(given - STATUS_KEEPS)}"
             )
         try:
-            sys.stdout.write(sweep.status(args.status))
+            sys.stdout.write("\n".join(sweep.status(out) for out in args.status))
         except SweepError as err:
             parser.exit(ExitCode.FAILURE, f"matrpo-experiment: {err}\n")
         return ExitCode.OK

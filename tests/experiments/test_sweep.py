@@ -383,6 +383,19 @@ def test_status_does_not_count_a_paused_session_as_training_time(tmp_path):
     assert "estimated time left: 0.01 h of run time" in text
 
 
+def test_status_of_several_sweeps_prints_each(tmp_path, capsys):
+    cfg = dataclasses.replace(tiny("matrpo"), iterations=10)
+    for name in ("a", "b"):
+        manifest = sweep.new_manifest(f"matrpo-experiment {name}", [], [("matrpo", cfg)], "here")
+        sweep.save_manifest(tmp_path / name, manifest)
+    capsys.readouterr()
+    assert main(["--status", str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    text = capsys.readouterr().out
+    assert f"sweep {tmp_path / 'a'}: matrpo-experiment a" in text
+    assert f"sweep {tmp_path / 'b'}: matrpo-experiment b" in text
+    assert text.count("iterations left: 10") == 2
+
+
 def test_a_sweep_entry_written_before_a_field_existed_is_named_on_resume(caplog, monkeypatch):
     from run_contract import config as config_module
 
