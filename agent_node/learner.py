@@ -252,6 +252,7 @@ class MatrpoLearner:
         )
         if recycler is not None:
             recycler.add(solve.x, solve.hx)
+        self.solution = solve.x
         return solve
 
     def _gauss_newton_solve(self, w: Tensor) -> GaussNewtonSolve:
@@ -277,31 +278,29 @@ class MatrpoLearner:
         )
         if recycler is not None:
             recycler.add(solve.x, solve.image)
-        self._solution_image = solve.image
+        self.solution, self._solution_image = solve.x, solve.image
         return solve
 
     def _primal(self, w: Tensor) -> tuple[Tensor, Tensor, CGResult | GaussNewtonSolve, bool, int]:
         """The primal step (x (D,), copies u (N, M), the last CG solve, on_boundary, solves)."""
-        cfg = self.cfg
-        penalty = len(self.links) * cfg.beta
+        cfg, n_links = self.cfg, len(self.links)
+        penalty = n_links * cfg.beta
         if self.copies:
             w_net = w * self._net_mask
             # the copies' part of (18), outside the trust region: minimised by wⁿ/c
             u = w * (1.0 - self._net_mask) / penalty
         else:
             w_net, u = w, self.u  # no copies: u stays zero
-        n_links = len(self.links)
         if cfg.primal == "gauss_newton":
             solve = self._gauss_newton_solve(w_net)
             # Vᵀs = (1/M) Σₙ wⁿ·Jⁿs, from the solve's image
             vs = float((w_net[list(self._jac.heads)] * solve.image).sum()) / self._jac.n_samples
             step = admm_primal_step(vs, solve.x, n_links, cfg.beta, cfg.max_kl)
-            self.solution, self._step_image = solve.x, solve.image / step.scale
+            self._step_image = solve.image / step.scale
             return step.x, u, solve, step.on_boundary, 1
         v = self._net_transpose(w_net)
         if cfg.primal == "fisher":
             solve = self._fisher_solve(v)
-            self.solution = solve.x
             step = admm_primal_step(
                 float(torch.dot(v, solve.x)), solve.x, n_links, cfg.beta, cfg.max_kl
             )
