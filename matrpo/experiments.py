@@ -747,6 +747,9 @@ def run_sweep(
         manifest["jobs"] = jobs
         sweep.save_manifest(out, manifest)
         write_returns(out, sweep_rows(out, manifest))
+        for entry, run in zip(entries, run_dirs, strict=True):
+            if entry["status"] == DONE:  # runs finished before the sweep kept policies
+                keep_final_policies(out, run)
         pending = [i for i, e in enumerate(entries) if e["status"] != DONE]
         start, code = time.perf_counter(), ExitCode.OK
         restore = (
@@ -801,6 +804,7 @@ def train_pending(
             else:
                 entry.pop("error", None)
                 entry.update(status=DONE, final_team_return=rows[-1]["team_return"])
+                keep_final_policies(out, run_dirs[index])
                 log.warning(
                     "done: %s seed %d, final team return %.2f",
                     entry["method"],
@@ -819,6 +823,22 @@ def train_pending(
         log.error("%d run(s) failed: %s; rerun them with --resume %s", len(failed), failed, out)
         return ExitCode.FAILURE
     return ExitCode.OK
+
+
+def keep_final_policies(out: Path, run: RunDir) -> None:
+    """Write the finished run's policies to `<out>/policies/` (`matrpo.policies`) unless they
+    are there, or it has none (the random policy), or its folder is not on this machine (a
+    clone of a committed sweep). A failure is logged, not raised: the run's rows are its
+    result, and are kept either way."""
+    from matrpo.policies import export_final_policies, policy_file
+
+    path = policy_file(out, run.path.name)
+    if run.method == RANDOM or path.exists() or not run.path.is_dir():
+        return
+    try:
+        export_final_policies(run, path)
+    except SweepError as err:
+        log.warning("the final policies of %s are not kept: %s", run.path.name, err)
 
 
 def finish(out: Path, manifest: dict[str, Any]) -> None:

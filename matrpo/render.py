@@ -2,8 +2,10 @@
 
 `matrpo-render runs/demo --out runs/demo/team.gif` loads `<run-dir>/config.json` and every
 learner's checkpoint (`agent_<q>/checkpoint.pt`, or `central/checkpoint.pt` for the centralized
-baseline), plays `--episodes` fresh episodes of the run's task with the trained policies, and
-writes the frames of each as one GIF. Every agent acts on its own observation only, exactly as
+baseline), or a sweep's policy file of a finished run (`matrpo-render
+results/fig2/nav6/matrpo/policies/matrpo_seed0.pt`, see `matrpo.policies`), plays `--episodes`
+fresh episodes of the run's task with the trained policies, and writes the frames of each as
+one GIF. Every agent acts on its own observation only, exactly as
 in training; `--greedy` takes each head's most likely action instead of sampling.
 """
 
@@ -23,6 +25,7 @@ from agent_node.agent import Agent, CheckpointError, load_checkpoint
 from agent_node.policy import head_logits
 from agent_node.steps import learner_input, make_learners
 from env_server import BatchedEnv, save_gif
+from matrpo.policies import load_final_policies
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import RunConfig
 from run_contract.rundir import LATEST
@@ -52,7 +55,11 @@ def checkpoint_path(run_dir: Path, cfg: RunConfig, q: int) -> Path:
 
 
 def load_team(run_dir: Path) -> tuple[RunConfig, list[Agent]]:
-    """The run's config and its learners with their trained parameters loaded."""
+    """The run's config and its learners with their trained parameters loaded; `run_dir` is a
+    run directory, or a sweep's policy file (`<sweep>/policies/<run>.pt`, `matrpo.policies`)."""
+    if run_dir.is_file():
+        cfg, _, agents = load_final_policies(run_dir)
+        return cfg, agents
     config_file = run_dir / "config.json"
     if not config_file.exists():
         raise FileNotFoundError(f"{config_file} not found: is {run_dir} a run directory?")
@@ -141,8 +148,17 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, RenderCo
         formatter_class=DefaultsHelpFormatter,
     )
     d = RenderConfig()
-    p.add_argument("run_dir", type=Path, help="a run directory (config.json + checkpoints)")
-    p.add_argument("--out", type=Path, default=None, help="GIF path (default: <run-dir>/team.gif)")
+    p.add_argument(
+        "run_dir",
+        type=Path,
+        help="a run directory (config.json + checkpoints), or a sweep's policies/<run>.pt",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="GIF path (default: <run-dir>/team.gif; for a policy file <run>.gif beside it)",
+    )
     p.add_argument("--episodes", type=int, default=d.episodes, help="episodes to play")
     p.add_argument(
         "--steps",
@@ -173,7 +189,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     log.info("render config: %s", render)
     frames, returns = play(cfg, agents, render)
-    out = save_gif(frames, args.out or args.run_dir / "team.gif", fps=render.fps)
+    default = (
+        args.run_dir.with_suffix(".gif") if args.run_dir.is_file() else args.run_dir / "team.gif"
+    )
+    out = save_gif(frames, args.out or default, fps=render.fps)
     log.info(
         "wrote %s: %d frames, team return per episode %s",
         out,

@@ -7,6 +7,7 @@ Layout::
                                   seed, iterations, its RunConfig) and its status; atomic writes
     <out>/returns.csv             the rows of every finished run, in the manifest's order
                                   (rewritten atomically each time a run finishes)
+    <out>/policies/<name>.pt      a finished run's final policies (`matrpo.policies`)
     <out>/commands.txt            each session's command, the machine, the session's wall time
     <out>/summary.txt, learning_curves.png   once every run is done
     <out>/runs/sweep.lock         held (flock) by the matrpo-experiment process running the sweep

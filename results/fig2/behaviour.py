@@ -1,0 +1,160 @@
+"""What the trained teams of Fig. 2 do: their team return split into its terms, per run.
+
+    .venv/bin/python results/fig2/behaviour.py     # writes behaviour.md here
+
+Plays every finished run's final policies (`<setting>/<sweep>/policies/<run>.pt`, kept by the
+sweep when the run finished, `matrpo.policies`) and the uniform-random policy on the same
+`EPISODES` fresh episodes of the setting's task (the resets of `EVAL_SEED`, none seen in
+training), each agent acting on its own observation and sampling its action, as in training.
+
+Navigation (the paper's reward, `env_server.navigation`): the team return of an episode is
+the coverage term (agent 0's reward −Σ_l min_j |p_j − p_l| summed over the steps) plus the
+collision term (−1 per agent per other agent it touches, every agent, every step). Reported
+with them: how many agents are more than `AWAY` from the centre at the episode's end. The
+landmarks and the agents' starts are uniform in [−1, 1]², so such an agent has left the part
+of the world where the landmarks are (random agents drift to 1.8 from the centre on average).
+Treasure collection is not measured yet.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from env_server import BatchedEnv
+from matrpo.experiments import confidence_band
+from matrpo.policies import POLICIES, load_final_policies
+from matrpo.render import team_actions
+from run_contract.config import RunConfig
+
+HERE = Path(__file__).resolve().parent
+SETTINGS = ("nav3", "nav6", "treasure8", "treasure12")
+EPISODES = 100
+"""episodes played per run, all at once (B copies of the world)."""
+EVAL_SEED = 20_261_220
+"""seed of the played episodes' resets and of the agents' action sampling."""
+AWAY = 5.0
+"""distance from the centre beyond which an agent has left: the landmarks and the starts lie
+in [-1, 1]², and random agents end 1.8 from the centre on average."""
+METHODS = ("centralized", "matrpo", "independent", "random")
+
+
+def navigation_terms(env: BatchedEnv, act: object, steps: int) -> dict[str, float]:
+    """Play `steps` steps of every copy of `env` with `act(obs, first) -> (B, N) actions`;
+    the means over copies of the team return, its coverage and collision terms (they add up
+    to it) and the number of agents farther than `AWAY` from the centre at the end."""
+    obs = env.reset(seed=EVAL_SEED)
+    team = coverage = 0.0
+    for t in range(steps):
+        res = env.step(act(obs, np.full(env.n_envs, t == 0)))
+        world = env.snapshot()
+        pos, landmarks = world["agent_pos"], world["landmark_pos"]  # (B, N, 2), (B, L, 2)
+        nearest = np.linalg.norm(pos[:, :, None] - landmarks[:, None], axis=-1).min(axis=1)
+        coverage -= float(nearest.sum(axis=1).mean())
+        team += float(res.rewards.sum(axis=1).mean())
+        obs = res.obs
+    away = float((np.linalg.norm(pos, axis=-1) > AWAY).sum(axis=1).mean())
+    return {"team": team, "coverage": coverage, "collisions": team - coverage, "away": away}
+
+
+def open_episodes(cfg: RunConfig) -> BatchedEnv:
+    """`EPISODES` copies of the run's task, one step longer than the played episodes: a copy
+    is reset as soon as its episode ends, and the last step's world must still be this one."""
+    kwargs = {**cfg.env_kwargs(), "max_cycles": cfg.steps + 1}
+    return BatchedEnv(cfg.task, EPISODES, EVAL_SEED, backend=cfg.env_backend, **kwargs)
+
+
+def play_policy_file(path: Path) -> tuple[str, int, dict[str, float]]:
+    """(method, seed, navigation_terms) of the finished run kept in policy file `path`."""
+    cfg, method, agents = load_final_policies(path)
+    for agent in agents:
+        agent.act_gen.manual_seed(EVAL_SEED)
+    env = open_episodes(cfg)
+    try:
+        terms = navigation_terms(
+            env, lambda obs, first: team_actions(cfg, agents, obs, False, first), cfg.steps
+        )
+    finally:
+        env.close()
+    return method, cfg.seed, terms
+
+
+def play_random(path: Path) -> dict[str, float]:
+    """navigation_terms of the uniform-random policy on the task of policy file `path`."""
+    cfg, _, _ = load_final_policies(path)
+    env = open_episodes(cfg)
+    rng = np.random.default_rng(EVAL_SEED)
+    counts = np.array(env.n_actions)
+    try:
+        return navigation_terms(
+            env,
+            lambda obs, first: rng.integers(0, counts, size=(env.n_envs, env.n_agents)),
+            cfg.steps,
+        )
+    finally:
+        env.close()
+
+
+def mean_pm(values: Sequence[float], digits: int = 1) -> str:
+    """'mean ± 95% half-width' over seeds ('mean' alone for one value)."""
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    mean, half = confidence_band(np.array(values)[:, None])
+    return f"{mean[0]:.{digits}f} ± {half[0]:.{digits}f}"
+
+
+def setting_section(folder: Path) -> list[str]:
+    files = sorted(folder.glob(f"*/{POLICIES}/*.pt"))
+    if not files:
+        return ["No finished run has its policies kept here."]
+    cfg, _, _ = load_final_policies(files[0])
+    if cfg.task != "navigation":
+        return ["Not measured yet: only navigation is."]
+    runs = [play_policy_file(f) for f in files]
+    runs.append(("random", -1, play_random(files[0])))
+    lines = [
+        "| method | runs | team return | coverage term | collision term | agents away at the end |",
+        "|---|---|---|---|---|---|",
+    ]
+    for method in METHODS:
+        mine = [terms for m, _, terms in runs if m == method]
+        if not mine:
+            continue
+        cells = [mean_pm([t[k] for t in mine]) for k in ("team", "coverage", "collisions")]
+        cells.append(mean_pm([t["away"] for t in mine], 2))
+        lines.append(f"| {method} | {len(mine)} | " + " | ".join(cells) + " |")
+    lines += ["", "Per run:", "", "| method | seed | team | coverage | collisions | away |"]
+    lines.append("|---|---|---|---|---|---|")
+    for method, seed, t in sorted(runs, key=lambda r: (METHODS.index(r[0]), r[1])):
+        shown = "–" if seed < 0 else str(seed)
+        lines.append(
+            f"| {method} | {shown} | {t['team']:.1f} | {t['coverage']:.1f} "
+            f"| {t['collisions']:.1f} | {t['away']:.2f} |"
+        )
+    return lines
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    text = [
+        "# What the trained teams do (generated by `results/fig2/behaviour.py`; do not edit)",
+        "",
+        f"Each run's final policies on the same {EPISODES} fresh episodes (reset seed "
+        f"{EVAL_SEED}), actions sampled. Per episode: team return = coverage term + collision",
+        f"term; agents away: agents farther than {AWAY:g} from the centre at the episode's end",
+        "(landmarks and starts lie in [−1, 1]²). Method rows: mean ± 95% Student-t half-width",
+        "over runs; the random policy is one run of uniform actions.",
+    ]
+    for name in SETTINGS:
+        folder = HERE / name
+        if folder.is_dir():
+            text += ["", f"## {name}", "", *setting_section(folder)]
+    (HERE / "behaviour.md").write_text("\n".join(text) + "\n")
+    print("\n".join(text))
+
+
+if __name__ == "__main__":
+    main()

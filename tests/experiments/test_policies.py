@@ -1,0 +1,161 @@
+"""A finished run's final policies are kept in its sweep (`matrpo.policies`), play as its
+checkpoints do on any machine, and results/fig2/behaviour.py splits their return correctly."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agent_node.agent import load_checkpoint
+from agent_node.policy import flat_params
+from env_server import BatchedEnv
+from matrpo import render, sweep
+from matrpo.experiments import main
+from matrpo.policies import export_final_policies, load_final_policies, policy_file
+from matrpo.sweep import SweepError
+from run_contract.config import RunConfig
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ["--episodes", "2", "--steps", "10", "--admm-activations", "2", "--hidden", "8"]
+
+
+def load_behaviour():
+    path = ROOT / "results" / "fig2" / "behaviour.py"
+    spec = importlib.util.spec_from_file_location("behaviour", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def finished_sweep(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sweep") / "s"
+    args = ["--methods", "matrpo", "centralized", "--seeds", "0", "--iterations", "2", *TINY]
+    assert main([*args, "--jobs", "1", "--out", str(out)]) == 0
+    return out
+
+
+def test_each_finished_run_keeps_its_final_policies_which_act_as_its_checkpoints(
+    finished_sweep,
+):
+    out = finished_sweep
+    kept = sorted(p.name for p in (out / "policies").iterdir())
+    assert kept == ["centralized_seed0.pt", "matrpo_seed0.pt"]  # the random policy has none
+    for entry in sweep.load_manifest(out)["runs"][1:]:
+        want_cfg = sweep.run_config(entry)
+        path = policy_file(out, entry["name"])
+        cfg, method, agents = load_final_policies(path)
+        assert (cfg, method) == (want_cfg, entry["method"])
+        run_cfg, from_run = render.load_team(out / "runs" / entry["name"])
+        assert render.load_team(path)[0] == cfg == run_cfg
+        for name, agent, twin in zip(cfg.learner_names(), agents, from_run, strict=True):
+            final = load_checkpoint(out / "runs" / entry["name"] / name / "checkpoint.pt")
+            assert final["iteration"] == agent.iteration == cfg.iterations
+            assert torch.equal(agent.theta, twin.theta)
+            assert torch.equal(agent.theta, flat_params(twin.policy))
+        env = BatchedEnv(cfg.task, 3, 5, backend=cfg.env_backend, **cfg.env_kwargs())
+        obs = env.reset(seed=5)
+        env.close()
+        greedy = render.team_actions(cfg, agents, obs, True)
+        assert np.array_equal(greedy, render.team_actions(cfg, from_run, obs, True))
+
+
+def test_a_policy_file_differs_from_a_fresh_team(finished_sweep):
+    """The comparison above can fail: a fresh team's parameters are not the trained ones."""
+    path = policy_file(finished_sweep, "matrpo_seed0")
+    cfg, _, trained = load_final_policies(path)
+    from agent_node.steps import make_learners
+
+    fresh = make_learners(cfg)
+    assert all(not torch.equal(a.theta, b.theta) for a, b in zip(trained, fresh, strict=True))
+
+
+def test_render_plays_a_policy_file_into_a_gif_beside_it(finished_sweep, tmp_path):
+    path = tmp_path / "matrpo_seed0.pt"
+    shutil.copy(policy_file(finished_sweep, "matrpo_seed0"), path)
+    assert render.main([str(path), "--episodes", "1", "--steps", "3"]) == 0
+    assert path.with_suffix(".gif").stat().st_size > 0
+
+
+def test_resume_keeps_the_policies_of_runs_finished_before_and_skips_absent_folders(
+    finished_sweep, tmp_path
+):
+    out = tmp_path / "s"
+    shutil.copytree(finished_sweep, out)
+    shutil.rmtree(out / "policies")
+    shutil.rmtree(out / "runs" / "centralized_seed0")  # as in a clone: folder not committed
+    assert main(["--resume", str(out), "--jobs", "1"]) == 0
+    assert sorted(p.name for p in (out / "policies").iterdir()) == ["matrpo_seed0.pt"]
+    a = load_final_policies(policy_file(out, "matrpo_seed0"))[2]
+    b = load_final_policies(policy_file(finished_sweep, "matrpo_seed0"))[2]
+    assert all(torch.equal(x.theta, y.theta) for x, y in zip(a, b, strict=True))
+
+
+def test_an_unfinished_run_or_a_foreign_file_is_refused(finished_sweep, tmp_path):
+    entry = sweep.load_manifest(finished_sweep)["runs"][1]
+    cfg = sweep.run_config(entry)
+    longer = RunConfig.from_dict({**cfg.to_dict(), "iterations": cfg.iterations + 1})
+    run = sweep.RunDir(finished_sweep / "runs" / entry["name"], longer, entry["method"])
+    with pytest.raises(SweepError, match="not the run's last"):
+        export_final_policies(run, tmp_path / "p.pt")
+    assert not (tmp_path / "p.pt").exists()
+    random_run = sweep.RunDir(finished_sweep / "runs" / "random_seed0", cfg, "random")
+    with pytest.raises(SweepError, match="no parameters"):
+        export_final_policies(random_run, tmp_path / "p.pt")
+
+    not_policies = tmp_path / "checkpoint.pt"
+    shutil.copy(finished_sweep / "runs" / entry["name"] / "agent_0" / "checkpoint.pt", not_policies)
+    with pytest.raises(ValueError, match="not a policy file of format"):
+        load_final_policies(not_policies)
+
+    class Planted:
+        def __reduce__(self):
+            return (Path.touch, (tmp_path / "ran",))
+
+    planted = tmp_path / "planted.pt"
+    torch.save({"format": 1, "x": Planted()}, planted)
+    with pytest.raises(ValueError, match="not a data-only policy file"):
+        load_final_policies(planted)
+    assert not (tmp_path / "ran").exists()
+
+
+def test_behaviour_splits_the_team_return_into_coverage_and_collisions():
+    """Against a reference computed here, step by step, from the positions of a second copy
+    of the world (loops over agents and landmarks), on episodes as long as the task's: the
+    last step is measured in its own world, not in the next episode's."""
+    behaviour = load_behaviour()
+    cfg = RunConfig(task="navigation", n_agents=4, steps=7, max_cycles=7)
+    size = 0.15  # mpe2 simple_spread's agent radius
+    rng = np.random.default_rng(0)
+    actions = [rng.integers(0, 5, (behaviour.EPISODES, cfg.n_agents)) for _ in range(cfg.steps)]
+    ref = BatchedEnv(cfg.task, behaviour.EPISODES, 0, max_cycles=cfg.steps + 5, n_agents=4)
+    ref.reset(seed=behaviour.EVAL_SEED)
+    coverage = collisions = 0.0
+    for act in actions:
+        ref.step(act)
+        world = ref.snapshot()
+        for pos, landmarks in zip(world["agent_pos"], world["landmark_pos"], strict=True):
+            for lm in landmarks:
+                coverage -= min(np.hypot(*(p - lm)) for p in pos)
+            for i in range(cfg.n_agents):
+                for j in range(cfg.n_agents):
+                    if i != j and np.hypot(*(pos[i] - pos[j])) < 2 * size:
+                        collisions -= 1
+    far = float((np.hypot(*world["agent_pos"].T) > behaviour.AWAY).sum())
+    ref.close()
+    played = iter(actions)
+    env = behaviour.open_episodes(cfg)
+    terms = behaviour.navigation_terms(env, lambda obs, first: next(played), cfg.steps)
+    env.close()
+    n = behaviour.EPISODES
+    assert terms["coverage"] == pytest.approx(coverage / n, rel=1e-9)
+    # the rewards are float32: 1e-4 is far below one collision in 100 episodes (0.01)
+    assert terms["collisions"] == pytest.approx(collisions / n, abs=1e-4)
+    assert collisions < 0  # some agents touch: the collision term is tested too
+    assert terms["team"] == pytest.approx(terms["coverage"] + terms["collisions"])
+    assert terms["away"] == far / n
