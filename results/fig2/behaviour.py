@@ -45,7 +45,8 @@ METHODS = ("centralized", "matrpo", "independent", "random")
 def navigation_terms(env: BatchedEnv, act: object, steps: int) -> dict[str, float]:
     """Play `steps` steps of every copy of `env` with `act(obs, first) -> (B, N) actions`;
     the means over copies of the team return, its coverage and collision terms (they add up
-    to it) and the number of agents farther than `AWAY` from the centre at the end."""
+    to it) and the number of agents farther than `AWAY` from the centre at the end; and
+    `leavers`, the agents that end farther than that in more than half of the copies."""
     obs = env.reset(seed=EVAL_SEED)
     team = coverage = 0.0
     for t in range(steps):
@@ -56,8 +57,14 @@ def navigation_terms(env: BatchedEnv, act: object, steps: int) -> dict[str, floa
         coverage -= float(nearest.sum(axis=1).mean())
         team += float(res.rewards.sum(axis=1).mean())
         obs = res.obs
-    away = float((np.linalg.norm(pos, axis=-1) > AWAY).sum(axis=1).mean())
-    return {"team": team, "coverage": coverage, "collisions": team - coverage, "away": away}
+    away = np.linalg.norm(pos, axis=-1) > AWAY  # (B, N)
+    return {
+        "team": team,
+        "coverage": coverage,
+        "collisions": team - coverage,
+        "away": float(away.sum(axis=1).mean()),
+        "leavers": [q for q in range(away.shape[1]) if away[:, q].mean() > 0.5],
+    }
 
 
 def open_episodes(cfg: RunConfig) -> BatchedEnv:
@@ -126,13 +133,19 @@ def setting_section(folder: Path) -> list[str]:
         cells = [mean_pm([t[k] for t in mine]) for k in ("team", "coverage", "collisions")]
         cells.append(mean_pm([t["away"] for t in mine], 2))
         lines.append(f"| {method} | {len(mine)} | " + " | ".join(cells) + " |")
-    lines += ["", "Per run:", "", "| method | seed | team | coverage | collisions | away |"]
-    lines.append("|---|---|---|---|---|---|")
+    lines += [
+        "",
+        "Per run:",
+        "",
+        "| method | seed | team | coverage | collisions | away | leavers |",
+    ]
+    lines.append("|---|---|---|---|---|---|---|")
     for method, seed, t in sorted(runs, key=lambda r: (METHODS.index(r[0]), r[1])):
         shown = "–" if seed < 0 else str(seed)
+        leavers = ", ".join(map(str, t["leavers"])) or "none"
         lines.append(
             f"| {method} | {shown} | {t['team']:.1f} | {t['coverage']:.1f} "
-            f"| {t['collisions']:.1f} | {t['away']:.2f} |"
+            f"| {t['collisions']:.1f} | {t['away']:.2f} | {leavers} |"
         )
     return lines
 
@@ -145,8 +158,9 @@ def main() -> None:
         f"Each run's final policies on the same {EPISODES} fresh episodes (reset seed "
         f"{EVAL_SEED}), actions sampled. Per episode: team return = coverage term + collision",
         f"term; agents away: agents farther than {AWAY:g} from the centre at the episode's end",
-        "(landmarks and starts lie in [−1, 1]²). Method rows: mean ± 95% Student-t half-width",
-        "over runs; the random policy is one run of uniform actions.",
+        "(landmarks and starts lie in [−1, 1]²); leavers: the agents away in more than half of",
+        "the episodes (agent 0 is the one rewarded for coverage). Method rows: mean ± 95%",
+        "Student-t half-width over runs; the random policy is one run of uniform actions.",
     ]
     for name in SETTINGS:
         folder = HERE / name

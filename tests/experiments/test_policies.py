@@ -146,7 +146,10 @@ def test_behaviour_splits_the_team_return_into_coverage_and_collisions():
                 for j in range(cfg.n_agents):
                     if i != j and np.hypot(*(pos[i] - pos[j])) < 2 * size:
                         collisions -= 1
-    far = float((np.hypot(*world["agent_pos"].T) > behaviour.AWAY).sum())
+    behaviour.AWAY = 0.8  # about half of the square lies farther: some agents are leavers, some not
+    end = np.hypot(world["agent_pos"][..., 0], world["agent_pos"][..., 1])  # (B, N)
+    far = float((end > behaviour.AWAY).sum())
+    leavers = [q for q in range(cfg.n_agents) if (end[:, q] > behaviour.AWAY).mean() > 0.5]
     ref.close()
     played = iter(actions)
     env = behaviour.open_episodes(cfg)
@@ -158,4 +161,5 @@ def test_behaviour_splits_the_team_return_into_coverage_and_collisions():
     assert terms["collisions"] == pytest.approx(collisions / n, abs=1e-4)
     assert collisions < 0  # some agents touch: the collision term is tested too
     assert terms["team"] == pytest.approx(terms["coverage"] + terms["collisions"])
-    assert terms["away"] == far / n
+    assert 0 < terms["away"] == far / n
+    assert terms["leavers"] == leavers and 0 < len(leavers) < cfg.n_agents
