@@ -731,9 +731,12 @@ def run_sweep(
     run_dirs = [RunDir(out / RUNS / e["name"], sweep.run_config(e), e["method"]) for e in entries]
     with sweep.sweep_lock(out):
         sweep.remove_temporaries(out)
+        sweep.remove_temporaries(out / sweep.POLICIES)
         if new:
             for run in run_dirs:
                 run.reset()
+            for kept in (out / sweep.POLICIES).glob("*.pt"):  # an older sweep's, given up
+                kept.unlink()
             lines = [command]
             if manifest["overrides"]:
                 lines.append("overrides: " + " ".join(manifest["overrides"]))
@@ -804,7 +807,6 @@ def train_pending(
             else:
                 entry.pop("error", None)
                 entry.update(status=DONE, final_team_return=rows[-1]["team_return"])
-                keep_final_policies(out, run_dirs[index])
                 log.warning(
                     "done: %s seed %d, final team return %.2f",
                     entry["method"],
@@ -813,6 +815,8 @@ def train_pending(
                 )
             sweep.save_manifest(out, manifest)
             write_returns(out, sweep_rows(out, manifest))
+            if rows is not None:
+                keep_final_policies(out, run_dirs[index])
         pool.close()
     except BaseException:
         pool.terminate()
@@ -830,14 +834,14 @@ def keep_final_policies(out: Path, run: RunDir) -> None:
     are there, or it has none (the random policy), or its folder is not on this machine (a
     clone of a committed sweep). A failure is logged, not raised: the run's rows are its
     result, and are kept either way."""
-    from matrpo.policies import export_final_policies, policy_file
-
-    path = policy_file(out, run.path.name)
+    path = sweep.policy_file(out, run.path.name)
     if run.method == RANDOM or path.exists() or not run.path.is_dir():
         return
+    from matrpo.policies import export_final_policies  # torch: not for --status
+
     try:
         export_final_policies(run, path)
-    except SweepError as err:
+    except (SweepError, OSError, ValueError) as err:
         log.warning("the final policies of %s are not kept: %s", run.path.name, err)
 
 

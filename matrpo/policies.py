@@ -2,12 +2,13 @@
 
     <out>/policies/<method>_seed<s>.pt
 
-A run's folder (`runs/<name>/`: critics, optimiser and RNG states, 1–2 MB per run) stays on the
-machine that trained it and is not committed; without it a finished run could be neither
-played nor analysed anywhere else. So when a run finishes the sweep writes its learners' final
-policy networks (about 100 KB per learner) to this file, which is committed with
-`returns.csv`: `matrpo-render` plays it and `results/fig2/behaviour.py` measures it on any
-machine. The file holds data only (read with ``torch.load(weights_only=True)``)::
+A run's folder (`runs/<name>/`: critics, optimiser and RNG states, 1–2 MB per run) is needed
+only to continue the run, so a finished run's folder stays on the machine that trained it;
+without it the run could be neither played nor analysed anywhere else. So when a run finishes
+the sweep writes its learners' final policy networks (80–170 KB per learner) to this file,
+which is committed with `returns.csv`: `matrpo-render` plays it and
+`results/fig2/behaviour.py` measures it on any machine. The file holds data only (read with
+``torch.load(weights_only=True)``)::
 
     {"format": 1, "method": str, "iteration": int (iterations trained),
      "config": the RunConfig as in config.json, "learners": [learner names, in id order],
@@ -32,14 +33,7 @@ from run_contract.rundir import LATEST, PUBLIC_FILE, atomic_write
 
 log = logging.getLogger("matrpo.policies")
 
-POLICIES = "policies"
-"""the folder of the policy files in a sweep directory."""
 FORMAT = 1
-
-
-def policy_file(out: Path, name: str) -> Path:
-    """Where the sweep in `out` keeps the final policies of its run `name`."""
-    return Path(out) / POLICIES / f"{name}.pt"
 
 
 def export_final_policies(run: RunDir, path: Path) -> None:
@@ -55,6 +49,8 @@ def export_final_policies(run: RunDir, path: Path) -> None:
             state = load_checkpoint(checkpoint)
         except (FileNotFoundError, CheckpointError) as err:
             raise SweepError(f"{run.path.name}: no final policy to keep: {err}") from err
+        if not isinstance(state.get("policy"), dict) or "iteration" not in state:
+            raise SweepError(f"{checkpoint}: not a learner checkpoint (no policy or iteration)")
         if int(state["iteration"]) != run.cfg.iterations:
             raise SweepError(
                 f"{checkpoint} holds iteration {state['iteration']}, not the run's last "
@@ -89,7 +85,14 @@ def load_final_policies(path: Path) -> tuple[RunConfig, str, list[Agent]]:
         raise ValueError(f"{path}: not a data-only policy file ({first})") from err
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise ValueError(f"{path}: not a policy file of format {FORMAT}")
-    cfg = RunConfig.from_saved(data["config"], str(path))
+    kinds = {"method": str, "iteration": int, "config": dict, "learners": list, "policies": list}
+    wrong = [k for k, kind in kinds.items() if not isinstance(data.get(k), kind)]
+    if wrong:
+        raise ValueError(f"{path}: a policy file without a valid {', '.join(wrong)}")
+    try:
+        cfg = RunConfig.from_saved(data["config"], str(path))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: its config is not a run config: {err}") from err
     agents = make_learners(cfg)
     if data["learners"] != cfg.learner_names() or len(data["policies"]) != len(agents):
         raise ValueError(
@@ -98,7 +101,7 @@ def load_final_policies(path: Path) -> tuple[RunConfig, str, list[Agent]]:
     for agent, state in zip(agents, data["policies"], strict=True):
         try:
             agent.policy.load_state_dict(state)
-        except (KeyError, RuntimeError) as err:
+        except (AttributeError, KeyError, RuntimeError, TypeError) as err:
             raise ValueError(f"{path}: a policy does not fit the config's network: {err}") from err
         agent.theta = flat_params(agent.policy)
         agent.iteration = int(data["iteration"])

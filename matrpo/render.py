@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agent_node.agent import Agent, CheckpointError, load_checkpoint
+from agent_node.agent import SEED_ACT, Agent, CheckpointError, derive_seed, load_checkpoint
 from agent_node.policy import head_logits
 from agent_node.steps import learner_input, make_learners
 from env_server import BatchedEnv, save_gif
@@ -111,6 +111,13 @@ def team_actions(
     return np.stack(columns, axis=1).astype(np.int64)
 
 
+def seed_actions(agents: Sequence[Agent], seed: int) -> None:
+    """Give each agent's action sampler its own stream of `seed`, as training does (one seed
+    for all would make agents with equal action probabilities act alike)."""
+    for agent in agents:
+        agent.act_gen.manual_seed(derive_seed(seed, agent.q, SEED_ACT))
+
+
 def play(
     cfg: RunConfig, agents: Sequence[Agent], render: RenderConfig
 ) -> tuple[list[np.ndarray], list[float]]:
@@ -120,8 +127,7 @@ def play(
     # at the task's own length the last frame would show the next episode's start
     kwargs = {**cfg.env_kwargs(), "max_cycles": length + 1}
     env = BatchedEnv(cfg.task, 1, render.seed, backend=cfg.env_backend, **kwargs)
-    for agent in agents:
-        agent.act_gen.manual_seed(render.seed)
+    seed_actions(agents, render.seed)
     frames, returns = [], []
     try:
         for episode in range(render.episodes):
@@ -157,7 +163,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, RenderCo
         "--out",
         type=Path,
         default=None,
-        help="GIF path (default: <run-dir>/team.gif; for a policy file <run>.gif beside it)",
+        help="GIF path (default: <run-dir>/team.gif; for a policy file <run>.gif here)",
     )
     p.add_argument("--episodes", type=int, default=d.episodes, help="episodes to play")
     p.add_argument(
@@ -189,8 +195,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     log.info("render config: %s", render)
     frames, returns = play(cfg, agents, render)
+    # not beside a policy file: its folder is committed with the sweep's results
     default = (
-        args.run_dir.with_suffix(".gif") if args.run_dir.is_file() else args.run_dir / "team.gif"
+        Path(args.run_dir.with_suffix(".gif").name)
+        if args.run_dir.is_file()
+        else args.run_dir / "team.gif"
     )
     out = save_gif(frames, args.out or default, fps=render.fps)
     log.info(

@@ -46,6 +46,8 @@ from run_contract.config import RunConfig
 
 MANIFEST = "manifest.json"
 RUNS = "runs"
+POLICIES = "policies"
+"""the folder of the finished runs' policy files (`matrpo.policies`)."""
 ROWS = "rows.jsonl"
 SWEEP_LOCK = "sweep.lock"
 RUN_LOCK = "run.lock"
@@ -64,6 +66,11 @@ class SweepError(Exception):
 def run_name(method: str, seed: int) -> str:
     """The folder of one run under `<out>/runs/`."""
     return f"{method}_seed{seed}"
+
+
+def policy_file(out: Path, name: str) -> Path:
+    """Where the sweep in `out` keeps the final policies of its run `name`."""
+    return Path(out) / POLICIES / f"{name}.pt"
 
 
 # ------------------------------------------------------------------------------------ manifest

@@ -18,16 +18,18 @@ Treasure collection is not measured yet.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from env_server import BatchedEnv
 from matrpo.experiments import confidence_band
-from matrpo.policies import POLICIES, load_final_policies
-from matrpo.render import team_actions
+from matrpo.policies import load_final_policies
+from matrpo.render import seed_actions, team_actions
+from matrpo.sweep import POLICIES
 from run_contract.config import RunConfig
 
 HERE = Path(__file__).resolve().parent
@@ -42,7 +44,11 @@ in [-1, 1]², and random agents end 1.8 from the centre on average."""
 METHODS = ("centralized", "matrpo", "independent", "random")
 
 
-def navigation_terms(env: BatchedEnv, act: object, steps: int) -> dict[str, float]:
+Act = Callable[[list[np.ndarray], np.ndarray], np.ndarray]
+"""(per-agent observations, (B,) episode-start flags) -> (B, N) joint action."""
+
+
+def navigation_terms(env: BatchedEnv, act: Act, steps: int) -> dict[str, Any]:
     """Play `steps` steps of every copy of `env` with `act(obs, first) -> (B, N) actions`;
     the means over copies of the team return, its coverage and collision terms (they add up
     to it) and the number of agents farther than `AWAY` from the centre at the end; and
@@ -67,22 +73,38 @@ def navigation_terms(env: BatchedEnv, act: object, steps: int) -> dict[str, floa
     }
 
 
+def episode_length(cfg: RunConfig) -> int:
+    """The steps played: the run's rollout length, at most its task's episode length."""
+    return min(cfg.steps, cfg.max_cycles)
+
+
+def check_measurable(cfg: RunConfig, path: Path) -> None:
+    """ValueError unless the terms above are the run's reward: the paper's navigation task."""
+    if cfg.env or cfg.task != "navigation" or cfg.reward_mode != "paper":
+        raise ValueError(
+            f"{path}: only the paper's navigation reward is split into coverage and collisions"
+            f" (this run: {cfg.env or cfg.task}, reward mode {cfg.reward_mode})"
+        )
+
+
 def open_episodes(cfg: RunConfig) -> BatchedEnv:
     """`EPISODES` copies of the run's task, one step longer than the played episodes: a copy
     is reset as soon as its episode ends, and the last step's world must still be this one."""
-    kwargs = {**cfg.env_kwargs(), "max_cycles": cfg.steps + 1}
+    kwargs = {**cfg.env_kwargs(), "max_cycles": episode_length(cfg) + 1}
     return BatchedEnv(cfg.task, EPISODES, EVAL_SEED, backend=cfg.env_backend, **kwargs)
 
 
 def play_policy_file(path: Path) -> tuple[str, int, dict[str, float]]:
     """(method, seed, navigation_terms) of the finished run kept in policy file `path`."""
     cfg, method, agents = load_final_policies(path)
-    for agent in agents:
-        agent.act_gen.manual_seed(EVAL_SEED)
+    check_measurable(cfg, path)
+    seed_actions(agents, EVAL_SEED)
     env = open_episodes(cfg)
     try:
         terms = navigation_terms(
-            env, lambda obs, first: team_actions(cfg, agents, obs, False, first), cfg.steps
+            env,
+            lambda obs, first: team_actions(cfg, agents, obs, False, first),
+            episode_length(cfg),
         )
     finally:
         env.close()
@@ -99,7 +121,7 @@ def play_random(path: Path) -> dict[str, float]:
         return navigation_terms(
             env,
             lambda obs, first: rng.integers(0, counts, size=(env.n_envs, env.n_agents)),
-            cfg.steps,
+            episode_length(cfg),
         )
     finally:
         env.close()
@@ -113,26 +135,40 @@ def mean_pm(values: Sequence[float], digits: int = 1) -> str:
     return f"{mean[0]:.{digits}f} ± {half[0]:.{digits}f}"
 
 
+def run_label(path: Path, method: str) -> str:
+    """A run's row label: its method, with its sweep's folder name unless that is one of the
+    main sweeps (as in fig2.py), so that e.g. the paper-faithful MATRPO runs get rows of their
+    own."""
+    sweep = path.parent.parent.name
+    return method if sweep in ("matrpo", "baselines") else f"{method} [{sweep}]"
+
+
 def setting_section(folder: Path) -> list[str]:
+    """The markdown of one setting: a row per method (over its runs), then a row per run."""
     files = sorted(folder.glob(f"*/{POLICIES}/*.pt"))
     if not files:
         return ["No finished run has its policies kept here."]
     cfg, _, _ = load_final_policies(files[0])
     if cfg.task != "navigation":
         return ["Not measured yet: only navigation is."]
-    runs = [play_policy_file(f) for f in files]
+    runs = []
+    for f in files:
+        method, seed, terms = play_policy_file(f)
+        runs.append((run_label(f, method), seed, terms))
     runs.append(("random", -1, play_random(files[0])))
+    labels = sorted(
+        {r[0] for r in runs},
+        key=lambda x: (x not in METHODS, METHODS.index(x) if x in METHODS else 0, x),
+    )
     lines = [
         "| method | runs | team return | coverage term | collision term | agents away at the end |",
         "|---|---|---|---|---|---|",
     ]
-    for method in METHODS:
-        mine = [terms for m, _, terms in runs if m == method]
-        if not mine:
-            continue
+    for lab in labels:
+        mine = [terms for m, _, terms in runs if m == lab]
         cells = [mean_pm([t[k] for t in mine]) for k in ("team", "coverage", "collisions")]
         cells.append(mean_pm([t["away"] for t in mine], 2))
-        lines.append(f"| {method} | {len(mine)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {lab} | {len(mine)} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "Per run:",
@@ -140,11 +176,11 @@ def setting_section(folder: Path) -> list[str]:
         "| method | seed | team | coverage | collisions | away | leavers |",
     ]
     lines.append("|---|---|---|---|---|---|---|")
-    for method, seed, t in sorted(runs, key=lambda r: (METHODS.index(r[0]), r[1])):
+    for lab, seed, t in sorted(runs, key=lambda r: (labels.index(r[0]), r[1])):
         shown = "–" if seed < 0 else str(seed)
         leavers = ", ".join(map(str, t["leavers"])) or "none"
         lines.append(
-            f"| {method} | {shown} | {t['team']:.1f} | {t['coverage']:.1f} "
+            f"| {lab} | {shown} | {t['team']:.1f} | {t['coverage']:.1f} "
             f"| {t['collisions']:.1f} | {t['away']:.2f} | {leavers} |"
         )
     return lines

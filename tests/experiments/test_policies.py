@@ -16,8 +16,8 @@ from agent_node.policy import flat_params
 from env_server import BatchedEnv
 from matrpo import render, sweep
 from matrpo.experiments import main
-from matrpo.policies import export_final_policies, load_final_policies, policy_file
-from matrpo.sweep import SweepError
+from matrpo.policies import export_final_policies, load_final_policies
+from matrpo.sweep import SweepError, policy_file
 from run_contract.config import RunConfig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -75,11 +75,54 @@ def test_a_policy_file_differs_from_a_fresh_team(finished_sweep):
     assert all(not torch.equal(a.theta, b.theta) for a, b in zip(trained, fresh, strict=True))
 
 
-def test_render_plays_a_policy_file_into_a_gif_beside_it(finished_sweep, tmp_path):
-    path = tmp_path / "matrpo_seed0.pt"
-    shutil.copy(policy_file(finished_sweep, "matrpo_seed0"), path)
-    assert render.main([str(path), "--episodes", "1", "--steps", "3"]) == 0
-    assert path.with_suffix(".gif").stat().st_size > 0
+def test_render_plays_a_policy_file_into_a_gif_here(finished_sweep, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # not beside the file: the policies folder is committed
+    assert render.main([str(policy_file(finished_sweep, "matrpo_seed0")), "--steps", "3"]) == 0
+    assert (tmp_path / "matrpo_seed0.gif").stat().st_size > 0
+    assert not (finished_sweep / "policies" / "matrpo_seed0.gif").exists()
+
+
+def test_each_agent_samples_from_its_own_stream(finished_sweep):
+    """One seed for every agent's sampler would make agents with equal probabilities act
+    alike; training derives one per agent, and so do render and behaviour.py."""
+    _, _, agents = load_final_policies(policy_file(finished_sweep, "matrpo_seed0"))
+    render.seed_actions(agents, 7)
+    draws = [torch.rand(5, generator=a.act_gen) for a in agents]
+    assert all(not torch.equal(draws[0], d) for d in draws[1:])
+    render.seed_actions(agents, 7)
+    assert all(
+        torch.equal(torch.rand(5, generator=a.act_gen), d)
+        for a, d in zip(agents, draws, strict=True)
+    )
+
+
+def test_a_new_sweep_in_an_old_folder_replaces_its_policy_files(finished_sweep, tmp_path):
+    out = tmp_path / "s"
+    shutil.copytree(finished_sweep, out)
+    (out / "manifest.json").unlink()  # the old sweep is given up; its folder is reused
+    args = ["--methods", "matrpo", "--seeds", "0", "--iterations", "1", *TINY]
+    assert main([*args, "--jobs", "1", "--out", str(out)]) == 0
+    cfg, _, agents = load_final_policies(policy_file(out, "matrpo_seed0"))
+    assert cfg.iterations == agents[0].iteration == 1
+    assert not policy_file(out, "centralized_seed0").exists()
+
+
+def test_a_policy_file_that_cannot_be_written_leaves_the_sweep_whole(
+    finished_sweep, tmp_path, monkeypatch, caplog
+):
+    import matrpo.policies
+
+    def full_disk(run, path):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(matrpo.policies, "export_final_policies", full_disk)
+    out = tmp_path / "s"
+    args = ["--methods", "matrpo", "--seeds", "0", "1", "--iterations", "1", *TINY]
+    assert main([*args, "--jobs", "1", "--out", str(out)]) == 0
+    assert {e["status"] for e in sweep.load_manifest(out)["runs"]} == {"done"}
+    assert "the final policies of matrpo_seed0 are not kept" in caplog.text
+    assert "the final policies of matrpo_seed1 are not kept" in caplog.text
+    assert not (out / "policies").exists()
 
 
 def test_resume_keeps_the_policies_of_runs_finished_before_and_skips_absent_folders(
@@ -108,6 +151,16 @@ def test_an_unfinished_run_or_a_foreign_file_is_refused(finished_sweep, tmp_path
     with pytest.raises(SweepError, match="no parameters"):
         export_final_policies(random_run, tmp_path / "p.pt")
 
+    good = torch.load(policy_file(finished_sweep, entry["name"]), weights_only=True)
+    for broken, match in (
+        ({k: v for k, v in good.items() if k != "config"}, "without a valid config"),
+        ({**good, "policies": [[1, 2]] * len(good["policies"])}, "does not fit"),
+        ({**good, "learners": good["learners"][:1]}, "its config has"),
+    ):
+        torch.save(broken, tmp_path / "broken.pt")
+        with pytest.raises(ValueError, match=match):
+            load_final_policies(tmp_path / "broken.pt")
+
     not_policies = tmp_path / "checkpoint.pt"
     shutil.copy(finished_sweep / "runs" / entry["name"] / "agent_0" / "checkpoint.pt", not_policies)
     with pytest.raises(ValueError, match="not a policy file of format"):
@@ -122,6 +175,18 @@ def test_an_unfinished_run_or_a_foreign_file_is_refused(finished_sweep, tmp_path
     with pytest.raises(ValueError, match="not a data-only policy file"):
         load_final_policies(planted)
     assert not (tmp_path / "ran").exists()
+
+
+def test_behaviour_measures_only_the_paper_s_navigation_reward(tmp_path):
+    behaviour = load_behaviour()
+    for cfg in (
+        RunConfig(task="navigation", reward_mode="shared"),
+        RunConfig(task="treasure", hunters=2, banks=1),
+        RunConfig(env="mpe2.simple_spread_v4:parallel_env"),
+    ):
+        with pytest.raises(ValueError, match="only the paper's navigation reward"):
+            behaviour.check_measurable(cfg, tmp_path / "x.pt")
+    behaviour.check_measurable(RunConfig(task="navigation"), tmp_path / "x.pt")
 
 
 def test_behaviour_splits_the_team_return_into_coverage_and_collisions():
