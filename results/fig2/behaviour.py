@@ -13,7 +13,12 @@ collision term (−1 per agent per other agent it touches, every agent, every st
 with them: how many agents are more than `AWAY` from the centre at the episode's end. The
 landmarks and the agents' starts are uniform in [−1, 1]², so such an agent has left the part
 of the world where the landmarks are (random agents drift to 1.8 from the centre on average).
-Treasure collection is not measured yet.
+
+Treasure collection (the paper's reward, `env_server.treasure`): the team return is the banks'
+term (each bank: +5 per treasure picked up or delivered, −0.1 Σ_h d_h, with d_h hunter h's
+distance to its target) plus the hunters' collision term (−5 per other hunter a hunter
+touches). Reported with them: the treasures picked up and delivered per episode, counted from
+the hunters' holdings (a pickup and a delivery by one hunter within one step is neither).
 """
 
 from __future__ import annotations
@@ -73,16 +78,66 @@ def navigation_terms(env: BatchedEnv, act: Act, steps: int) -> dict[str, Any]:
     }
 
 
+def treasure_terms(env: BatchedEnv, act: Act, steps: int) -> dict[str, Any]:
+    """As navigation_terms for treasure collection (hunters first, then banks): the means over
+    copies of the team return, the banks' and the hunters' terms (they add up to it), and the
+    pickups and deliveries per episode."""
+    obs = env.reset(seed=EVAL_SEED)
+    held = env.snapshot()["holding"]  # (B, H): the colour each hunter holds, -1 for none
+    hunters = held.shape[1]
+    banks = collisions = pickups = deliveries = 0.0
+    for t in range(steps):
+        res = env.step(act(obs, np.full(env.n_envs, t == 0)))
+        now = env.snapshot()["holding"]
+        pickups += float(((held < 0) & (now >= 0)).sum(axis=1).mean())
+        deliveries += float(((held >= 0) & (now < 0)).sum(axis=1).mean())
+        collisions += float(res.rewards[:, :hunters].sum(axis=1).mean())
+        banks += float(res.rewards[:, hunters:].sum(axis=1).mean())
+        held, obs = now, res.obs
+    return {
+        "team": banks + collisions,
+        "banks": banks,
+        "collisions": collisions,
+        "pickups": pickups,
+        "deliveries": deliveries,
+    }
+
+
+TERMS: dict[str, tuple[Callable[[BatchedEnv, Act, int], dict[str, Any]], list[tuple]]] = {
+    "navigation": (
+        navigation_terms,
+        [
+            ("team", "team return", 1),
+            ("coverage", "coverage term", 1),
+            ("collisions", "collision term", 1),
+            ("away", "agents away at the end", 2),
+        ],
+    ),
+    "treasure": (
+        treasure_terms,
+        [
+            ("team", "team return", 1),
+            ("banks", "banks' term", 1),
+            ("collisions", "hunters' collision term", 1),
+            ("pickups", "pickups", 2),
+            ("deliveries", "deliveries", 2),
+        ],
+    ),
+}
+"""per task: its terms function and the columns of its tables (key, header, digits)."""
+
+
 def episode_length(cfg: RunConfig) -> int:
     """The steps played: the run's rollout length, at most its task's episode length."""
     return min(cfg.steps, cfg.max_cycles)
 
 
 def check_measurable(cfg: RunConfig, path: Path) -> None:
-    """ValueError unless the terms above are the run's reward: the paper's navigation task."""
-    if cfg.env or cfg.task != "navigation" or cfg.reward_mode != "paper":
+    """ValueError unless the terms above are the run's reward: one of the paper's tasks with
+    the paper's reward."""
+    if cfg.env or cfg.task not in TERMS or cfg.reward_mode != "paper":
         raise ValueError(
-            f"{path}: only the paper's navigation reward is split into coverage and collisions"
+            f"{path}: only the paper's two tasks with the paper's reward are split into terms"
             f" (this run: {cfg.env or cfg.task}, reward mode {cfg.reward_mode})"
         )
 
@@ -94,14 +149,14 @@ def open_episodes(cfg: RunConfig) -> BatchedEnv:
     return BatchedEnv(cfg.task, EPISODES, EVAL_SEED, backend=cfg.env_backend, **kwargs)
 
 
-def play_policy_file(path: Path) -> tuple[str, int, dict[str, float]]:
-    """(method, seed, navigation_terms) of the finished run kept in policy file `path`."""
+def play_policy_file(path: Path) -> tuple[str, int, dict[str, Any]]:
+    """(method, seed, terms of its task) of the finished run kept in policy file `path`."""
     cfg, method, agents = load_final_policies(path)
     check_measurable(cfg, path)
     seed_actions(agents, EVAL_SEED)
     env = open_episodes(cfg)
     try:
-        terms = navigation_terms(
+        terms = TERMS[cfg.task][0](
             env,
             lambda obs, first: team_actions(cfg, agents, obs, False, first),
             episode_length(cfg),
@@ -111,14 +166,15 @@ def play_policy_file(path: Path) -> tuple[str, int, dict[str, float]]:
     return method, cfg.seed, terms
 
 
-def play_random(path: Path) -> dict[str, float]:
-    """navigation_terms of the uniform-random policy on the task of policy file `path`."""
+def play_random(path: Path) -> dict[str, Any]:
+    """The terms of the uniform-random policy on the task of policy file `path`."""
     cfg, _, _ = load_final_policies(path)
+    check_measurable(cfg, path)
     env = open_episodes(cfg)
     rng = np.random.default_rng(EVAL_SEED)
     counts = np.array(env.n_actions)
     try:
-        return navigation_terms(
+        return TERMS[cfg.task][0](
             env,
             lambda obs, first: rng.integers(0, counts, size=(env.n_envs, env.n_agents)),
             episode_length(cfg),
@@ -149,8 +205,8 @@ def setting_section(folder: Path) -> list[str]:
     if not files:
         return ["No finished run has its policies kept here."]
     cfg, _, _ = load_final_policies(files[0])
-    if cfg.task != "navigation":
-        return ["Not measured yet: only navigation is."]
+    check_measurable(cfg, files[0])
+    columns = TERMS[cfg.task][1]
     runs = []
     for f in files:
         method, seed, terms = play_policy_file(f)
@@ -161,28 +217,23 @@ def setting_section(folder: Path) -> list[str]:
         key=lambda x: (x not in METHODS, METHODS.index(x) if x in METHODS else 0, x),
     )
     lines = [
-        "| method | runs | team return | coverage term | collision term | agents away at the end |",
-        "|---|---|---|---|---|---|",
+        "| method | runs | " + " | ".join(header for _, header, _ in columns) + " |",
+        "|---|---|" + "---|" * len(columns),
     ]
     for lab in labels:
         mine = [terms for m, _, terms in runs if m == lab]
-        cells = [mean_pm([t[k] for t in mine]) for k in ("team", "coverage", "collisions")]
-        cells.append(mean_pm([t["away"] for t in mine], 2))
+        cells = [mean_pm([t[key] for t in mine], digits) for key, _, digits in columns]
         lines.append(f"| {lab} | {len(mine)} | " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "Per run:",
-        "",
-        "| method | seed | team | coverage | collisions | away | leavers |",
-    ]
-    lines.append("|---|---|---|---|---|---|---|")
+    extra = ["leavers"] if cfg.task == "navigation" else []
+    headers = [header for _, header, _ in columns] + extra
+    lines += ["", "Per run:", "", "| method | seed | " + " | ".join(headers) + " |"]
+    lines.append("|---|---|" + "---|" * len(headers))
     for lab, seed, t in sorted(runs, key=lambda r: (labels.index(r[0]), r[1])):
+        cells = [f"{t[key]:.{digits}f}" for key, _, digits in columns]
+        if extra:
+            cells.append(", ".join(map(str, t["leavers"])) or "none")
         shown = "–" if seed < 0 else str(seed)
-        leavers = ", ".join(map(str, t["leavers"])) or "none"
-        lines.append(
-            f"| {lab} | {shown} | {t['team']:.1f} | {t['coverage']:.1f} "
-            f"| {t['collisions']:.1f} | {t['away']:.2f} | {leavers} |"
-        )
+        lines.append(f"| {lab} | {shown} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -192,11 +243,12 @@ def main() -> None:
         "# What the trained teams do (generated by `results/fig2/behaviour.py`; do not edit)",
         "",
         f"Each run's final policies on the same {EPISODES} fresh episodes (reset seed "
-        f"{EVAL_SEED}), actions sampled. Per episode: team return = coverage term + collision",
-        f"term; agents away: agents farther than {AWAY:g} from the centre at the episode's end",
-        "(landmarks and starts lie in [−1, 1]²); leavers: the agents away in more than half of",
-        "the episodes (agent 0 is the one rewarded for coverage). Method rows: mean ± 95%",
-        "Student-t half-width over runs; the random policy is one run of uniform actions.",
+        f"{EVAL_SEED}), actions sampled; the terms add up to the team return, per episode",
+        "(`behaviour.py`'s docstring defines them). Navigation: agents away are those farther",
+        f"than {AWAY:g} from the centre at the episode's end (landmarks and starts lie in",
+        "[−1, 1]²); leavers: the agents away in more than half of the episodes (agent 0 is the",
+        "one rewarded for coverage). Method rows: mean ± 95% Student-t half-width over runs;",
+        "the random policy is one run of uniform actions.",
     ]
     for name in SETTINGS:
         folder = HERE / name

@@ -177,16 +177,17 @@ def test_an_unfinished_run_or_a_foreign_file_is_refused(finished_sweep, tmp_path
     assert not (tmp_path / "ran").exists()
 
 
-def test_behaviour_measures_only_the_paper_s_navigation_reward(tmp_path):
+def test_behaviour_measures_only_the_paper_s_rewards(tmp_path):
     behaviour = load_behaviour()
     for cfg in (
         RunConfig(task="navigation", reward_mode="shared"),
-        RunConfig(task="treasure", hunters=2, banks=1),
+        RunConfig(task="treasure", hunters=2, banks=1, reward_mode="shared"),
         RunConfig(env="mpe2.simple_spread_v4:parallel_env"),
     ):
-        with pytest.raises(ValueError, match="only the paper's navigation reward"):
+        with pytest.raises(ValueError, match="only the paper's two tasks with the paper's"):
             behaviour.check_measurable(cfg, tmp_path / "x.pt")
     behaviour.check_measurable(RunConfig(task="navigation"), tmp_path / "x.pt")
+    behaviour.check_measurable(RunConfig(task="treasure", hunters=2, banks=1), tmp_path / "x.pt")
 
 
 def test_behaviour_splits_the_team_return_into_coverage_and_collisions():
@@ -228,3 +229,83 @@ def test_behaviour_splits_the_team_return_into_coverage_and_collisions():
     assert terms["team"] == pytest.approx(terms["coverage"] + terms["collisions"])
     assert 0 < terms["away"] == far / n
     assert terms["leavers"] == leavers and 0 < len(leavers) < cfg.n_agents
+
+
+def greedy_hunters(env: BatchedEnv):
+    """Hunters head for the nearest live treasure, or for the bank of the colour they hold;
+    banks stay (moves along the larger axis of the way there: 1 -x, 2 +x, 3 -y, 4 +y)."""
+
+    def act(obs, first):
+        w = env.snapshot()
+        held, pos = w["holding"], w["agent_pos"]
+        hunters = held.shape[1]
+        to_t = w["landmark_pos"][:, None] - pos[:, :hunters, None]  # (B, H, T, 2)
+        dist = np.where(w["alive"][:, None], np.hypot(to_t[..., 0], to_t[..., 1]), np.inf)
+        way = np.take_along_axis(to_t, dist.argmin(2)[..., None, None], axis=2)[:, :, 0]
+        bank = np.take_along_axis(pos, (hunters + np.maximum(held, 0))[..., None], axis=1)
+        way = np.where((held >= 0)[..., None], bank - pos[:, :hunters], way)
+        along_x = np.abs(way[..., 0]) > np.abs(way[..., 1])
+        moves = np.where(along_x, np.where(way[..., 0] > 0, 2, 1), np.where(way[..., 1] > 0, 4, 3))
+        return np.concatenate([moves, np.zeros((len(pos), pos.shape[1] - hunters), int)], axis=1)
+
+    return act
+
+
+def test_behaviour_counts_treasure_pickups_and_deliveries_and_splits_by_role():
+    """Against counts made here, hunter by hunter, from the holdings of a second copy of the
+    world playing the same greedy hunters, and the rewards summed agent by agent (hunters
+    first, then banks)."""
+    behaviour = load_behaviour()
+    cfg = RunConfig(task="treasure", hunters=3, banks=1, steps=40, max_cycles=40)
+    n = behaviour.EPISODES
+    ref = BatchedEnv(cfg.task, n, 0, hunters=3, banks=1, max_cycles=cfg.steps + 5)
+    obs = ref.reset(seed=behaviour.EVAL_SEED)
+    before = ref.snapshot()["holding"]
+    pickups = deliveries = banks = collisions = 0.0
+    act = greedy_hunters(ref)
+    for _ in range(cfg.steps):
+        res = ref.step(act(obs, None))
+        after = ref.snapshot()["holding"]
+        for b in range(n):
+            for h in range(cfg.hunters):
+                pickups += before[b, h] == -1 and after[b, h] != -1
+                deliveries += before[b, h] != -1 and after[b, h] == -1
+                collisions += res.rewards[b, h]
+            banks += res.rewards[b, cfg.hunters]
+        before, obs = after, res.obs
+    ref.close()
+    env = behaviour.open_episodes(cfg)
+    terms = behaviour.treasure_terms(env, greedy_hunters(env), cfg.steps)
+    env.close()
+    assert terms["pickups"] == pytest.approx(pickups / n) and pickups > 0
+    assert terms["deliveries"] == pytest.approx(deliveries / n) and deliveries > 0
+    assert terms["banks"] == pytest.approx(banks / n, rel=1e-6)
+    assert terms["collisions"] == pytest.approx(collisions / n, abs=1e-6) and collisions < 0
+    assert terms["team"] == pytest.approx(terms["banks"] + terms["collisions"])
+
+
+def test_behaviour_tables_a_setting_from_its_sweeps_policy_files(tmp_path):
+    behaviour = load_behaviour()
+    setting = tmp_path / "treasure3"
+    task = ["--task", "treasure", "--hunters", "2", "--banks", "1", "--iterations", "1", *TINY]
+    for methods, seeds, sweep_dir in (
+        (["independent"], ["0", "1"], "baselines"),
+        (["matrpo"], ["0"], "matrpo_paper"),
+    ):
+        args = [*task, "--methods", *methods, "--seeds", *seeds, "--jobs", "1"]
+        assert main([*args, "--out", str(setting / sweep_dir)]) == 0
+    lines = behaviour.setting_section(setting)
+    assert lines[0].startswith("| method | runs | team return | banks' term |")
+    by_method = [line.split(" | ")[:2] for line in lines[2 : lines.index("")]]
+    assert by_method == [
+        ["| independent", "2"],
+        ["| random", "1"],
+        ["| matrpo [matrpo_paper]", "1"],
+    ]
+    per_run = [line.split(" | ")[:2] for line in lines[lines.index("Per run:") + 4 :]]
+    assert per_run == [
+        ["| independent", "0"],
+        ["| independent", "1"],
+        ["| random", "–"],
+        ["| matrpo [matrpo_paper]", "0"],
+    ]
