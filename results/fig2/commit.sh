@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# Commit what the Fig. 2 sweeps have so far, at any moment (while run.sh runs, or after it
+# stopped): every sweep's manifest, returns.csv, commands.txt and kept policies; fig2.png,
+# tables.md and behaviour.md regenerated from them; the folders of the runs not finished yet
+# (their checkpoints: a later session continues them from a fresh clone); and the folders of
+# finished runs taken out of the index (their rows are in returns.csv, their policies kept).
+#
+#   bash results/fig2/commit.sh "message"        # commit now
+#   bash results/fig2/commit.sh --stop "message" # stop run.sh first (SIGTERM to its group)
+#
+# A run's folder caught mid-iteration is still one it resumes from: each learner keeps its last
+# two checkpoints and rows.jsonl is appended after them, and the resume takes the last
+# iteration that all of them have (matrpo.sweep.RunDir.resume_point).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+OUT=results/fig2
+stop=0
+if [ "${1:-}" = "--stop" ]; then stop=1; shift; fi
+message=${1:?usage: commit.sh [--stop] MESSAGE}
+if [ "$stop" = 1 ]; then
+    for pid in $(pgrep -f "bash $OUT/run.sh" || true); do
+        pgid=$(ps -o pgid= -p "$pid" | tr -d ' ')
+        [ -n "$pgid" ] && kill -TERM -- "-$pgid" 2>/dev/null || true
+    done
+    for _ in $(seq 120); do  # each run finishes its iteration's checkpoint and exits
+        pgrep -f "matrpo-experiment .*$OUT/|bash $OUT/run.sh" > /dev/null || break
+        sleep 1
+    done
+    if pgrep -f "matrpo-experiment .*$OUT/|bash $OUT/run.sh" > /dev/null; then
+        echo "commit.sh: run.sh still running after 120 s; not committing" >&2
+        exit 1
+    fi
+fi
+.venv/bin/python "$OUT/fig2.py" > /dev/null
+.venv/bin/python "$OUT/behaviour.py" > /dev/null
+git add "$OUT/fig2.png" "$OUT/tables.md" "$OUT/behaviour.md"
+for manifest in "$OUT"/*/*/manifest.json; do
+    sweep=$(dirname "$manifest")
+    git add "$manifest" "$sweep/commands.txt"
+    [ -f "$sweep/returns.csv" ] && git add "$sweep/returns.csv"
+    [ -d "$sweep/policies" ] && git add "$sweep/policies"
+    # "name status" per run, from the manifest
+    .venv/bin/python -c 'import json, sys
+for r in json.load(open(sys.argv[1]))["runs"]:
+    print(r["name"], r["status"])' "$manifest" | while read -r name status; do
+        run="$sweep/runs/$name"
+        if [ "$status" = done ]; then
+            git rm -r -q --cached --ignore-unmatch "$run"
+        elif [ -d "$run" ]; then
+            git add -A -f "$run"
+        fi
+    done
+done
+if git diff --cached --quiet; then
+    echo "commit.sh: nothing new to commit"
+else
+    git commit -q -m "$message"
+    git log --oneline -1
+fi
