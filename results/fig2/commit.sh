@@ -47,7 +47,12 @@ for r in json.load(open(sys.argv[1]))["runs"]:
         if [ "$status" = done ]; then
             git rm -r -q --cached --ignore-unmatch "$run"
         elif [ -d "$run" ]; then
-            git add -A -f "$run"
+            # a running worker may prune a checkpoint while git reads the folder: try again
+            for try in 1 2 3 4 5; do
+                git add -A -f "$run" 2>/dev/null && break
+                [ "$try" = 5 ] && { echo "commit.sh: cannot add $run" >&2; exit 1; }
+                sleep 1
+            done
         fi
     done
 done
