@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
-# Commit what the Fig. 2 sweeps have so far, at any moment (while run.sh runs, or after it
-# stopped): every sweep's manifest, returns.csv, commands.txt and kept policies; fig2.png,
-# tables.md and behaviour.md regenerated from them; the folders of the runs not finished yet
-# (their checkpoints: a later session continues them from a fresh clone); and the folders of
+# Commit what the Fig. 2 sweeps have so far: every sweep's manifest, returns.csv, commands.txt
+# and kept policies; fig2.png, tables.md and behaviour.md regenerated from them; the folders of
 # finished runs taken out of the index (their rows are in returns.csv, their policies kept).
 #
-#   bash results/fig2/commit.sh "message"        # commit now
-#   bash results/fig2/commit.sh --stop "message" # stop run.sh first (SIGTERM to its group)
+#   bash results/fig2/commit.sh "message"        # any time, while run.sh runs
+#   bash results/fig2/commit.sh --stop "message" # end of a session: stop run.sh, then commit,
+#                                                # with the folders of the unfinished runs
 #
-# A run's folder caught mid-iteration is still one it resumes from: each learner keeps its last
-# two checkpoints and rows.jsonl is appended after them, and the resume takes the last
-# iteration that all of them have (matrpo.sweep.RunDir.resume_point).
+# --stop also commits the unfinished runs' folders (their checkpoints, 2-5 MB per run): a later
+# session continues them from a fresh clone. Without it the index keeps the folders of the last
+# session's end, a consistent older state, and the history does not grow by a copy per commit.
+# A folder is added the same way if a worker is still writing: each learner keeps its last two
+# checkpoints and rows.jsonl is appended after them, and the resume takes the last iteration
+# that all of them have (matrpo.sweep.RunDir.resume_point).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=results/fig2
@@ -46,7 +48,7 @@ for r in json.load(open(sys.argv[1]))["runs"]:
         run="$sweep/runs/$name"
         if [ "$status" = done ]; then
             git rm -r -q --cached --ignore-unmatch "$run"
-        elif [ -d "$run" ]; then
+        elif [ "$stop" = 1 ] && [ -d "$run" ]; then
             # a running worker may prune a checkpoint while git reads the folder: try again
             for try in 1 2 3 4 5; do
                 git add -A -f "$run" 2>/dev/null && break
