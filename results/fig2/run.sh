@@ -17,6 +17,8 @@
 # Regenerate the figure and tables with .venv/bin/python results/fig2/fig2.py at any time.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+# a fresh clone: the locked environment first (as make demo / make test do)
+[ -x .venv/bin/matrpo-experiment ] || make .venv/.installed
 OUT=${FIG2_OUT:-results/fig2}
 BUDGET=${FIG2_BUDGET:-"--seeds 0 1 2 3 4 --iterations 500 --episodes 100 --steps 100"}
 LANES=${LANES:-2}
@@ -34,6 +36,9 @@ TR12="--task treasure --hunters 9 --banks 3"
 # the first ADMM step spelled out (results/admm_variants' "today")
 PAPER="--set schedule=cyclic --set update.primal=fisher --set update.other_heads=network --set update.guard=true --set update.final_line_search=false --set update.cg_recycle=0 --set update.primal_cg_iters=10 --set update.link_values=exact --set update.admm_tol=0 --set update.admm_patience=0 --set update.guard_keeps_previous=true"
 baselines() { sweep "$1/baselines" --methods centralized independent $2; }
+# centralized TRPO with the joint bound N * delta/N that MATRPO's per-agent bounds add up to
+# (0.018 on navigation N = 6), against its default delta = delta/N (results/README.md)
+joint_bound() { sweep nav6/centralized_joint --methods centralized $NAV6 --max-kl 0.018; }
 matrpo() { sweep "$1/matrpo" --methods matrpo $2; }
 paper_rows() {
     sweep nav3/matrpo_paper --methods matrpo $NAV3 $PAPER
@@ -43,12 +48,12 @@ paper_rows() {
 }
 if [ "$LANES" = 1 ]; then
     baselines nav3 "$NAV3"; matrpo nav3 "$NAV3"
-    baselines nav6 "$NAV6"; matrpo nav6 "$NAV6"
+    baselines nav6 "$NAV6"; joint_bound; matrpo nav6 "$NAV6"
     baselines treasure8 "$TR8"; matrpo treasure8 "$TR8"
     baselines treasure12 "$TR12"; matrpo treasure12 "$TR12"
     paper_rows
 else
-    (baselines nav3 "$NAV3"; baselines nav6 "$NAV6"; baselines treasure8 "$TR8"
+    (baselines nav3 "$NAV3"; baselines nav6 "$NAV6"; joint_bound; baselines treasure8 "$TR8"
      baselines treasure12 "$TR12"; paper_rows) & first=$!
     (matrpo nav3 "$NAV3"; matrpo nav6 "$NAV6"; matrpo treasure8 "$TR8"
      matrpo treasure12 "$TR12") & second=$!
