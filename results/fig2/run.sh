@@ -4,6 +4,7 @@
 # of issue 15. Per setting one sweep of the baselines (random, centralized and independent
 # TRPO) and one of MATRPO with the defaults; then the paper-faithful MATRPO (the first ADMM
 # step) as a second row. Table I's delta/N, K and beta come from matrpo-experiment's defaults.
+# After navigation N = 6's baselines, centralized TRPO there with the joint bound 0.018.
 # Each sweep resumes where a session stopped it (matrpo-experiment --resume): rerun this file.
 # Stop it with SIGTERM or SIGINT to its process group (kill -TERM -PGID): every run keeps its
 # last finished iteration.
