@@ -4,8 +4,9 @@
 # finished runs taken out of the index (their rows are in returns.csv, their policies kept).
 #
 #   bash results/fig2/commit.sh "message"        # any time, while run.sh runs
-#   bash results/fig2/commit.sh --stop "message" # end of a session: stop run.sh, then commit,
-#                                                # with the folders of the unfinished runs
+#   bash results/fig2/commit.sh --stop "message" # end of a session: stop run.sh and any
+#                                                # other fig2 sweep of this checkout, then
+#                                                # commit, with the unfinished runs' folders
 #
 # --stop also commits the unfinished runs' folders (their checkpoints, 2-5 MB per run): a later
 # session continues them from a fresh clone. Without it the index keeps the folders of the last
@@ -19,17 +20,24 @@ OUT=results/fig2
 stop=0
 if [ "${1:-}" = "--stop" ]; then stop=1; shift; fi
 message=${1:?usage: commit.sh [--stop] MESSAGE}
+here=$(pwd -P)
+ours() {  # the run.sh and matrpo-experiment processes of this repository's fig2 sweeps
+    for pid in $(pgrep -f "bash $OUT/run.sh|matrpo-experiment .*$OUT/" || true); do
+        [ "$(readlink "/proc/$pid/cwd" 2>/dev/null)" = "$here" ] && echo "$pid"
+    done
+    return 0
+}
 if [ "$stop" = 1 ]; then
-    for pid in $(pgrep -f "bash $OUT/run.sh" || true); do
+    for pid in $(ours); do  # SIGTERM to each one's process group: its pool workers too
         pgid=$(ps -o pgid= -p "$pid" | tr -d ' ')
         [ -n "$pgid" ] && kill -TERM -- "-$pgid" 2>/dev/null || true
     done
     for _ in $(seq 120); do  # each run finishes its iteration's checkpoint and exits
-        pgrep -f "matrpo-experiment .*$OUT/|bash $OUT/run.sh" > /dev/null || break
+        [ -z "$(ours)" ] && break
         sleep 1
     done
-    if pgrep -f "matrpo-experiment .*$OUT/|bash $OUT/run.sh" > /dev/null; then
-        echo "commit.sh: run.sh still running after 120 s; not committing" >&2
+    if [ -n "$(ours)" ]; then
+        echo "commit.sh: fig2 sweeps still running after 120 s: $(ours | tr '\n' ' ')" >&2
         exit 1
     fi
 fi
