@@ -13,7 +13,8 @@ steps, the random policy as a dashed line (one panel each); and a table of the f
 (per seed the mean of the last 10% of iterations, then mean ± 95% half-width over seeds), the
 share of the random → centralized gap, whether the MATRPO and independent intervals are
 separated, and MATRPO − centralized with its 95% Welch interval (the paper's claim: MATRPO
-is about as good as centralized TRPO). A run's label is its method, with its sweep's folder
+is about as good as centralized TRPO), against every centralized row (a sweep of centralized
+TRPO with another trust region is one). A run's label is its method, with its sweep's folder
 name when that is not `matrpo` or `baselines` (e.g. a paper-faithful MATRPO row). Below, every
 run: seeds, iterations, final return, wall time and the machine.
 """
@@ -154,16 +155,24 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
             f"MATRPO vs independent: intervals {'separated' if apart else 'overlap'} "
             f"({fmt(mat[0])} ± {fmt(mat[1])} against {fmt(ind[0])} ± {fmt(ind[1])})."
         )
-    central = [p["final"] for p in done if p["label"] == "centralized"]
+    # every MATRPO row against every centralized row (e.g. one with another trust region)
+    centrals = [lab for lab in finals if lab.startswith("centralized")]
     for lab in finals:
         mine = [p["final"] for p in done if p["label"] == lab]
-        if not lab.startswith("matrpo") or len(mine) < 2 or len(central) < 2:
-            continue
-        diff, half = welch_difference(mine, central)
-        verdict = (
-            "not below centralized within the interval" if diff + half >= 0 else "below centralized"
-        )
-        lines += ["", f"{lab} − centralized: {diff:+.1f} ± {fmt(half)} (Welch 95%): {verdict}."]
+        for cen_lab in centrals:
+            central = [p["final"] for p in done if p["label"] == cen_lab]
+            if not lab.startswith("matrpo") or len(mine) < 2 or len(central) < 2:
+                continue
+            diff, half = welch_difference(mine, central)
+            verdict = (
+                f"not below {cen_lab} within the interval"
+                if diff + half >= 0
+                else f"below {cen_lab}"
+            )
+            lines += [
+                "",
+                f"{lab} − {cen_lab}: {diff:+.1f} ± {fmt(half)} (Welch 95%): {verdict}.",
+            ]
     return lines
 
 

@@ -92,6 +92,25 @@ def test_random_rows_that_differ_between_sweeps_are_an_error(tmp_path):
         fig2.read_setting(tmp_path / "s")
 
 
+def test_matrpo_is_compared_with_every_centralized_row(tmp_path):
+    fig2 = load_fig2()
+    write_sweep(
+        tmp_path / "s" / "matrpo", {("matrpo", 0): [-10.0] * 10, ("matrpo", 1): [-12.0] * 10}
+    )
+    write_sweep(
+        tmp_path / "s" / "centralized_joint",
+        {("centralized", 0): [-20.0] * 10, ("centralized", 1): [-22.0] * 10},
+    )
+    _, planned = fig2.read_setting(tmp_path / "s")
+    table = "\n".join(fig2.setting_table(planned))
+    # var(−10, −12)/2 + var(−20, −22)/2 = 2, Welch ν = 2: t(0.975, 2) · √2 = 6.1
+    assert (
+        "matrpo − centralized [centralized_joint]: +10.0 ± 6.1 (Welch 95%): not below "
+        "centralized [centralized_joint] within the interval." in table
+    )
+    assert "matrpo − centralized:" not in table  # no plain centralized row here
+
+
 def test_a_sweep_other_than_matrpo_or_baselines_labels_its_rows(tmp_path):
     fig2 = load_fig2()
     write_sweep(tmp_path / "s" / "matrpo_paper", {("matrpo", 0): [1.0] * 10})
