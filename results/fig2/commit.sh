@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Commit what the Fig. 2 sweeps have so far: every sweep's manifest, returns.csv, commands.txt
-# and kept policies; fig2.png, tables.md and behaviour.md regenerated from them; the folders of
+# Commit what the Fig. 2 sweeps have so far: every sweep's manifest, returns.csv, commands.txt,
+# kept policies (and summary and plot once complete); fig2.png, tables.md and behaviour.md regenerated from them; the folders of
 # finished runs taken out of the index (their rows are in returns.csv, their policies kept).
 #
 #   bash results/fig2/commit.sh "message"        # any time, while run.sh runs
@@ -47,7 +47,9 @@ git add "$OUT/fig2.png" "$OUT/tables.md" "$OUT/behaviour.md"
 for manifest in "$OUT"/*/*/manifest.json; do
     sweep=$(dirname "$manifest")
     git add "$manifest" "$sweep/commands.txt"
-    [ -f "$sweep/returns.csv" ] && git add "$sweep/returns.csv"
+    for made in returns.csv summary.txt learning_curves.png; do  # the last two once complete
+        [ -f "$sweep/$made" ] && git add "$sweep/$made"
+    done
     [ -d "$sweep/policies" ] && git add "$sweep/policies"
     # "name status" per run, from the manifest
     .venv/bin/python -c 'import json, sys
