@@ -147,6 +147,14 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
         gap = (mean - rnd) / (cen - rnd) if lab not in ("random", "centralized") else math.nan
         share = "–" if math.isnan(gap) else f"{gap:.0%}"
         lines.append(f"| {lab} | {n} / {total} | {fmt(mean)} ± {fmt(half)} | {share} |")
+    for other in (lab for lab in finals if lab.startswith("centralized [")):
+        ref = finals[other][0]  # another trust region: the same gap shares against it
+        shares = [
+            f"{lab} {(finals[lab][0] - rnd) / (ref - rnd):.0%}"
+            for lab in finals
+            if lab != "random" and not lab.startswith("centralized")
+        ]
+        lines += ["", f"Gap closed to {other} ({fmt(ref)}) instead: " + ", ".join(shares) + "."]
     mat, ind = finals.get("matrpo"), finals.get("independent")
     if mat and ind and mat[2] > 1 and ind[2] > 1:
         apart = mat[0] - mat[1] > ind[0] + ind[1] or mat[0] + mat[1] < ind[0] - ind[1]

@@ -109,6 +109,11 @@ def test_matrpo_is_compared_with_every_centralized_row(tmp_path):
         "centralized [centralized_joint] within the interval." in table
     )
     assert "matrpo − centralized:" not in table  # no plain centralized row here
+    # random −30 (below): matrpo's −11 closes (−11 + 30) / (−21 + 30) = 211% of that gap
+    write_sweep(tmp_path / "s" / "baselines", {("random", 0): [-30.0] * 10})
+    _, planned = fig2.read_setting(tmp_path / "s")
+    table = "\n".join(fig2.setting_table(planned))
+    assert "Gap closed to centralized [centralized_joint] (-21.0) instead: matrpo 211%." in table
 
 
 def test_a_sweep_other_than_matrpo_or_baselines_labels_its_rows(tmp_path):
