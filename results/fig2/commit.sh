@@ -29,7 +29,8 @@ ours() {  # the run.sh and matrpo-experiment processes of this repository's fig2
 }
 if [ "$stop" = 1 ]; then
     for pid in $(ours); do  # SIGTERM to each one's process group: its pool workers too
-        pgid=$(ps -o pgid= -p "$pid" | tr -d ' ')
+        # the group may be gone already (an earlier pid's SIGTERM ended it)
+        pgid=$(ps -o pgid= -p "$pid" 2>/dev/null | tr -d ' ' || true)
         [ -n "$pgid" ] && kill -TERM -- "-$pgid" 2>/dev/null || true
     done
     for _ in $(seq 120); do  # each run finishes its iteration's checkpoint and exits
