@@ -94,7 +94,11 @@ def stand_in(cwd: Path) -> subprocess.Popen:
 def test_commit_with_stop_ends_this_checkouts_sweeps_and_keeps_the_unfinished_runs(tmp_path):
     repo, sweep = scratch_repo(tmp_path)
     (tmp_path / "other").mkdir()
-    mine, other = stand_in(repo), stand_in(tmp_path / "other")
+    # as the real run.sh: its lanes are subshells, so several processes of one group match,
+    # and the group is gone before the later ones are looked at
+    (repo / "results" / "fig2" / "run.sh").write_text("(sleep 120) & (sleep 120) & wait\n")
+    mine = subprocess.Popen(["bash", "results/fig2/run.sh"], cwd=repo, start_new_session=True)
+    other = stand_in(tmp_path / "other")
     try:
         time.sleep(0.2)
         done = commit_sh(repo, "--stop", "end of session")
