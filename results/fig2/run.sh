@@ -4,7 +4,8 @@
 # of issue 15. Per setting one sweep of the baselines (random, centralized and independent
 # TRPO) and one of MATRPO with the defaults; then the paper-faithful MATRPO (the first ADMM
 # step) as a second row. Table I's delta/N, K and beta come from matrpo-experiment's defaults.
-# After navigation N = 6's baselines, centralized TRPO there with the joint bound 0.018.
+# After each setting's baselines, centralized TRPO with the joint bound N * delta/N
+# (0.009, 0.018, 0.008, 0.012): the sum of MATRPO's per-agent bounds.
 # Each sweep resumes where a session stopped it (matrpo-experiment --resume): rerun this file.
 # Stop it with SIGTERM or SIGINT to its process group (kill -TERM -PGID): every run keeps its
 # last finished iteration.
@@ -37,9 +38,9 @@ TR12="--task treasure --hunters 9 --banks 3"
 # the first ADMM step spelled out (results/admm_variants' "today")
 PAPER="--set schedule=cyclic --set update.primal=fisher --set update.other_heads=network --set update.guard=true --set update.final_line_search=false --set update.cg_recycle=0 --set update.primal_cg_iters=10 --set update.link_values=exact --set update.admm_tol=0 --set update.admm_patience=0 --set update.guard_keeps_previous=true"
 baselines() { sweep "$1/baselines" --methods centralized independent $2; }
-# centralized TRPO with the joint bound N * delta/N that MATRPO's per-agent bounds add up to
-# (0.018 on navigation N = 6), against its default delta = delta/N (results/README.md)
-joint_bound() { sweep nav6/centralized_joint --methods centralized $NAV6 --max-kl 0.018; }
+# centralized TRPO with the joint bound N * delta/N that MATRPO's per-agent bounds add up to,
+# against its default delta = delta/N (results/README.md): joint_bound SETTING ARGS KL
+joint_bound() { sweep "$1/centralized_joint" --methods centralized $2 --max-kl "$3"; }
 matrpo() { sweep "$1/matrpo" --methods matrpo $2; }
 paper_rows() {
     sweep nav3/matrpo_paper --methods matrpo $NAV3 $PAPER
@@ -48,14 +49,18 @@ paper_rows() {
     sweep treasure12/matrpo_paper --methods matrpo $TR12 $PAPER
 }
 if [ "$LANES" = 1 ]; then
-    baselines nav3 "$NAV3"; matrpo nav3 "$NAV3"
-    baselines nav6 "$NAV6"; joint_bound; matrpo nav6 "$NAV6"
-    baselines treasure8 "$TR8"; matrpo treasure8 "$TR8"
-    baselines treasure12 "$TR12"; matrpo treasure12 "$TR12"
+    baselines nav3 "$NAV3"; joint_bound nav3 "$NAV3" 0.009; matrpo nav3 "$NAV3"
+    baselines nav6 "$NAV6"; joint_bound nav6 "$NAV6" 0.018; matrpo nav6 "$NAV6"
+    baselines treasure8 "$TR8"; joint_bound treasure8 "$TR8" 0.008; matrpo treasure8 "$TR8"
+    baselines treasure12 "$TR12"; joint_bound treasure12 "$TR12" 0.012
+    matrpo treasure12 "$TR12"
     paper_rows
 else
-    (baselines nav3 "$NAV3"; baselines nav6 "$NAV6"; joint_bound; baselines treasure8 "$TR8"
-     baselines treasure12 "$TR12"; paper_rows) & first=$!
+    (baselines nav3 "$NAV3"; joint_bound nav3 "$NAV3" 0.009
+     baselines nav6 "$NAV6"; joint_bound nav6 "$NAV6" 0.018
+     baselines treasure8 "$TR8"; joint_bound treasure8 "$TR8" 0.008
+     baselines treasure12 "$TR12"; joint_bound treasure12 "$TR12" 0.012
+     paper_rows) & first=$!
     (matrpo nav3 "$NAV3"; matrpo nav6 "$NAV6"; matrpo treasure8 "$TR8"
      matrpo treasure12 "$TR12") & second=$!
     status=0
