@@ -149,20 +149,21 @@ def open_episodes(cfg: RunConfig) -> BatchedEnv:
     return BatchedEnv(cfg.task, EPISODES, EVAL_SEED, backend=cfg.env_backend, **kwargs)
 
 
+def play(cfg: RunConfig, make_act: Callable[[BatchedEnv], Act]) -> dict[str, Any]:
+    """The terms of the run's task for the team `make_act(env)` on `open_episodes(cfg)`."""
+    env = open_episodes(cfg)
+    try:
+        return TERMS[cfg.task][0](env, make_act(env), episode_length(cfg))
+    finally:
+        env.close()
+
+
 def play_policy_file(path: Path) -> tuple[str, int, dict[str, Any]]:
     """(method, seed, terms of its task) of the finished run kept in policy file `path`."""
     cfg, method, agents = load_final_policies(path)
     check_measurable(cfg, path)
     seed_actions(agents, EVAL_SEED)
-    env = open_episodes(cfg)
-    try:
-        terms = TERMS[cfg.task][0](
-            env,
-            lambda obs, first: team_actions(cfg, agents, obs, False, first),
-            episode_length(cfg),
-        )
-    finally:
-        env.close()
+    terms = play(cfg, lambda env: lambda obs, first: team_actions(cfg, agents, obs, False, first))
     return method, cfg.seed, terms
 
 
@@ -170,17 +171,13 @@ def play_random(path: Path) -> dict[str, Any]:
     """The terms of the uniform-random policy on the task of policy file `path`."""
     cfg, _, _ = load_final_policies(path)
     check_measurable(cfg, path)
-    env = open_episodes(cfg)
     rng = np.random.default_rng(EVAL_SEED)
-    counts = np.array(env.n_actions)
-    try:
-        return TERMS[cfg.task][0](
-            env,
-            lambda obs, first: rng.integers(0, counts, size=(env.n_envs, env.n_agents)),
-            episode_length(cfg),
-        )
-    finally:
-        env.close()
+
+    def uniform(env: BatchedEnv) -> Act:
+        counts = np.array(env.n_actions)
+        return lambda obs, first: rng.integers(0, counts, size=(env.n_envs, env.n_agents))
+
+    return play(cfg, uniform)
 
 
 def mean_pm(values: Sequence[float], digits: int = 1) -> str:
