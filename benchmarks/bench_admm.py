@@ -25,8 +25,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -48,6 +46,7 @@ from bus import LinkMsg
 from env_server import BatchedEnv
 from run_contract.config import RunConfig, with_overrides
 from run_contract.hyperparameters import UpdateConfig
+from run_contract.plumbing import machine
 from topology import incident_edges, ring, rounds_of, schedule
 
 Spec = dict[str, Any]
@@ -613,10 +612,7 @@ def main() -> None:
     if args.iterations < 2:
         p.error("--iterations must be at least 2 (the first is not counted)")
     torch.set_num_threads(1)
-    print(
-        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"Python {platform.python_version()}, torch {torch.__version__}, 1 torch thread"
-    )
+    print(f"machine: {machine(f'torch {torch.__version__}', '1 torch thread')}")
     print(f"new default: {' '.join(set_flags(NEW_DEFAULT))}")
     print(f"today: {' '.join(set_flags(TODAY))} (β: Table I's)")
     with tempfile.TemporaryDirectory() as tmp_name:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 from collections.abc import Callable
 
@@ -24,6 +23,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 from env_server import BatchedEnv  # noqa: E402
 from env_server.factory import make_mpe2_original  # noqa: E402
+from run_contract.plumbing import machine  # noqa: E402
 
 N_ACTIONS = 5
 PAPER_STEPS_PER_ITER = 100 * 100  # 100 paths x 100 steps (Table I)
@@ -49,20 +49,6 @@ CONFIGS: list[tuple[str, str, dict, Callable]] = [
         lambda mc: make_mpe2_original("treasure", mc, hunters=6, banks=2),
     ),
 ]
-
-
-def machine() -> str:
-    """CPU model, core count, Python and numpy versions."""
-    model = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return (
-        f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, "
-        f"Python {platform.python_version()}, numpy {np.__version__}"
-    )
 
 
 def bench_mpe2_loop(make: Callable, n_envs: int, n_batch_steps: int, max_cycles: int) -> float:
@@ -105,7 +91,7 @@ def main() -> None:
     if args.quick:
         args.n_envs, args.steps, args.slow_steps = 20, 100, 10
 
-    print(f"machine: {machine()}")
+    print(f"machine: {machine(f'numpy {np.__version__}')}")
     print(
         f"B={args.n_envs} copies, episodes of {args.max_cycles} steps, "
         f"{args.steps} batched steps (vector) / {args.slow_steps} (mpe2 loops), random actions"

@@ -48,7 +48,6 @@ import io
 import logging
 import multiprocessing
 import os
-import platform
 import shlex
 import signal
 import subprocess
@@ -76,7 +75,7 @@ from run_contract.config import (
     with_overrides,
 )
 from run_contract.hyperparameters import NetworkConfig, UpdateConfig
-from run_contract.plumbing import ExitCode, exit_on_stop_signal, on_stop_signals
+from run_contract.plumbing import ExitCode, exit_on_stop_signal, machine, on_stop_signals
 from run_contract.rundir import PUBLIC_FILE, atomic_write
 
 if TYPE_CHECKING:
@@ -181,6 +180,7 @@ def run_one(
                 if agent.iteration != start:
                     raise SweepError(f"{path} holds iteration {agent.iteration}, not {start}")
         run.prepare(start)
+        run.record_session(start, machine(), code_version())
         rows = run.rows()
         offset = float(rows[-1]["wall_s"]) if rows else 0.0
         if start:
@@ -216,6 +216,7 @@ def run_random(cfg: RunConfig, run_dir: Path | None = None) -> list[dict]:
             run.check_config()
             return run.rows()
         run.prepare(0)
+        run.record_session(0, machine(), code_version())
         rows = random_rows(cfg)
         run.write_all_rows(rows)
     return rows
@@ -572,13 +573,6 @@ def sweep_runs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
     return [(RANDOM, by_seed[s]) for s in args.seeds] + runs
 
 
-def machine() -> str:
-    return (
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"Python {platform.python_version()}"
-    )
-
-
 def code_version() -> str:
     """The commit this code runs from, "<sha> with local changes" when tracked files outside
     results/ differ from it, or the installed package's version outside a git checkout:
@@ -806,7 +800,11 @@ def train_pending(
                 log.error("failed: %s: %s", entry["name"], error)
             else:
                 entry.pop("error", None)
-                entry.update(status=DONE, final_team_return=rows[-1]["team_return"])
+                entry.update(
+                    status=DONE,
+                    final_team_return=rows[-1]["team_return"],
+                    sessions=run_dirs[index].sessions(),
+                )
                 log.warning(
                     "done: %s seed %d, final team return %.2f",
                     entry["method"],

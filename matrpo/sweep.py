@@ -15,6 +15,9 @@ Layout::
                                   plays it):
         config.json               the run's RunConfig
         rows.jsonl                its returns.csv rows so far, one JSON line per iteration
+        sessions.jsonl            per session that trained it: the iteration it started at,
+                                  the machine and the code (the manifest keeps a finished
+                                  run's, as its "sessions")
         agent_<q>/ or central/    checkpoint.pt (the newest) and checkpoints/iteration_<k>.pt
                                   (the last two): policy, critic, optimiser, RNG state
         run.lock                  held (flock) by the worker process training the run
@@ -49,6 +52,8 @@ RUNS = "runs"
 POLICIES = "policies"
 """the folder of the finished runs' policy files (`matrpo.policies`)."""
 ROWS = "rows.jsonl"
+SESSIONS = "sessions.jsonl"
+"""per run: the sessions that trained it (`RunDir.record_session`)."""
 SWEEP_LOCK = "sweep.lock"
 RUN_LOCK = "run.lock"
 FORMAT = 1
@@ -123,6 +128,49 @@ def load_manifest(out: Path) -> dict[str, Any]:
     return manifest
 
 
+def read_sessions(path: Path) -> list[dict[str, Any]]:
+    """The sessions a run's sessions.jsonl records, in order ([] if there is none); a line
+    that is not a session record is left out."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return []
+    out = []
+    for line in text.splitlines():
+        with contextlib.suppress(ValueError):
+            record = json.loads(line)
+            if isinstance(record, dict) and isinstance(record.get("from_iteration"), int):
+                out.append(record)
+    return out
+
+
+def machine_spans(
+    sessions: Sequence[dict[str, Any]], iterations: int, earlier: str
+) -> list[tuple[int, int, str]]:
+    """Which machine trained which iterations of a run: [(first, last, machine)] covering
+    0..iterations-1, consecutive spans of one machine merged.
+
+    `sessions` are a run's session records (`RunDir.record_session`); a session that trained
+    nothing (the next one starts where it did, or it starts at `iterations`) is left out, and
+    iterations before the first record are `earlier`'s (the sweep's machine, for runs begun
+    before runs recorded their sessions)."""
+    if iterations <= 0:
+        return []
+    starts: dict[int, str] = {}
+    for s in sessions:
+        if 0 <= s["from_iteration"] < iterations:
+            starts[s["from_iteration"]] = str(s.get("machine", "?"))  # a later one wins
+    starts.setdefault(0, earlier)
+    spans: list[tuple[int, int, str]] = []
+    ordered = sorted(starts.items())
+    for (first, name), (end, _) in zip(ordered, [*ordered[1:], (iterations, "")], strict=True):
+        if spans and spans[-1][2] == name:
+            spans[-1] = (spans[-1][0], end - 1, name)
+        else:
+            spans.append((first, end - 1, name))
+    return spans
+
+
 def run_config(entry: dict[str, Any]) -> RunConfig:
     """The RunConfig a manifest entry records."""
     return RunConfig.from_saved(entry["config"], f"the sweep manifest's run {entry['name']}")
@@ -141,6 +189,7 @@ class RunDir:
         names = [] if method == RANDOM else cfg.learner_names()
         self.learners = [self.path / name for name in names]
         self.rows_path = self.path / ROWS
+        self.sessions_path = self.path / SESSIONS
 
     def rows(self) -> list[dict[str, Any]]:
         """The rows of iterations 0, 1, ... as far as rows.jsonl has them all (a torn last line
@@ -159,6 +208,26 @@ class RunDir:
                 break
             out.append(row)
         return out
+
+    def sessions(self) -> list[dict[str, Any]]:
+        """The sessions that trained this run (`record_session`), oldest first."""
+        return read_sessions(self.sessions_path)
+
+    def record_session(self, start: int, machine: str, code: str) -> None:
+        """Record that this session trains the run from iteration `start` on `machine` with
+        `code` (atomically); records of sessions from `start` on are dropped, their
+        iterations being trained again."""
+        kept = [s for s in self.sessions() if s["from_iteration"] < start]
+        kept.append(
+            {
+                "from_iteration": start,
+                "machine": machine,
+                "code": code,
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            }
+        )
+        text = "".join(json.dumps(s) + "\n" for s in kept).encode()
+        rundir.atomic_write(self.sessions_path, text)
 
     def check_config(self) -> None:
         """SweepError if the folder holds another run's config.json."""
@@ -194,6 +263,7 @@ class RunDir:
         """Forget any earlier run in this folder (a new sweep reuses an old directory)."""
         (self.path / "config.json").unlink(missing_ok=True)
         self.rows_path.unlink(missing_ok=True)
+        self.sessions_path.unlink(missing_ok=True)
         if self.path.is_dir():
             for d in self.path.iterdir():
                 if (d / rundir.CHECKPOINT_DIR).is_dir() or (d / rundir.LATEST).exists():

@@ -1,5 +1,6 @@
-"""Process plumbing that every process of a run shares: logging set-up, stop signals and the
-exit codes the launcher, docker-compose and a user's scripts read.
+"""Process plumbing that every process of a run shares: logging set-up, stop signals, the
+exit codes the launcher, docker-compose and a user's scripts read, and the description of the
+machine that results record.
 
 Exit codes (every process; docs/protocol.md):
 
@@ -17,10 +18,13 @@ The router is the exception, as zenohd is: it serves until a stop signal and the
 from __future__ import annotations
 
 import logging
+import os
+import platform
 import signal
 import threading
 from collections.abc import Callable
 from enum import IntEnum
+from pathlib import Path
 from types import FrameType
 from typing import Any
 
@@ -95,3 +99,26 @@ class StopFlag:
 
     def wait(self, timeout: float | None = None) -> bool:
         return self.event.wait(timeout)
+
+
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The CPU's model name: Linux's `cpuinfo` "model name" (`platform.processor()` is empty
+    there), else `platform.processor()`, else the architecture."""
+    try:
+        for line in cpuinfo.read_text(errors="replace").splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and value.strip():
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def machine(*extra: str) -> str:
+    """This machine as results record it: CPU model and architecture, core count, Python,
+    then `extra` (e.g. "torch 2.13.0"); e.g. "AMD EPYC (x86_64), 2 cores, Python 3.11.7"."""
+    model, arch = cpu_model(), platform.machine()
+    cpu = model if not arch or arch in model else f"{model} ({arch})"
+    return ", ".join(
+        [cpu, f"{os.cpu_count()} cores", f"Python {platform.python_version()}", *extra]
+    )

@@ -16,7 +16,9 @@ separated, and MATRPO − centralized with its 95% Welch interval (the paper's c
 is about as good as centralized TRPO), against every centralized row (a sweep of centralized
 TRPO with another trust region is one). A run's label is its method, with its sweep's folder
 name when that is not `matrpo` or `baselines` (e.g. a paper-faithful MATRPO row). Below, every
-run: seeds, iterations, final return, wall time and the machine.
+run: seeds, iterations, final return, wall time and the machine (per span of iterations where
+sessions on different machines trained it; iterations trained before runs recorded their
+sessions show the machine the sweep was created on).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from matrpo.experiments import confidence_band, plot_methods, student_t_quantile
+from matrpo.sweep import SESSIONS, machine_spans, read_sessions
 
 HERE = Path(__file__).resolve().parent
 SETTINGS = {
@@ -81,7 +84,11 @@ def read_setting(folder: Path) -> tuple[list[dict], list[dict]]:
                 "iterations": len(mine),
                 "in_progress": in_progress,
                 "status": run["status"],
-                "machine": manifest.get("machine", "?"),
+                "machine": machines(
+                    run.get("sessions") or read_sessions(local.with_name(SESSIONS)),
+                    len(mine) or in_progress,
+                    manifest.get("machine", "?"),
+                ),
                 "wall_h": float(mine[-1]["wall_s"]) / 3600 if mine else math.nan,
                 "env_steps": int(mine[-1]["env_steps"]) if mine else 0,
                 "final": final_of(mine) if mine else math.nan,
@@ -99,6 +106,15 @@ def read_setting(folder: Path) -> tuple[list[dict], list[dict]]:
             planned.append(record)
             rows += [{**r, "label": record["label"]} for r in mine]
     return rows, planned
+
+
+def machines(sessions: Sequence[dict], iterations: int, earlier: str) -> str:
+    """The machine that trained a run's `iterations`, or, for several, which trained which
+    ("0–143: A; 144–499: B"); `earlier` for iterations before its first session record."""
+    spans = machine_spans(sessions, iterations, earlier)
+    if len(spans) <= 1:
+        return spans[0][2] if spans else earlier
+    return "; ".join(f"{first}–{last}: {name}" for first, last, name in spans)
 
 
 def final_of(rows: Sequence[dict]) -> float:

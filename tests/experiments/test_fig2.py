@@ -147,3 +147,30 @@ def test_welch_difference_against_the_textbook_formula():
     assert diff == pytest.approx(3.5 - 0.7 / 3)
     assert half == pytest.approx(stats.t.ppf(0.975, nu) * math.sqrt(sa + sb))
     assert math.isnan(fig2.welch_difference([1.0], b)[1])
+
+
+def test_the_machine_of_each_run_is_per_span_of_the_sessions_that_trained_it(tmp_path):
+    """A finished run's sessions come from the manifest, an unfinished run's from its folder;
+    iterations before the first record are the sweep's machine; one machine is given alone."""
+    fig2 = load_fig2()
+    folder = tmp_path / "s" / "matrpo"
+    write_sweep(folder, {("matrpo", 0): [1.0] * 10, ("matrpo", 1): [2.0] * 4})
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["runs"][0]["sessions"] = [
+        {"from_iteration": 0, "machine": "A"},
+        {"from_iteration": 6, "machine": "B"},
+    ]
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    local = folder / "runs" / "matrpo_seed1"
+    local.mkdir(parents=True)
+    (local / "rows.jsonl").write_text("{}\n" * 4)
+    (local / "sessions.jsonl").write_text(json.dumps({"from_iteration": 3, "machine": "B"}) + "\n")
+    _, planned = fig2.read_setting(tmp_path / "s")
+    machine = {p["seed"]: p["machine"] for p in planned}
+    assert machine == {0: "0–5: A; 6–9: B", 1: "0–2: test machine; 3–3: B"}
+    table = "\n".join(fig2.run_table(planned))
+    assert "| 1.0 | 0.01 | 0–5: A; 6–9: B |" in table
+    manifest["runs"][0]["sessions"] = [{"from_iteration": 0, "machine": "A"}]
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    _, planned = fig2.read_setting(tmp_path / "s")
+    assert planned[0]["machine"] == "A"

@@ -411,3 +411,73 @@ def test_a_sweep_entry_written_before_a_field_existed_is_named_on_resume(caplog,
         assert run_config({"name": "matrpo_seed4", "config": saved}).iterations == 3
     (record,) = caplog.records
     assert "matrpo_seed4" in record.getMessage() and "primal_cg_iters" in record.getMessage()
+
+
+def test_each_session_that_trains_a_run_records_its_machine_and_the_manifest_keeps_them(
+    tmp_path, monkeypatch
+):
+    from matrpo import experiments
+
+    cfg = tiny("matrpo")
+    monkeypatch.setattr(experiments, "machine", lambda: "machine A")
+    with pytest.raises(Stop):
+        run_one("matrpo", cfg, tmp_path / "run", on_row=stop_after(2))
+    monkeypatch.setattr(experiments, "machine", lambda: "machine B")
+    run_one("matrpo", cfg, tmp_path / "run")
+    run = sweep.RunDir(tmp_path / "run", cfg, "matrpo")
+    sessions = run.sessions()
+    assert [(s["from_iteration"], s["machine"]) for s in sessions] == [
+        (0, "machine A"),
+        (2, "machine B"),
+    ]
+    assert all(s["code"] == experiments.code_version() for s in sessions)
+    assert sweep.machine_spans(sessions, cfg.iterations, "?") == [
+        (0, 1, "machine A"),
+        (2, 3, "machine B"),
+    ]
+    # training from an earlier iteration again drops the records of the sessions after it
+    run.record_session(1, "machine C", "code")
+    assert [s["machine"] for s in run.sessions()] == ["machine A", "machine C"]
+    run.reset()
+    assert run.sessions() == []
+
+    # a sweep keeps each finished run's sessions in its (committed) manifest; its runs train
+    # in spawned workers, which describe this machine as plumbing.machine() does
+    from run_contract.plumbing import machine
+
+    out = tmp_path / "sweep"
+    args = ["--methods", "matrpo", "--seeds", "0", "--iterations", "1", *TINY, "--jobs", "1"]
+    assert main([*args, "--out", str(out)]) == 0
+    for entry in sweep.load_manifest(out)["runs"]:
+        assert [(s["from_iteration"], s["machine"]) for s in entry["sessions"]] == [
+            (0, machine())
+        ], entry["name"]
+
+
+def owner_reference(sessions, iterations, earlier):
+    """Per iteration, the machine of the last session that started at or before it (else
+    `earlier`), then runs of equal owners: the spans by brute force."""
+    owners = []
+    for k in range(iterations):
+        mine = [s["machine"] for s in sessions if s["from_iteration"] <= k]
+        owners.append(mine[-1] if mine else earlier)
+    spans = []
+    for k, name in enumerate(owners):
+        if spans and spans[-1][2] == name:
+            spans[-1] = (spans[-1][0], k, name)
+        else:
+            spans.append((k, k, name))
+    return spans
+
+
+def test_machine_spans_against_a_per_iteration_reference():
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        iterations = int(rng.integers(0, 12))
+        starts = sorted(int(x) for x in rng.integers(0, 14, size=int(rng.integers(0, 5))))
+        sessions = [{"from_iteration": k, "machine": str(rng.choice(list("ABC")))} for k in starts]
+        got = sweep.machine_spans(sessions, iterations, "E")
+        assert got == owner_reference(sessions, iterations, "E"), (sessions, iterations)
+    # the reference can tell: a session that trained nothing is not a span
+    sessions = [{"from_iteration": 0, "machine": "A"}, {"from_iteration": 0, "machine": "B"}]
+    assert sweep.machine_spans(sessions, 3, "E") == [(0, 2, "B")]

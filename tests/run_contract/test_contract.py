@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import stat
 
 import pytest
 
 from env_server import BatchedEnv
 from run_contract.config import RunConfig
-from run_contract.plumbing import ExitCode, StopFlag, signal_exit_code
+from run_contract.plumbing import ExitCode, StopFlag, cpu_model, machine, signal_exit_code
 from run_contract.roles import Mode
 from run_contract.rundir import atomic_write, link_latest, open_private, private_dir
 from run_contract.sizes import obs_dims
@@ -181,3 +182,15 @@ def test_a_config_from_before_primal_cg_iters_keeps_its_cg_budget():
     fresh = RunConfig().to_dict()
     fresh["update"]["primal_cg_iters"] = 3
     assert RunConfig.from_dict(fresh).update.primal_cg_iters == 3  # a saved value wins
+
+
+def test_the_machine_names_the_cpu_model(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nvendor_id\t: X\nmodel name\t: Test CPU 9000\n\nprocessor\t: 1")
+    assert cpu_model(info) == "Test CPU 9000"
+    assert cpu_model(tmp_path / "absent") == (
+        platform.processor() or platform.machine() or "unknown CPU"
+    )
+    here = machine("torch x")
+    assert here.startswith(cpu_model()) and here.endswith(", torch x")
+    assert f"{os.cpu_count()} cores" in here
