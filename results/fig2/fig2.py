@@ -110,10 +110,11 @@ def read_setting(folder: Path) -> tuple[list[dict], list[dict]]:
 
 def machines(sessions: Sequence[dict], iterations: int, earlier: str) -> str:
     """The machine that trained a run's `iterations`, or, for several, which trained which
-    ("0–143: A; 144–499: B"); `earlier` for iterations before its first session record."""
+    ("0–143: A; 144–499: B"); `earlier` for iterations before its first session record;
+    "–" for a run not begun."""
     spans = machine_spans(sessions, iterations, earlier)
     if len(spans) <= 1:
-        return spans[0][2] if spans else earlier
+        return spans[0][2] if spans else "–"
     return "; ".join(f"{first}–{last}: {name}" for first, last, name in spans)
 
 

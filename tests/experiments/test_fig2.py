@@ -154,7 +154,7 @@ def test_the_machine_of_each_run_is_per_span_of_the_sessions_that_trained_it(tmp
     iterations before the first record are the sweep's machine; one machine is given alone."""
     fig2 = load_fig2()
     folder = tmp_path / "s" / "matrpo"
-    write_sweep(folder, {("matrpo", 0): [1.0] * 10, ("matrpo", 1): [2.0] * 4})
+    write_sweep(folder, {("matrpo", 0): [1.0] * 10, ("matrpo", 1): [2.0] * 4, ("matrpo", 2): None})
     manifest = json.loads((folder / "manifest.json").read_text())
     manifest["runs"][0]["sessions"] = [
         {"from_iteration": 0, "machine": "A"},
@@ -167,7 +167,7 @@ def test_the_machine_of_each_run_is_per_span_of_the_sessions_that_trained_it(tmp
     (local / "sessions.jsonl").write_text(json.dumps({"from_iteration": 3, "machine": "B"}) + "\n")
     _, planned = fig2.read_setting(tmp_path / "s")
     machine = {p["seed"]: p["machine"] for p in planned}
-    assert machine == {0: "0–5: A; 6–9: B", 1: "0–2: test machine; 3–3: B"}
+    assert machine == {0: "0–5: A; 6–9: B", 1: "0–2: test machine; 3–3: B", 2: "–"}
     table = "\n".join(fig2.run_table(planned))
     assert "| 1.0 | 0.01 | 0–5: A; 6–9: B |" in table
     manifest["runs"][0]["sessions"] = [{"from_iteration": 0, "machine": "A"}]
