@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from matrpo import sweep
-from matrpo.sweep import DONE, FAILED, MANIFEST, RANDOM, RUNS, RunDir, SweepError
+from matrpo.sweep import DONE, FAILED, MANIFEST, RANDOM, RUNS, RunDir, Session, SweepError
 from run_contract.cli import DefaultsHelpFormatter, json_object
 from run_contract.config import (
     MODES,
@@ -136,12 +136,14 @@ def run_one(
     cfg: RunConfig,
     run_dir: Path | None = None,
     on_row: Callable[[dict], None] | None = None,
+    session: Session | None = None,
 ) -> list[dict]:
     """Train one (method, seed) in this process; the rows of its learning curve.
 
     With `run_dir` (`matrpo.sweep.RunDir`'s layout) the run continues from its last checkpoint
     there, if any, checkpoints every learner after every iteration and records each row, so
-    that a run stopped at any moment and called again ends exactly as an uninterrupted one.
+    that a run stopped at any moment and called again ends exactly as an uninterrupted one;
+    unless the run is complete, `session` (default: `this_session()`) is recorded in it.
     `on_row` is called with each new row once it is committed."""
     import torch
 
@@ -180,7 +182,8 @@ def run_one(
                 if agent.iteration != start:
                     raise SweepError(f"{path} holds iteration {agent.iteration}, not {start}")
         run.prepare(start)
-        run.record_session(start, machine(), code_version())
+        if start < cfg.iterations:
+            run.record_session(start, session or this_session())
         rows = run.rows()
         offset = float(rows[-1]["wall_s"]) if rows else 0.0
         if start:
@@ -203,11 +206,14 @@ def run_one(
     return rows
 
 
-def run_random(cfg: RunConfig, run_dir: Path | None = None) -> list[dict]:
+def run_random(
+    cfg: RunConfig, run_dir: Path | None = None, session: Session | None = None
+) -> list[dict]:
     """The uniform-random joint policy's team return, one row per iteration's episodes.
 
     Deterministic (seeded by the run seed, the env reset at every iteration); with `run_dir`
-    the rows are written there once complete, and a complete run's rows are read back."""
+    the rows are written there once complete (`session`, default `this_session()`, recorded
+    in it), and a complete run's rows are read back."""
     if run_dir is None:
         return random_rows(cfg)
     run = RunDir(run_dir, cfg, RANDOM)
@@ -216,7 +222,7 @@ def run_random(cfg: RunConfig, run_dir: Path | None = None) -> list[dict]:
             run.check_config()
             return run.rows()
         run.prepare(0)
-        run.record_session(0, machine(), code_version())
+        run.record_session(0, session or this_session())
         rows = random_rows(cfg)
         run.write_all_rows(rows)
     return rows
@@ -231,13 +237,15 @@ def random_rows(cfg: RunConfig) -> list[dict]:
     ]
 
 
-def run_job(job: tuple[int, str, RunConfig, Path]) -> tuple[int, list[dict] | None, str | None]:
+def run_job(
+    job: tuple[int, str, RunConfig, Path, Session],
+) -> tuple[int, list[dict] | None, str | None]:
     """One run of a sweep in a pool worker: (its index, its rows or None, the error or None)."""
-    index, method, cfg, run_dir = job
+    index, method, cfg, run_dir, session = job
     try:
         if method == RANDOM:
-            return index, run_random(cfg, run_dir), None
-        return index, run_one(method, cfg, run_dir), None
+            return index, run_random(cfg, run_dir, session), None
+        return index, run_one(method, cfg, run_dir, session=session), None
     except Orphaned as err:  # nobody to report to; the next --resume continues the run
         log.warning("%s", err)
         logging.shutdown()
@@ -573,6 +581,12 @@ def sweep_runs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
     return [(RANDOM, by_seed[s]) for s in args.seeds] + runs
 
 
+def this_session() -> Session:
+    """This machine and the code as it is now: what a sweep records in each run it trains
+    (taken once when the sweep starts, as its pool workers import the code then)."""
+    return Session(machine(), code_version())
+
+
 def code_version() -> str:
     """The commit this code runs from, "<sha> with local changes" when tracked files outside
     results/ differ from it, or the installed package's version outside a git checkout:
@@ -723,6 +737,7 @@ def run_sweep(
     out.mkdir(parents=True, exist_ok=True)
     entries = manifest["runs"]
     run_dirs = [RunDir(out / RUNS / e["name"], sweep.run_config(e), e["method"]) for e in entries]
+    session = this_session()  # recorded in commands.txt and in every run it trains
     with sweep.sweep_lock(out):
         sweep.remove_temporaries(out)
         sweep.remove_temporaries(out / sweep.POLICIES)
@@ -734,13 +749,13 @@ def run_sweep(
             lines = [command]
             if manifest["overrides"]:
                 lines.append("overrides: " + " ".join(manifest["overrides"]))
-            lines += [f"machine: {machine()}", f"code: {code_version()}", ""]
+            lines += [f"machine: {session.machine}", f"code: {session.code}", ""]
             (out / "commands.txt").write_text("\n".join(lines))
         else:
             for run in run_dirs:
                 run.check_config()
             with (out / "commands.txt").open("a") as f:
-                f.write(f"resumed: {command}\nmachine: {machine()}\ncode: {code_version()}\n")
+                f.write(f"resumed: {command}\nmachine: {session.machine}\ncode: {session.code}\n")
         manifest["jobs"] = jobs
         sweep.save_manifest(out, manifest)
         write_returns(out, sweep_rows(out, manifest))
@@ -756,7 +771,7 @@ def run_sweep(
         )
         try:
             if pending:
-                code = train_pending(out, manifest, run_dirs, pending, jobs, level)
+                code = train_pending(out, manifest, run_dirs, pending, jobs, level, session)
         except SystemExit as stop:
             code = stop.code if isinstance(stop.code, int) else ExitCode.FAILURE
             log.warning(
@@ -783,11 +798,13 @@ def train_pending(
     pending: list[int],
     jobs: int,
     level: str,
+    session: Session,
 ) -> int:
     """Train the runs `pending` (indices into the manifest) in a pool of `jobs` processes,
-    recording each in the manifest and returns.csv as it finishes."""
+    `session` recorded in each, recording each in the manifest and returns.csv as it
+    finishes."""
     entries, failed = manifest["runs"], []
-    work = [(i, entries[i]["method"], run_dirs[i].cfg, run_dirs[i].path) for i in pending]
+    work = [(i, entries[i]["method"], run_dirs[i].cfg, run_dirs[i].path, session) for i in pending]
     pool = get_context("spawn").Pool(
         processes=min(jobs, len(work)), initializer=_worker_init, initargs=(level,)
     )

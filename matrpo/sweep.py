@@ -41,6 +41,7 @@ import re
 import statistics
 import time
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
@@ -128,38 +129,63 @@ def load_manifest(out: Path) -> dict[str, Any]:
     return manifest
 
 
+@dataclass(frozen=True)
+class Session:
+    """What a session that trains runs records of itself in each of them."""
+
+    machine: str
+    """`run_contract.plumbing.machine()`."""
+    code: str
+    """the code's version (`matrpo.experiments.code_version()`)."""
+
+
+def session_records(records: object) -> list[dict[str, Any]]:
+    """The well-formed session records of `records` (a manifest entry's "sessions" or a run's
+    sessions.jsonl), in their order: dicts with a `from_iteration` that is an int >= 0 and a
+    string `machine`; anything else is left out."""
+    if not isinstance(records, list):
+        return []
+    return [
+        r
+        for r in records
+        if isinstance(r, dict)
+        and type(r.get("from_iteration")) is int
+        and r["from_iteration"] >= 0
+        and isinstance(r.get("machine"), str)
+    ]
+
+
 def read_sessions(path: Path) -> list[dict[str, Any]]:
-    """The sessions a run's sessions.jsonl records, in order ([] if there is none); a line
-    that is not a session record is left out."""
+    """The session records of a run's sessions.jsonl, in the order written ([] if there is
+    none or it cannot be read); a line that is not a session record is left out."""
     try:
         text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
+    except (OSError, ValueError):  # absent, unreadable, not UTF-8: no records
         return []
-    out = []
+    records = []
     for line in text.splitlines():
         with contextlib.suppress(ValueError):
-            record = json.loads(line)
-            if isinstance(record, dict) and isinstance(record.get("from_iteration"), int):
-                out.append(record)
-    return out
+            records.append(json.loads(line))
+    return session_records(records)
 
 
-def machine_spans(
-    sessions: Sequence[dict[str, Any]], iterations: int, earlier: str
-) -> list[tuple[int, int, str]]:
+def machine_spans(records: object, iterations: int, earlier: str) -> list[tuple[int, int, str]]:
     """Which machine trained which iterations of a run: [(first, last, machine)] covering
     0..iterations-1, consecutive spans of one machine merged.
 
-    `sessions` are a run's session records (`RunDir.record_session`); a session that trained
-    nothing (the next one starts where it did, or it starts at `iterations`) is left out, and
-    iterations before the first record are `earlier`'s (the sweep's machine, for runs begun
-    before runs recorded their sessions)."""
+    `records` are a run's session records in the order written (`RunDir.record_session`):
+    each session trained from its `from_iteration` on, over whatever a session before it had
+    trained from there, so a session that trained nothing (the next one starts where it did,
+    or it starts at `iterations`) is left out. Iterations before the first record are
+    `earlier`'s (the machine the sweep recorded, for sessions before runs recorded theirs)."""
     if iterations <= 0:
         return []
     starts: dict[int, str] = {}
-    for s in sessions:
-        if 0 <= s["from_iteration"] < iterations:
-            starts[s["from_iteration"]] = str(s.get("machine", "?"))  # a later one wins
+    for s in session_records(records):
+        first = s["from_iteration"]
+        starts = {k: name for k, name in starts.items() if k < first}
+        if first < iterations:
+            starts[first] = s["machine"]
     starts.setdefault(0, earlier)
     spans: list[tuple[int, int, str]] = []
     ordered = sorted(starts.items())
@@ -213,16 +239,15 @@ class RunDir:
         """The sessions that trained this run (`record_session`), oldest first."""
         return read_sessions(self.sessions_path)
 
-    def record_session(self, start: int, machine: str, code: str) -> None:
-        """Record that this session trains the run from iteration `start` on `machine` with
-        `code` (atomically); records of sessions from `start` on are dropped, their
-        iterations being trained again."""
+    def record_session(self, start: int, session: Session) -> None:
+        """Record that `session` trains the run from iteration `start` (atomically); records
+        of sessions from `start` on are dropped, their iterations being trained again."""
         kept = [s for s in self.sessions() if s["from_iteration"] < start]
         kept.append(
             {
                 "from_iteration": start,
-                "machine": machine,
-                "code": code,
+                "machine": session.machine,
+                "code": session.code,
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             }
         )

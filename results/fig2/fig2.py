@@ -230,6 +230,9 @@ def main() -> None:
         "Final team return: per seed the mean over the last 10% of iterations, then mean ± 95%",
         "Student-t half-width over the finished seeds. Gap closed: (method − random) /",
         "(centralized − random). Only runs that finished every planned iteration count.",
+        "Machine: per span of a run's iterations, from the records of the sessions that",
+        "trained it; iterations before its first record show the machine its sweep recorded",
+        "when created.",
     ]
     for ax, (name, title) in zip(axes.flat, SETTINGS.items(), strict=True):
         folder = HERE / name

@@ -170,7 +170,17 @@ def test_the_machine_of_each_run_is_per_span_of_the_sessions_that_trained_it(tmp
     assert machine == {0: "0–5: A; 6–9: B", 1: "0–2: test machine; 3–3: B", 2: "–"}
     table = "\n".join(fig2.run_table(planned))
     assert "| 1.0 | 0.01 | 0–5: A; 6–9: B |" in table
+    # a finished run's records are the manifest's, whatever its folder still holds
+    (folder / "runs" / "matrpo_seed0").mkdir()
+    (folder / "runs" / "matrpo_seed0" / "sessions.jsonl").write_text(
+        json.dumps({"from_iteration": 0, "machine": "stale"}) + "\n"
+    )
     manifest["runs"][0]["sessions"] = [{"from_iteration": 0, "machine": "A"}]
     (folder / "manifest.json").write_text(json.dumps(manifest))
     _, planned = fig2.read_setting(tmp_path / "s")
     assert planned[0]["machine"] == "A"
+    # malformed records in a manifest: the sweep's machine
+    manifest["runs"][0]["sessions"] = [{"from_iteration": "0", "machine": "A"}]
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    _, planned = fig2.read_setting(tmp_path / "s")
+    assert planned[0]["machine"] == "test machine"

@@ -436,27 +436,33 @@ def test_each_session_that_trains_a_run_records_its_machine_and_the_manifest_kee
         (2, 3, "machine B"),
     ]
     # training from an earlier iteration again drops the records of the sessions after it
-    run.record_session(1, "machine C", "code")
+    run.record_session(1, sweep.Session("machine C", "code"))
     assert [s["machine"] for s in run.sessions()] == ["machine A", "machine C"]
+    # a complete run called again records nothing (it trains nothing)
+    before = run.sessions_path.read_bytes()
+    run_one("matrpo", cfg, tmp_path / "run")
+    assert run.sessions_path.read_bytes() == before
     run.reset()
     assert run.sessions() == []
 
-    # a sweep keeps each finished run's sessions in its (committed) manifest; its runs train
-    # in spawned workers, which describe this machine as plumbing.machine() does
-    from run_contract.plumbing import machine
-
+    # a sweep takes its session once, as it starts (its spawned workers import the code
+    # then), records it in commands.txt and in each run, and keeps each finished run's
+    # records in its (committed) manifest
+    monkeypatch.setattr(experiments, "machine", lambda: "machine S")
     out = tmp_path / "sweep"
     args = ["--methods", "matrpo", "--seeds", "0", "--iterations", "1", *TINY, "--jobs", "1"]
     assert main([*args, "--out", str(out)]) == 0
     for entry in sweep.load_manifest(out)["runs"]:
         assert [(s["from_iteration"], s["machine"]) for s in entry["sessions"]] == [
-            (0, machine())
+            (0, "machine S")
         ], entry["name"]
+    assert "machine: machine S\n" in (out / "commands.txt").read_text()
 
 
 def owner_reference(sessions, iterations, earlier):
-    """Per iteration, the machine of the last session that started at or before it (else
-    `earlier`), then runs of equal owners: the spans by brute force."""
+    """Per iteration, the machine of the last session written that started at or before it
+    (else `earlier`): each session trains over what earlier ones left from its start on.
+    Then runs of equal owners: the spans by brute force."""
     owners = []
     for k in range(iterations):
         mine = [s["machine"] for s in sessions if s["from_iteration"] <= k]
@@ -474,10 +480,37 @@ def test_machine_spans_against_a_per_iteration_reference():
     rng = np.random.default_rng(0)
     for _ in range(300):
         iterations = int(rng.integers(0, 12))
-        starts = sorted(int(x) for x in rng.integers(0, 14, size=int(rng.integers(0, 5))))
+        starts = [int(x) for x in rng.integers(0, 14, size=int(rng.integers(0, 5)))]
         sessions = [{"from_iteration": k, "machine": str(rng.choice(list("ABC")))} for k in starts]
         got = sweep.machine_spans(sessions, iterations, "E")
         assert got == owner_reference(sessions, iterations, "E"), (sessions, iterations)
-    # the reference can tell: a session that trained nothing is not a span
+    # a session that trained nothing is not a span; one written later trains over earlier ones
     sessions = [{"from_iteration": 0, "machine": "A"}, {"from_iteration": 0, "machine": "B"}]
     assert sweep.machine_spans(sessions, 3, "E") == [(0, 2, "B")]
+    sessions = [{"from_iteration": k, "machine": m} for k, m in ((0, "A"), (5, "B"), (3, "C"))]
+    assert sweep.machine_spans(sessions, 8, "E") == [(0, 2, "A"), (3, 7, "C")]
+
+
+def test_malformed_session_records_are_left_out(tmp_path):
+    good = {"from_iteration": 2, "machine": "B", "code": "c"}
+    bad = [
+        {"from_iteration": True, "machine": "X"},
+        {"from_iteration": -1, "machine": "X"},
+        {"from_iteration": 1.0, "machine": "X"},
+        {"from_iteration": 1},
+        ["from_iteration", 1],
+    ]
+    path = tmp_path / "sessions.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in [*bad, good]) + "{torn")
+    assert sweep.read_sessions(path) == [good]
+    assert sweep.machine_spans([*bad, good], 4, "E") == [(0, 1, "E"), (2, 3, "B")]
+    assert sweep.machine_spans({"not": "a list"}, 4, "E") == [(0, 3, "E")]
+    path.write_bytes(b"\xff\xfe not UTF-8\n")
+    assert sweep.read_sessions(path) == []
+    # a run whose sessions.jsonl is foreign still trains, and records itself
+    cfg = dataclasses.replace(tiny("matrpo"), iterations=1)
+    run = sweep.RunDir(tmp_path / "run", cfg, "matrpo")
+    run.path.mkdir()
+    run.sessions_path.write_bytes(b"\xff\xfe")
+    run_one("matrpo", cfg, run.path, session=sweep.Session("M", "c"))
+    assert [(s["from_iteration"], s["machine"]) for s in run.sessions()] == [(0, "M")]
