@@ -39,25 +39,35 @@ def scale_advantages(cfg: RunConfig, agents: list[Agent]) -> None:
 
 
 def update_agents(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
-    """Advantages, critic fits and the policy update of every agent for one iteration."""
+    """Advantages, critic fits and the policy update of every agent for one iteration.
+
+    Each agent's `time/policy_step_s` is its TRPO step, or its share (1/N) of the ring's
+    ADMM, which runs the agents one after another here; `time/update_s` adds its share of the
+    advantages and its critic fit, as an agent process measures its whole update."""
+    start = time.perf_counter()
     scale_advantages(cfg, agents)
+    scaling = (time.perf_counter() - start) / len(agents)
     for agent in agents:
         with timed(agent, "time/critic_s"):
             agent.fit_critic()
     if not cfg.mode.runs_admm:
         for agent in agents:
-            with timed(agent, "time/update_s"):
+            with timed(agent, "time/policy_step_s"):
                 agent.trpo_update()
-        return
-    graph = build(cfg.topology, cfg.agents, cfg.edges or None)
-    start = time.perf_counter()
-    learners = {a.q: a.learner(incident_edges(graph, a.q)) for a in agents}
-    rounds = schedule(graph, cfg.schedule, cfg.update.admm_activations, cfg.seed, iteration)
-    run_admm(learners, rounds)
-    elapsed = time.perf_counter() - start
+    else:
+        graph = build(cfg.topology, cfg.agents, cfg.edges or None)
+        start = time.perf_counter()
+        learners = {a.q: a.learner(incident_edges(graph, a.q)) for a in agents}
+        rounds = schedule(graph, cfg.schedule, cfg.update.admm_activations, cfg.seed, iteration)
+        run_admm(learners, rounds)
+        elapsed = time.perf_counter() - start
+        for agent in agents:
+            agent.finish_admm(learners[agent.q])
+            agent.stats["time/policy_step_s"] = elapsed / len(agents)
     for agent in agents:
-        agent.finish_admm(learners[agent.q])
-        agent.stats["time/update_s"] = elapsed / len(agents)
+        agent.stats["time/update_s"] = (
+            scaling + agent.stats["time/critic_s"] + agent.stats["time/policy_step_s"]
+        )
 
 
 def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
@@ -71,16 +81,21 @@ def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: i
     """
     if cfg.mode is not Mode.INDEPENDENT:
         raise ValueError("the team-advantage reference runs independent-TRPO agents")
+    start = time.perf_counter()
     scale = pooled_scale([a.prepare() for a in agents], cfg.samples)
     for agent in agents:
         agent.set_scale(scale)
     team = sum(a.batch_advantages() for a in agents)
+    scaling = (time.perf_counter() - start) / len(agents)
     for agent in agents:
         agent.replace_advantages(team)
         with timed(agent, "time/critic_s"):
             agent.fit_critic()
-        with timed(agent, "time/update_s"):
+        with timed(agent, "time/policy_step_s"):
             agent.trpo_update()
+        agent.stats["time/update_s"] = (
+            scaling + agent.stats["time/critic_s"] + agent.stats["time/policy_step_s"]
+        )
 
 
 @dataclass

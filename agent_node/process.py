@@ -439,10 +439,11 @@ class AgentProcess:
         agent.set_scale(self.scale(k, sum_squares))
         with timed(agent, "time/critic_s"):
             agent.fit_critic()
-        if self.role.runs_admm:
-            self.admm(k)
-        else:
-            agent.trpo_update()
+        with timed(agent, "time/policy_step_s"):
+            if self.role.runs_admm:
+                self.admm(k)
+            else:
+                agent.trpo_update()
         agent.stats["time/update_s"] = time.perf_counter() - t0
         metrics = agent.end_iteration()
         metrics["drops"] = float(self.drops.total)

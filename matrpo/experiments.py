@@ -29,8 +29,9 @@ running and unfinished, the iterations left and the hours they will take, starti
 The CSV also carries, per iteration and averaged over the learners, `admm_residual` (the
 consensus residual at each agent's last ADMM activation, MATRPO only), `kl` (the exact KL of
 the update), `acting_kl` (MATRPO: the acting head's alone) and `update_s` (seconds of the
-policy update, critic fit included), the diagnostics that explain a gap between MATRPO and
-centralized TRPO and what it costs.
+policy step, `time/policy_step_s`: the TRPO step, or the agent's share of the ring's ADMM; not
+the critic fit), the diagnostics that explain a gap between MATRPO and centralized TRPO and
+what it costs.
 
 Hyperparameters default to the paper's Table I for the task and size (`paper_update`); the
 flags override them, and `--set SECTION.FIELD=VALUE` (repeatable; `update.beta=3`,
@@ -127,7 +128,7 @@ def iteration_row(cfg: RunConfig, method: str, r: IterationResult, wall_offset: 
         mean_metric(r.agent_metrics, "admm/residual_last"),
         mean_metric(r.agent_metrics, "trpo/kl"),
         mean_metric(r.agent_metrics, "trpo/acting_kl"),
-        mean_metric(r.agent_metrics, "time/update_s"),
+        mean_metric(r.agent_metrics, "time/policy_step_s"),
     )
 
 

@@ -8,8 +8,9 @@ random → centralized gap it closes (both from the `today` sweep, the same seed
 end-of-ADMM residual (mean over seeds) at iterations 0, 9, 29 and 59 and over the last 10%;
 the acting head's exact KL (`acting_kl`) and the whole update's (`kl`) in multiples of δ/N,
 mean over iterations and seeds; and the mean seconds per iteration of the policy update
-(`update_s`: critic fit and ADMM) and of the whole iteration (from `wall_s`), each run on one
-torch thread, two runs at a time on the 2-core machine.
+(`update_s`: an agent's share of the ADMM, without the critic fit) and of the whole
+iteration (from `wall_s`), each run on one torch thread, two runs at a time on the 2-core
+machine.
 """
 
 from __future__ import annotations

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -208,3 +209,51 @@ def test_random_rows_equal_the_committed_paper_budget_rows():
     cfg = RunConfig(iterations=3, episodes=100, steps=100, seed=0)
     got = random_rows(cfg)
     assert [r["team_return"] for r in got] == [float(r["team_return"]) for r in committed[:3]]
+
+
+@pytest.mark.parametrize("mode", ["matrpo", "independent", "team_advantage"])
+def test_time_metrics_mean_what_an_agent_process_measures(mode, monkeypatch):
+    """In-process as in an agent process: `time/update_s` is the whole update, the critic
+    fit and the policy step (`time/policy_step_s`) within it; the CSV's `update_s` is the
+    policy step, averaged over learners."""
+    from agent_node import inprocess
+    from matrpo.experiments import iteration_row
+
+    cfg = RunConfig(
+        mode="independent" if mode == "team_advantage" else mode,
+        iterations=1,
+        episodes=2,
+        steps=10,
+    )
+    cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, hidden=(8,)))
+    steps = {"critic": 0.02, "step": 0.03}
+    real_fit, real_trpo = inprocess.Agent.fit_critic, inprocess.Agent.trpo_update
+    real_admm = inprocess.run_admm
+
+    def slow(seconds, real):  # each phase takes at least a known time
+        def wrapped(*args, **kwargs):
+            time.sleep(seconds)
+            return real(*args, **kwargs)
+
+        return wrapped
+
+    monkeypatch.setattr(inprocess.Agent, "fit_critic", slow(steps["critic"], real_fit))
+    monkeypatch.setattr(inprocess.Agent, "trpo_update", slow(steps["step"], real_trpo))
+    monkeypatch.setattr(inprocess, "run_admm", slow(steps["step"] * cfg.agents, real_admm))
+    update = (
+        inprocess.update_with_team_advantage
+        if mode == "team_advantage"
+        else inprocess.update_agents
+    )
+    results = []
+    inprocess.train_inprocess(cfg, results.append, update=update)
+    (result,) = results
+    for m in result.agent_metrics:
+        assert m["time/critic_s"] >= steps["critic"]
+        assert m["time/policy_step_s"] >= steps["step"]
+        assert m["time/update_s"] >= m["time/critic_s"] + m["time/policy_step_s"]
+        assert m["time/update_s"] < m["time/critic_s"] + m["time/policy_step_s"] + 1.0
+    row = iteration_row(cfg, mode, result, 0.0)
+    assert row["update_s"] == pytest.approx(
+        np.mean([m["time/policy_step_s"] for m in result.agent_metrics])
+    )

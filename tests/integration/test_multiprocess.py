@@ -78,10 +78,15 @@ def test_multiprocess_run_equals_inprocess_run(tmp_path, kind, chunks):
             "cg/iterations",
             "critic/loss",
             "time/rollout_s",
+            "time/critic_s",
+            "time/policy_step_s",
             "time/update_s",
         ):
             assert key in metrics[-1], key
         assert metrics[-1]["trpo/kl"] > 0 and metrics[-1]["admm/activations"] > 0
+        # the whole update holds the critic fit and the policy step, as in-process
+        last = metrics[-1]
+        assert last["time/update_s"] >= last["time/critic_s"] + last["time/policy_step_s"]
         # strict JSON: no NaN (a capped Gauss-Newton solve's residual is left out, not NaN)
         for line in (run_dir / f"agent_{q}" / "metrics.jsonl").open():
             json.loads(line, parse_constant=lambda c: pytest.fail(f"{c} in metrics.jsonl"))
