@@ -16,7 +16,7 @@ ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 RUN pip install "${TORCH_SPEC}" ${TORCH_INDEX_URL:+--index-url "${TORCH_INDEX_URL}"}
 
 # Every other package at the exact version of the lock (requirements/base.lock, `make lock`),
-# then the project itself without resolving anything again.
+# then the project itself without resolving anything again, built with the lock's setuptools.
 WORKDIR /app
 COPY requirements/base.lock ./requirements/
 RUN pip install -r requirements/base.lock
@@ -27,7 +27,7 @@ COPY env_server ./env_server
 COPY matrpo ./matrpo
 COPY run_contract ./run_contract
 COPY topology ./topology
-RUN pip install --no-deps .
+RUN pip install --no-build-isolation --no-deps .
 
 # The run directory: docker-compose.yml mounts the `run` volume here.
 RUN mkdir -p /matrpo/run

@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 # The CPU build of torch that lies on disk on our machines. Elsewhere choose your own:
 #   make demo TORCH_SPEC=            (keep whatever torch pip resolves / is installed)
-#   make demo TORCH_SPEC='torch==2.5.1+cpu'
+#   make demo TORCH_SPEC='torch==2.13.0+cu126'   (any torch 2.13.x: pyproject.toml's range)
 TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -13,10 +13,16 @@ STAMP := $(VENV)/.installed
 
 # Exact versions of every package but torch come from the lock (requirements/dev.lock), so a fresh
 # clone installs the tested set on any day; torch comes from TORCH_SPEC.
+# The project itself is built with the lock's setuptools (--no-build-isolation), not the newest
+# release pip would fetch into an isolated build environment.
 $(STAMP): pyproject.toml requirements/dev.lock
+	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || { \
+	    echo "make: the locks are resolved for Python 3.11; $(PYTHON) is $$($(PYTHON) --version)." \
+	    "Run make PYTHON=python3.11 ..." >&2; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(if $(TORCH_SPEC),$(PY) -m pip install '$(TORCH_SPEC)')
-	$(PY) -m pip install -r requirements/dev.lock -e '.[dev]'
+	$(PY) -m pip install -r requirements/dev.lock
+	$(PY) -m pip install --no-build-isolation --no-deps -e .
 	touch $(STAMP)
 
 # Re-resolve the locks to the newest releases the ranges of pyproject.toml allow (then run
@@ -38,7 +44,8 @@ OLDEST_VENV ?= .venv-oldest
 test-oldest:
 	test -x $(OLDEST_VENV)/bin/python || $(PYTHON) -m venv $(OLDEST_VENV)
 	$(if $(TORCH_SPEC),$(OLDEST_VENV)/bin/python -m pip install '$(TORCH_SPEC)')
-	$(OLDEST_VENV)/bin/python -m pip install -r requirements/oldest.txt -e '.[dev]'
+	$(OLDEST_VENV)/bin/python -m pip install -r requirements/oldest.txt
+	$(OLDEST_VENV)/bin/python -m pip install --no-build-isolation --no-deps -e .
 	MATRPO_LOCK=requirements/oldest.txt $(OLDEST_VENV)/bin/python -m pytest
 
 # A short MATRPO training of Cooperative Navigation (N = 3) over Zenoh with an embedded router:

@@ -298,18 +298,18 @@ def backtracking_guard(
     max_backtracks: int,
     keep_previous: bool = False,
 ) -> GuardResult:
-    """Shrink the ADMM step until the exact KL and merit are acceptable (DESIGN §1 step 4).
+    """Shrink the ADMM step until the exact KL and merit are acceptable (docs/algorithm.md).
 
     The proposal is θ* = θ_old + x. Tries θ = θ_prev + shrink^k · (θ* − θ_prev) for
     k = 0..max_backtracks−1 and accepts the first with kl(θ) ≤ kl_factor·max_kl and
     merit(θ) ≤ merit(theta_prev). If the merit rejects every try, the first try inside the KL
     is taken all the same: the duals y integrate the link residuals at every activation, so a
-    primal held still by the merit check (measured: 100 % of activations shrunk, θ fixed from
-    activation 9 on, admm-audit.md) would let y integrate the residual of a θ that no longer
-    moves. Only when no try is inside the KL is θ_prev kept. Backtracking runs from the agent's
-    current θ, not from θ_old: the merit is compared with θ_prev's, and shrinking towards θ_old
-    moves away from it once the duals have built up (measured: halving towards θ_old made the
-    merit worse, not better, in most late activations).
+    primal held still by the merit check (measured by an outside audit of the ADMM step: 100 %
+    of activations shrunk, θ fixed from activation 9 on) would let y integrate the residual of a
+    θ that no longer moves. Only when no try is inside the KL is θ_prev kept. Backtracking runs
+    from the agent's current θ, not from θ_old: the merit is compared with θ_prev's, and
+    shrinking towards θ_old moves away from it once the duals have built up (measured: halving
+    towards θ_old made the merit worse, not better, in most late activations).
 
     Args:
         theta_old: (D,) the trust region's centre; x: (D,) proposed step;

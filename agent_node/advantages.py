@@ -1,5 +1,5 @@
 """Generalised advantage estimation from one agent's private rewards (paper eq. 15) and the
-team-consistent advantage scaling of DESIGN §1 step 2.
+team-consistent advantage scaling (docs/algorithm.md, "Common advantage scale").
 
 Samples are laid out (T, B): T steps of B episodes in lockstep. The flat sample index used
 everywhere else is m = t·B + b (`flatten_time_major`), identical on every agent.

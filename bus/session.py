@@ -1,7 +1,7 @@
 """A small wrapper around one Zenoh session: reliable blocking puts, queued subscriptions and
 liveliness tokens.
 
-Pitfalls handled here (DESIGN §2):
+Pitfalls handled here (each met when the bus was built, and checked in tests/bus/):
 
 - a session inherited over ``fork()`` silently delivers nothing: open the :class:`Bus` in the
   process that uses it (after start); using it from a forked child raises ``RuntimeError``;

@@ -1,7 +1,7 @@
 """Hyperparameters of one agent's learning, one frozen dataclass per concern.
 
 Defaults follow the paper's Table I for Cooperative Navigation N = 3 and, where the paper is
-silent, the authors' public code (DESIGN §3).
+silent, the authors' public code (where this project departs from them: docs/algorithm.md).
 """
 
 from __future__ import annotations
@@ -85,7 +85,8 @@ class UpdateConfig:
     (results/admm_variants, 5 seeds): −184.7 ± 15.0 linear against −185.3 ± 15.8 exact, both
     with one CG iteration."""
     guard: bool = False
-    """backtrack the ADMM step when its exact KL or merit is worse (DESIGN §1 step 4)."""
+    """backtrack the ADMM step when its exact KL or merit is worse (docs/algorithm.md,
+    "Backtracking guard")."""
     guard_merit: bool = True
     """the guard also requires the exact local augmented Lagrangian not to get worse. Costs a
     forward pass per try; measured on nav N=3 (M=10k) it rejected about half of the
@@ -94,11 +95,11 @@ class UpdateConfig:
     guard_kl_factor: float = 1.5
     """the guard accepts KL ≤ guard_kl_factor·δ/N."""
     guard_backtracks: int = 3
+    """maximum backtracks of the ADMM guard before it keeps the previous θ."""
     guard_keeps_previous: bool = False
     """True: when the merit rejects every try, the guard keeps the previous θ (the first
     default's behaviour, which froze ADMM while y integrated; for reproducing results made
     with it). False: it takes the first try inside the KL."""
-    """maximum backtracks of the ADMM guard before it keeps the previous θ."""
     line_search_shrink: float = 0.5
     """step fraction multiplier per backtrack (ADMM guard and TRPO line search)."""
     line_search_backtracks: int = 10

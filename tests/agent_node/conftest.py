@@ -51,8 +51,11 @@ def bisect_multiplier(x_of, h, max_kl):
     if kl_of(0.0) <= max_kl:
         return x_of(0.0), 0.0
     lo, hi = 0.0, 1.0
-    while kl_of(hi) > max_kl:
+    for _ in range(200):  # bounded: the KL falls as λ grows, 2^200 is past any test's scale
+        if kl_of(hi) <= max_kl:
+            break
         hi *= 2
+    assert kl_of(hi) <= max_kl, "no λ up to 2^200 brings the KL inside the bound"
     for _ in range(200):
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if kl_of(mid) > max_kl else (lo, mid)

@@ -55,7 +55,8 @@ def pair(router):
 
 
 def _ready(rx: Bus, sub: str, token: str, tx: Bus) -> None:
-    """Receiver subscribes then declares a token; the sender waits for the token (DESIGN §2)."""
+    """Receiver subscribes then declares a token; the sender waits for the token (a put before
+    the subscriber is declared is lost: bus/session.py)."""
     rx.subscribe(sub)
     rx.declare_token(token)
     assert tx.wait_for_tokens([token], timeout=5)
@@ -108,7 +109,9 @@ def test_subscription_is_selective(pair):
     assert a.recv(obs_key(RUN, 1), timeout=0.2) is None
 
 
-def test_round_trip_time_10kb(pair):
+def test_100_round_trips_of_10kb_through_the_router(pair):
+    """Every ping is answered (the round-trip time is logged; its figures belong to
+    docs/performance.md's benchmarks, not to a test's pass or fail)."""
     a, b = pair
     _ready(b, "rtt/ping", "rtt/alive/b", a)
     _ready(a, "rtt/pong", "rtt/alive/a", b)
@@ -125,7 +128,7 @@ def test_round_trip_time_10kb(pair):
     log.info(
         "10 KB round trip via router: median %.0f us, max %.0f us", median * 1e6, 1e6 * max(times)
     )
-    assert median < 0.05
+    assert len(times) == 100
 
 
 def test_burst_of_1000_40kb_messages_from_another_process_is_lossless(router):

@@ -45,6 +45,29 @@ def test_every_range_has_a_tested_upper_bound():
         assert any(s.operator in ("<", "<=", "==", "~=") for s in req.specifier), req
 
 
+def test_the_build_uses_the_locked_setuptools_within_a_bounded_range():
+    """make and the Dockerfile build the project with the lock's setuptools (no isolated build
+    environment fetching the newest release); its range, for `pip install .`, is bounded and
+    holds the locked version, and so does requires-python this interpreter."""
+    import sys
+
+    from packaging.specifiers import SpecifierSet
+
+    build = tomllib.loads((ROOT / "pyproject.toml").read_text())["build-system"]["requires"]
+    for req in map(Requirement, build):
+        assert any(s.operator in ("<", "<=", "==", "~=") for s in req.specifier), req
+        for lock in (BASE, DEV, ROOT / "requirements" / "oldest.txt"):
+            assert Version(pins(lock)[canonicalize_name(req.name)]) in req.specifier, (lock, req)
+    python = SpecifierSet(PYPROJECT["requires-python"])
+    assert any(s.operator in ("<", "<=", "==", "~=") for s in python)
+    assert Version(".".join(map(str, sys.version_info[:3]))) in python
+    makefile = (ROOT / "Makefile").read_text()
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    assert makefile.count("--no-build-isolation --no-deps -e .") == 2  # make test, test-oldest
+    assert "pip install --no-build-isolation --no-deps ." in dockerfile
+    assert not re.search(r"pip install (?!--no-build-isolation)[^\n]*-e ", makefile)
+
+
 @pytest.mark.parametrize(("lock", "extra"), [(BASE, None), (DEV, "dev")])
 def test_the_lock_pins_every_dependency_within_its_range(lock, extra):
     pinned = pins(lock)

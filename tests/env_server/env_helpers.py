@@ -1,7 +1,7 @@
 """Shared helpers of the env_server tests: independent reward formulas and scripted policies.
 
-The reward functions here are written from the task definitions (DESIGN section 3, issue 3)
-using only world state, not from env_server's code.
+The reward functions here are written from the task definitions (the paper's section VI-A,
+docs/environments.md) using only world state, not from env_server's code.
 """
 
 from __future__ import annotations

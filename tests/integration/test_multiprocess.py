@@ -31,7 +31,7 @@ from bus import (
 )
 from run_contract.config import RunConfig
 from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
-from tests.procs import free_port
+from tests.procs import free_port, stop
 from topology import build, schedule
 
 from .cluster import SMALL, launch, processes_mentioning, router, run_to_end
@@ -409,9 +409,12 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
     with router(port) as endpoint:
         bus = Bus.client(endpoint, name="forger").open(retry_s=10)
         stop_flag = threading.Event()
+        proc = None
         try:
             proc = launch(run_dir, *SMALL, "--run-id", "forged", connect=endpoint)
+            deadline = time.monotonic() + 120
             while not (run_dir / "config.json").exists() and proc.poll() is None:
+                assert time.monotonic() < deadline, "the launcher wrote no config.json"
                 time.sleep(0.05)
             forged = forged_messages(RunConfig.load(run_dir / "config.json"))
             implausible = implausible_messages(RunConfig.load(run_dir / "config.json"))
@@ -458,6 +461,9 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
             stop_flag.set()
             injector.join(timeout=10)
         finally:
+            stop_flag.set()
+            if proc is not None:
+                stop(proc)  # a failure above must not leave the run behind
             bus.close()
     assert code == 0, out
     for q in range(N):
