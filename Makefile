@@ -17,7 +17,7 @@ STAMP := $(VENV)/.installed
 # release pip would fetch into an isolated build environment.
 $(STAMP): pyproject.toml requirements/dev.lock
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || { \
-	    echo "make: the locks are resolved for Python 3.11; $(PYTHON) is $$($(PYTHON) --version)." \
+	    echo "make: the locks are resolved for Python 3.11; $(PYTHON) is $$($(PYTHON) --version 2>/dev/null || echo not found)." \
 	    "Run make PYTHON=python3.11 ..." >&2; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(if $(TORCH_SPEC),$(PY) -m pip install '$(TORCH_SPEC)')
