@@ -118,6 +118,14 @@ class TrustRegionSolution:
     """linear solves spent."""
 
 
+BRACKET_MARGIN = 0.01
+"""`solve_trust_region`'s secant step stays this share of the bracket's width away from either
+end, so that every step shrinks the bracket (plain regula falsi can stall at one end)."""
+KL_ESTIMATE_MARGIN = 0.98
+"""`kl_line_search` aims its quadratic estimate of the step fraction this much inside the bound,
+since the KL is only second order in the fraction."""
+
+
 def solve_trust_region(
     solve: Callable[[float], object],
     model_kl: Callable[[object], float],
@@ -175,7 +183,7 @@ def solve_trust_region(
         else:
             lam = lo + (hi - lo) * (target - psi_lo) / (psi_hi - psi_lo)
             width = hi - lo
-            lam = min(max(lam, lo + 0.01 * width), hi - 0.01 * width)
+            lam = min(max(lam, lo + BRACKET_MARGIN * width), hi - BRACKET_MARGIN * width)
     if x_hi is not None:
         return TrustRegionSolution(x_hi, hi, True, kl_hi, solves)
     alpha = math.sqrt(max_kl / kl)
@@ -237,8 +245,8 @@ def kl_line_search(
     KL alone: the team objective is not known to any one agent); θ_old when none passes.
 
     The full step is tried first; if its KL is above max_kl, the next α is the quadratic
-    estimate sqrt(max_kl/kl) (the KL grows as α² near θ_old; ×0.98 so that the estimate
-    lands inside), then α shrinks by `shrink` per try.
+    estimate sqrt(max_kl/kl) (the KL grows as α² near θ_old; × KL_ESTIMATE_MARGIN so that
+    the estimate lands inside), then α shrinks by `shrink` per try.
 
     Returns:
         (θ, α, kl(θ)).
@@ -249,7 +257,7 @@ def kl_line_search(
         candidate_kl = kl(candidate)
         if candidate_kl <= max_kl:
             return candidate, fraction, candidate_kl
-        estimate = 0.98 * fraction * math.sqrt(max_kl / candidate_kl)
+        estimate = KL_ESTIMATE_MARGIN * fraction * math.sqrt(max_kl / candidate_kl)
         fraction = estimate if fraction == 1.0 else fraction * shrink
     return theta_old.clone(), 0.0, 0.0
 

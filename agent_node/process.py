@@ -33,7 +33,14 @@ from agent_node.admm import copies_ratio_bound, implausible_link_ratios, link_ra
 from agent_node.advantages import common_scale
 from agent_node.agent import Agent, load_checkpoint, timed
 from agent_node.secure_sum import InvalidKey, SecureSum, from_fixed, implausible_total
-from agent_node.steps import act_on, make_learner, record_step, scale_mode
+from agent_node.steps import (
+    act_on,
+    make_learner,
+    needs_secure_sum,
+    own_scale,
+    record_step,
+    scale_mode,
+)
 from bus import (
     ActionMsg,
     Bus,
@@ -222,7 +229,7 @@ class AgentProcess:
                 other = other_end(e, self.q)
                 bus.subscribe(link_key(run, e[0], e[1], other))
                 peers.append(alive_key(run, "agent", other))
-            if cfg.critic.adv_scale == "pooled" and cfg.agents > 1:  # the secure sum
+            if needs_secure_sum(cfg):
                 for p in range(cfg.agents):
                     if p != self.q:
                         bus.subscribe(kx_key(run, p))
@@ -315,11 +322,9 @@ class AgentProcess:
         (`agent_node.secure_sum`): one masked share to all, every other agent's share in, and
         only the total is known (docs/protocol.md)."""
         cfg, run, n = self.cfg, self.cfg.run_id, self.cfg.agents
-        mode = scale_mode(cfg)
-        if mode == "none":
-            return 1.0
-        if mode == "own" or n == 1:
-            return common_scale(sum_squares, cfg.samples)
+        local = own_scale(cfg, sum_squares, cfg.samples)
+        if local is not None:
+            return local
         secure = self.secure_sum(k)
         own, share, tags = secure.share(k, sum_squares)
         msg = ScaleMsg(k, self.q, _octets(share), _octets(b"".join(tags)).reshape(n, TAG_BYTES))

@@ -123,11 +123,27 @@ def pooled_scale(sums: Sequence[float], n_samples: int) -> float:
     return common_scale(pooled_total(sums), n_samples * len(sums))
 
 
-def advantage_scales(cfg: RunConfig, sums: Sequence[float], n_samples: int) -> list[float]:
-    """One scale per learner from each learner's Σ(centred Â)² (the pooled one over all)."""
+def needs_secure_sum(cfg: RunConfig) -> bool:
+    """Whether the learners' advantage scale is the team's, summed securely over the bus."""
+    return scale_mode(cfg) == "pooled" and cfg.agents > 1
+
+
+def own_scale(cfg: RunConfig, sum_squares: float, n_samples: int) -> float | None:
+    """A learner's advantage scale from its own Σ(centred Â)² over n_samples alone: 1 for
+    'none', its own std for 'own' (the baselines); None when it is the team's (`pooled_scale`
+    of every learner's sum, `needs_secure_sum`)."""
     mode = scale_mode(cfg)
     if mode == "none":
-        return [1.0] * len(sums)
-    if mode == "own" or len(sums) == 1:
-        return [common_scale(s, n_samples) for s in sums]
+        return 1.0
+    if not needs_secure_sum(cfg):
+        return common_scale(sum_squares, n_samples)
+    return None
+
+
+def advantage_scales(cfg: RunConfig, sums: Sequence[float], n_samples: int) -> list[float]:
+    """One scale per learner from each learner's Σ(centred Â)² (the pooled one over all), as
+    the agent processes get them."""
+    own = [own_scale(cfg, s, n_samples) for s in sums]
+    if all(scale is not None for scale in own):
+        return own
     return [pooled_scale(sums, n_samples)] * len(sums)
