@@ -13,7 +13,7 @@ from pettingzoo.utils.conversions import aec_to_parallel
 
 from env_server.navigation import NavigationEnv, navigation_kwargs
 from env_server.treasure import TreasureEnv, treasure_kwargs
-from run_contract.config import TASKS
+from run_contract.tasks import TASKS, Task
 
 
 def make_raw_env(task: str, **kwargs: Any) -> SimpleEnv:
@@ -24,11 +24,11 @@ def make_raw_env(task: str, **kwargs: Any) -> SimpleEnv:
     ``treasure`` accepts ``hunters=6, banks=2, treasures=None (= hunters),
     reward_mode="paper", max_cycles=100, render_mode=None, dynamic_rescaling=True``.
     """
-    if task == "navigation":
+    if task == Task.NAVIGATION:
         return NavigationEnv(**navigation_kwargs(kwargs))
-    if task == "treasure":
+    if task == Task.TREASURE:
         return TreasureEnv(**treasure_kwargs(kwargs))
-    raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+    raise ValueError(f"task must be one of {[str(t) for t in TASKS]}, got {task!r}")
 
 
 def make_aec_env(task: str, **kwargs: Any) -> AECEnv:
@@ -62,9 +62,9 @@ def make_mpe2_original(task: str, max_cycles: int, **kwargs: Any) -> ParallelEnv
     the version-suffixed aliases change between releases (``simple_spread_v3`` in 1.0-1.1,
     ``simple_spread_v4`` in 1.2).
     """
-    if task == "navigation":
+    if task == Task.NAVIGATION:
         return simple_spread.parallel_env(N=kwargs["n_agents"], max_cycles=max_cycles)
-    if task == "treasure":
+    if task == Task.TREASURE:
         hunters = kwargs["hunters"]
         return collect_treasure.parallel_env(
             num_collectors=hunters,
@@ -72,4 +72,4 @@ def make_mpe2_original(task: str, max_cycles: int, **kwargs: Any) -> ParallelEnv
             num_treasures=hunters,
             max_cycles=max_cycles,
         )
-    raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+    raise ValueError(f"task must be one of {[str(t) for t in TASKS]}, got {task!r}")

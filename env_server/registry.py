@@ -18,8 +18,9 @@ from __future__ import annotations
 import functools
 
 from env_server.factory import make_aec_env, make_env
+from run_contract.tasks import Task
 
-TASK_IDS = {"navigation": "matrpo/Navigation-v0", "treasure": "matrpo/Treasure-v0"}
+TASK_IDS = {Task.NAVIGATION: "matrpo/Navigation-v0", Task.TREASURE: "matrpo/Treasure-v0"}
 """registry id of each task (namespace ``matrpo``, version 0)."""
 DEFAULT_MAX_CYCLES = 100
 """T of Table I, the registry's default episode length."""

@@ -19,6 +19,7 @@ from gymnasium.utils import seeding
 from env_server.factory import make_raw_env
 from env_server.navigation import MPE2_LOCAL_RATIO, PAPER_MAX_CYCLES, REWARDED_AGENT
 from env_server.treasure import COLLISION_PENALTY, SHAPING_WEIGHT
+from run_contract.tasks import Task
 
 #: Unit force of each discrete action {stay, left, right, down, up} (mpe2's ``_set_action``).
 ACTION_DIRECTIONS = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.float64)
@@ -179,7 +180,7 @@ class _VectorBase:
 class VectorNavigation(_VectorBase):
     """Cooperative Navigation for B copies (see :mod:`env_server.navigation`)."""
 
-    task = "navigation"
+    task = Task.NAVIGATION
 
     def __init__(
         self,
@@ -266,7 +267,7 @@ class VectorTreasure(_VectorBase):
     a deep copy of the env RNG in the world at every reset, before drawing the initial state.
     """
 
-    task = "treasure"
+    task = Task.TREASURE
 
     def __init__(
         self,
@@ -484,8 +485,8 @@ class VectorTreasure(_VectorBase):
 def make_vector_backend(task: str, n_envs: int, **env_kwargs: Any) -> _VectorBase:
     """Vector backend of ``task`` (``render_mode`` is ignored: rendering is on demand)."""
     env_kwargs.pop("render_mode", None)
-    if task == "navigation":
+    if task == Task.NAVIGATION:
         return VectorNavigation(n_envs, **env_kwargs)
-    if task == "treasure":
+    if task == Task.TREASURE:
         return VectorTreasure(n_envs, **env_kwargs)
     raise ValueError(f"unknown task {task!r}")

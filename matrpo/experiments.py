@@ -78,6 +78,7 @@ from run_contract.config import (
 from run_contract.hyperparameters import NetworkConfig, UpdateConfig
 from run_contract.plumbing import ExitCode, exit_on_stop_signal, machine, on_stop_signals
 from run_contract.rundir import PUBLIC_FILE, atomic_write
+from run_contract.tasks import Task
 
 if TYPE_CHECKING:
     from agent_node.inprocess import IterationResult
@@ -417,7 +418,7 @@ def build_parser(only_given: bool = False) -> argparse.ArgumentParser:
         help="methods to train (default: the three of the paper; team_advantage is a "
         "diagnostic reference that pools the agents' advantages)",
     )
-    add("--task", choices=TASKS, default="navigation", help="which task")
+    add("--task", choices=TASKS, default=Task.NAVIGATION, help="which task")
     add(
         "--env",
         default=None,

@@ -25,11 +25,10 @@ from run_contract.roles import Mode
 from run_contract.rundir import PUBLIC_FILE, atomic_write
 from run_contract.sizes import obs_dims
 from run_contract.spaces import ActionSpace, AgentSpace, spaces_from_dicts
+from run_contract.tasks import TASKS, Task
 
 log = logging.getLogger("run_contract.config")
 
-TASKS = ("navigation", "treasure")
-"""the paper's two tasks (env_server builds them)."""
 BACKENDS = ("vector", "mpe2")
 """env steppers: numpy-vectorised copies, or mpe2's own environments one by one."""
 NAMED_TOPOLOGIES = ("ring", "line", "star", "complete")
@@ -42,10 +41,10 @@ REWARD_MODES = ("paper", "shared")
 """the paper's private rewards, or mpe2's own shared reward."""
 PAPER_TABLE: dict[tuple[str, int], tuple[float, int, float]] = {
     # (task, N): (δ/N, ADMM activations K, β) -- the paper's Table I
-    ("navigation", 3): (0.003, 100, 1.0),
-    ("navigation", 6): (0.003, 150, 1.0),
-    ("treasure", 8): (0.001, 200, 5.0),
-    ("treasure", 12): (0.001, 500, 5.0),
+    (Task.NAVIGATION, 3): (0.003, 100, 1.0),
+    (Task.NAVIGATION, 6): (0.003, 150, 1.0),
+    (Task.TREASURE, 8): (0.001, 200, 5.0),
+    (Task.TREASURE, 12): (0.001, 500, 5.0),
 }
 MODES = tuple(Mode)
 RUN_ID = re.compile(r"[A-Za-z0-9_.-]+")
@@ -61,7 +60,7 @@ class RunConfig:
 
     run_id: str = "demo"
     """names the run's key space: matrpo/<run_id>/**."""
-    task: str = "navigation"
+    task: Task = Task.NAVIGATION
     """'navigation' (Cooperative Navigation) or 'treasure' (Cooperative Treasure Collection);
     unused when ``env`` is set."""
     env: str = ""
@@ -128,8 +127,10 @@ class RunConfig:
         problems = []
         if not RUN_ID.fullmatch(self.run_id):
             problems.append(f"run_id {self.run_id!r} may only use letters, digits, '_', '.', '-'")
-        if self.task not in TASKS:
-            problems.append(f"task must be one of {TASKS}, got {self.task!r}")
+        if self.task in TASKS:
+            object.__setattr__(self, "task", Task(self.task))  # "treasure" -> Task.TREASURE
+        else:
+            problems.append(f"task must be one of {[str(t) for t in TASKS]}, got {self.task!r}")
         object.__setattr__(self, "env_spaces", spaces_from_dicts(self.env_spaces))
         if self.env and not ENV_FACTORY.fullmatch(self.env):
             problems.append(f"env must be 'package.module:callable', got {self.env!r}")
@@ -166,9 +167,9 @@ class RunConfig:
                 f"episodes ({self.episodes}) must be a multiple of rollout_chunks "
                 f"({self.rollout_chunks})"
             )
-        if not self.env and self.task == "navigation" and self.n_agents < 2:
+        if not self.env and self.task is Task.NAVIGATION and self.n_agents < 2:
             problems.append("navigation needs n_agents >= 2")
-        if not self.env and self.task == "treasure" and (self.hunters < 1 or self.banks < 1):
+        if not self.env and self.task is Task.TREASURE and (self.hunters < 1 or self.banks < 1):
             problems.append("treasure needs hunters >= 1 and banks >= 1")
         if self.seed < 0:
             problems.append("seed must be >= 0")
@@ -180,7 +181,7 @@ class RunConfig:
         """N, the number of agents in the task (in ``env_spaces`` for an env factory)."""
         if self.env:
             return len(self.env_spaces)
-        return self.n_agents if self.task == "navigation" else self.hunters + self.banks
+        return self.n_agents if self.task is Task.NAVIGATION else self.hunters + self.banks
 
     @property
     def env_name(self) -> str:
@@ -237,7 +238,7 @@ class RunConfig:
         if self.env:
             return dict(self.env_options)
         common = {"reward_mode": self.reward_mode, "max_cycles": self.max_cycles}
-        if self.task == "navigation":
+        if self.task is Task.NAVIGATION:
             return {"n_agents": self.n_agents, **common}
         return {"hunters": self.hunters, "banks": self.banks, **common}
 

@@ -8,6 +8,8 @@ only) the colour held K, each other agent 4 + 2K, each treasure 2 + K.
 
 from __future__ import annotations
 
+from run_contract.tasks import Task
+
 
 def navigation_obs_dim(n_agents: int) -> int:
     """Size of one agent's observation: velocity, position, N landmarks, N-1 other agents."""
@@ -24,8 +26,8 @@ def treasure_obs_dims(hunters: int, banks: int, treasures: int) -> list[int]:
 def obs_dims(task: str, n_agents: int, hunters: int, banks: int) -> list[int]:
     """Every agent's observation size for a task as RunConfig describes it (as many treasures
     as hunters)."""
-    if task == "navigation":
+    if task == Task.NAVIGATION:
         return [navigation_obs_dim(n_agents)] * n_agents
-    if task == "treasure":
+    if task == Task.TREASURE:
         return treasure_obs_dims(hunters, banks, hunters)
     raise ValueError(f"unknown task {task!r}")

@@ -36,6 +36,7 @@ from matrpo.policies import load_final_policies
 from matrpo.render import seed_actions, team_actions
 from matrpo.sweep import POLICIES
 from run_contract.config import RunConfig
+from run_contract.tasks import Task
 
 HERE = Path(__file__).resolve().parent
 SETTINGS = ("nav3", "nav6", "treasure8", "treasure12")
@@ -103,8 +104,8 @@ def treasure_terms(env: BatchedEnv, act: Act, steps: int) -> dict[str, Any]:
     }
 
 
-TERMS: dict[str, tuple[Callable[[BatchedEnv, Act, int], dict[str, Any]], list[tuple]]] = {
-    "navigation": (
+TERMS: dict[Task, tuple[Callable[[BatchedEnv, Act, int], dict[str, Any]], list[tuple]]] = {
+    Task.NAVIGATION: (
         navigation_terms,
         [
             ("team", "team return", 1),
@@ -113,7 +114,7 @@ TERMS: dict[str, tuple[Callable[[BatchedEnv, Act, int], dict[str, Any]], list[tu
             ("away", "agents away at the end", 2),
         ],
     ),
-    "treasure": (
+    Task.TREASURE: (
         treasure_terms,
         [
             ("team", "team return", 1),
@@ -221,7 +222,7 @@ def setting_section(folder: Path) -> list[str]:
         mine = [terms for m, _, terms in runs if m == lab]
         cells = [mean_pm([t[key] for t in mine], digits) for key, _, digits in columns]
         lines.append(f"| {lab} | {len(mine)} | " + " | ".join(cells) + " |")
-    extra = ["leavers"] if cfg.task == "navigation" else []
+    extra = ["leavers"] if cfg.task is Task.NAVIGATION else []
     headers = [header for _, header, _ in columns] + extra
     lines += ["", "Per run:", "", "| method | seed | " + " | ".join(headers) + " |"]
     lines.append("|---|---|" + "---|" * len(headers))

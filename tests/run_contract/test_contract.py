@@ -47,6 +47,19 @@ def test_mode_is_a_type_in_memory_and_a_plain_string_on_disk(tmp_path):
         RunConfig(topology="torus")
 
 
+def test_task_is_a_type_in_memory_and_a_plain_string_on_disk(tmp_path):
+    from run_contract.tasks import Task
+
+    cfg = RunConfig(task="treasure", hunters=2, banks=1)
+    assert cfg.task is Task.TREASURE and cfg.agents == 3
+    cfg.save(tmp_path / "config.json")
+    assert json.loads((tmp_path / "config.json").read_text())["task"] == "treasure"
+    assert RunConfig.load(tmp_path / "config.json") == cfg
+    assert RunConfig.load(tmp_path / "config.json").task is Task.TREASURE
+    with pytest.raises(ValueError, match=r"task must be one of \['navigation', 'treasure'\]"):
+        RunConfig(task="spread")
+
+
 @pytest.mark.parametrize(
     ("mode", "names", "views_of_0", "heads", "columns_of_1", "act_heads_of_1", "admm"),
     [
