@@ -282,12 +282,21 @@ def test_agents_publish_only_actions_link_ratios_and_masked_shares(tmp_path):
                 seen = from_fixed(sum(shares[q] for q in subset) % MODULUS)
                 for guess in itertools.combinations(values, size):  # any agents' values
                     assert abs(seen - sum(guess)) > 1e-3 * sum(guess) + 1.0, (k, subset)
-    # no agent payload carries private bytes: observations, rewards, parameters, critic values
+    # no agent payload carries private bytes: observations, rewards, and the policy and critic
+    # parameters of every iteration (the initial ones, built as the processes build them, and
+    # each checkpoint's: the processes keep iterations 1 and 2)
+    states = [
+        {"policy": a.policy.state_dict(), "critic": a.critic.state_dict()}
+        for a in make_learners(cfg)
+    ]
     for q in range(N):
-        _, state = checkpoint_params(run_dir, q)
+        saved = sorted((run_dir / f"agent_{q}" / "checkpoints").glob("iteration_*.pt"))
+        assert [p.name for p in saved] == ["iteration_000001.pt", "iteration_000002.pt"]
+        states += [torch.load(p, weights_only=True) for p in saved]
+    for state in states:
         for tensors in (state["policy"], state["critic"]):
             for t in tensors.values():
-                secrets.append(t.numpy().astype(np.float32).tobytes())
+                secrets.append(t.detach().numpy().astype(np.float32).tobytes())
     windows = {
         s[i : i + 16]
         for s in secrets
