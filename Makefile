@@ -13,12 +13,18 @@ STAMP := $(VENV)/.installed
 
 # Exact versions of every package but torch come from the lock (requirements/dev.lock), so a fresh
 # clone installs the tested set on any day; torch comes from TORCH_SPEC.
+# The locks are resolved for Python 3.11: $(call check_python,INTERPRETER,VENV) refuses another
+# one (the venv's own once it exists) before anything is installed.
+check_python = @$(1) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || { \
+	echo "make: the locks are resolved for Python 3.11, and $(1) is" \
+	    "$$($(1) --version 2>/dev/null || echo not found): run make PYTHON=python3.11 ..." \
+	    "(after rm -rf $(2) if $(2) was made with another Python)" >&2; exit 1; }
+venv_python = $(if $(wildcard $(1)/bin/python),$(1)/bin/python,$(PYTHON))
+
 # The project itself is built with the lock's setuptools (--no-build-isolation), not the newest
 # release pip would fetch into an isolated build environment.
 $(STAMP): pyproject.toml requirements/dev.lock
-	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || { \
-	    echo "make: the locks are resolved for Python 3.11; $(PYTHON) is $$($(PYTHON) --version 2>/dev/null || echo not found)." \
-	    "Run make PYTHON=python3.11 ..." >&2; exit 1; }
+	$(call check_python,$(call venv_python,$(VENV)),$(VENV))
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(if $(TORCH_SPEC),$(PY) -m pip install '$(TORCH_SPEC)')
 	$(PY) -m pip install -r requirements/dev.lock
@@ -33,15 +39,18 @@ PIP_COMPILE = CUSTOM_COMPILE_COMMAND='make lock' $(PY) -m piptools compile --qui
 	--strip-extras --unsafe-package torch --no-emit-index-url \
 	--no-emit-find-links $(LOCK_UPGRADE)
 lock: $(STAMP)
-	$(PIP_COMPILE) -o requirements/base.lock pyproject.toml requirements/torch.in
+	$(PIP_COMPILE) -o requirements/base.lock pyproject.toml requirements/torch.in \
+		requirements/build.in
 	$(PIP_COMPILE) --extra dev -c requirements/base.lock -o requirements/dev.lock \
-		pyproject.toml requirements/torch.in
-	$(PIP_COMPILE) --extra dev -o requirements/oldest.txt pyproject.toml requirements/oldest.in
+		pyproject.toml requirements/torch.in requirements/build.in
+	$(PIP_COMPILE) --extra dev -o requirements/oldest.txt pyproject.toml requirements/oldest.in \
+		requirements/build.in
 
 # The suite on the oldest releases the ranges allow (requirements/oldest.txt), in its own venv.
 # After a change of requirements/oldest.txt: rm -rf .venv-oldest (pip does not remove packages).
 OLDEST_VENV ?= .venv-oldest
 test-oldest:
+	$(call check_python,$(call venv_python,$(OLDEST_VENV)),$(OLDEST_VENV))
 	test -x $(OLDEST_VENV)/bin/python || $(PYTHON) -m venv $(OLDEST_VENV)
 	$(if $(TORCH_SPEC),$(OLDEST_VENV)/bin/python -m pip install '$(TORCH_SPEC)')
 	$(OLDEST_VENV)/bin/python -m pip install -r requirements/oldest.txt

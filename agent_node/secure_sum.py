@@ -1,4 +1,6 @@
-"""The secure sum of the pooled advantage scale: every agent learns Σ_q s_q and nothing else.
+"""The secure sum of the pooled advantage scale: from its messages every agent learns Σ_q s_q
+and nothing else (the link messages are another matter: docs/security.md, "What the link
+ratios reveal").
 
 Agent q holds s_q = Σ_m (Â^q_m − mean_q)² (a float ≥ 0) and the team needs only the total
 (`advantages.common_scale`). Pairwise masks that cancel in the sum (Bonawitz et al., "Practical
@@ -25,13 +27,13 @@ recovery):
 What is revealed (docs/security.md, attack 4). The masks of all pairs are uniform and
 independent (modelling HKDF as a random function), so the vector of shares is uniform among
 the vectors with the right total: for two value vectors with the same total, everything on the
-wire has the same distribution. A listener on the whole bus (or the router) learns the total
-only. A curious agent c knows its own masks m_{cp}; with them removed, the other shares are
-still masked by the pairs among the other agents, a connected (complete) graph for N ≥ 3, so c
-learns Σ_{p≠c} v_p = total − v_c and nothing more; any coalition of up to N − 2 agents learns
-only the sum of the others. (Masks on the links of a line or star graph would not do: the
-middle agent of a line knows every mask of its two neighbours.) With N = 2 the total less
-one's own value *is* the other's value: inherent in any sum of two.
+wire has the same distribution. A listener on the whole bus (or the router) learns from the
+shares the total only. A curious agent c knows its own masks m_{cp}; with them removed, the
+other shares are still masked by the pairs among the other agents, a connected (complete)
+graph for N ≥ 3, so c learns Σ_{p≠c} v_p = total − v_c and nothing more; any coalition of up
+to N − 2 agents learns only the sum of the others. (Masks on the links of a line or star graph
+would not do: the middle agent of a line knows every mask of its two neighbours.) With N = 2
+the total less one's own value *is* the other's value: inherent in any sum of two.
 
 The tags authenticate each share to each receiver with the pair's own key (no one but the
 sender and that receiver can make it), so a forged or replayed share is dropped, not summed,

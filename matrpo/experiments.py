@@ -104,7 +104,7 @@ CONFIDENCE = 0.95
 #: ('team_advantage': independent-TRPO agents all stepping on Σ_q Â^q, what MATRPO's consensus
 #: converges to; `agent_node.inprocess.update_with_team_advantage`)
 REFERENCES = {"team_advantage": "independent"}
-METHODS = (*MODES, *REFERENCES)
+METHODS = (*(str(m) for m in MODES), *REFERENCES)
 
 
 def mean_metric(metrics: Sequence[dict[str, float]], name: str) -> float | str:
@@ -418,7 +418,7 @@ def build_parser(only_given: bool = False) -> argparse.ArgumentParser:
         help="methods to train (default: the three of the paper; team_advantage is a "
         "diagnostic reference that pools the agents' advantages)",
     )
-    add("--task", choices=TASKS, default=Task.NAVIGATION, help="which task")
+    add("--task", choices=[str(t) for t in TASKS], default=Task.NAVIGATION, help="which task")
     add(
         "--env",
         default=None,

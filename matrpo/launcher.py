@@ -126,7 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
     d = RunConfig()
     u = d.update
     g = p.add_argument_group("task")
-    g.add_argument("--task", choices=TASKS, default=None, help=f"which task (default: {d.task})")
+    g.add_argument(
+        "--task",
+        choices=[str(t) for t in TASKS],
+        default=None,
+        help=f"which task (default: {d.task})",
+    )
     g.add_argument("--agents", type=int, default=None,
                    help=f"navigation: number of agents N (default: {d.n_agents})")  # fmt: skip
     g.add_argument("--hunters", type=int, default=None,
@@ -155,8 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--rollout-chunks", type=int, default=None, help="C: pipeline the B "
                    "episodes in C chunks over the bus (same samples; C must divide B) "
                    f"(default: {d.rollout_chunks})")  # fmt: skip
-    g.add_argument("--mode", choices=MODES, default=None, help="matrpo, independent TRPO, or "
-                   f"centralized TRPO (one learner process) (default: {d.mode})")  # fmt: skip
+    g.add_argument("--mode", choices=[str(m) for m in MODES], default=None,
+                   help="matrpo, independent TRPO, or centralized TRPO (one learner process) "
+                   f"(default: {d.mode})")  # fmt: skip
     g.add_argument("--schedule", choices=SCHEDULES, default=None,
                    help=f"ADMM link schedule (default: {d.schedule})")  # fmt: skip
     g.add_argument("--topology", choices=NAMED_TOPOLOGIES, default=None,

@@ -10,6 +10,7 @@ import dataclasses
 import pytest
 import torch
 
+from agent_node.log_ratio import linearised_log_ratios
 from agent_node.steps import pooled_scale
 from topology import build, incidence_sign, incident_edges
 
@@ -59,6 +60,13 @@ def test_with_network_heads_the_other_rows_are_the_step_s_linearised_log_ratios(
     for row in seen:
         assert not torch.allclose(row, adv, rtol=1e-2, atol=1e-2)
     # they are Jⁿ(θ − θ_old) of the agent's copy of head n: a projection of its advantages
-    # through the network, as the paper's algorithm sends
-    linear = learner._linear_log_ratios(learner.theta - learner.theta_old)
-    torch.testing.assert_close(r * incidence_sign((0, 1), 0), linear, rtol=1e-4, atol=1e-6)
+    # through the network, as the paper's algorithm sends (by autograd's JVP, independently)
+    linear = linearised_log_ratios(
+        learner.policy,
+        learner.theta_old,
+        learner.obs,
+        learner.actions,
+        learner.theta - learner.theta_old,
+        closed_form=False,
+    )
+    torch.testing.assert_close(r * incidence_sign((0, 1), 0), linear, rtol=1e-3, atol=1e-6)

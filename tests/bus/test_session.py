@@ -120,15 +120,14 @@ def test_100_round_trips_of_10kb_through_the_router(pair):
     for _ in range(100):
         t0 = time.perf_counter()
         a.put("rtt/ping", payload)
-        assert b.recv("rtt/ping", timeout=5) is not None
+        assert b.recv("rtt/ping", timeout=5) == ("rtt/ping", payload)
         b.put("rtt/pong", payload)
-        assert a.recv("rtt/pong", timeout=5) is not None
+        assert a.recv("rtt/pong", timeout=5) == ("rtt/pong", payload)
         times.append(time.perf_counter() - t0)
     median = statistics.median(times)
     log.info(
         "10 KB round trip via router: median %.0f us, max %.0f us", median * 1e6, 1e6 * max(times)
     )
-    assert len(times) == 100
 
 
 def test_burst_of_1000_40kb_messages_from_another_process_is_lossless(router):

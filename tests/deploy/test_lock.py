@@ -54,6 +54,12 @@ def test_the_build_uses_the_locked_setuptools_within_a_bounded_range():
     from packaging.specifiers import SpecifierSet
 
     build = tomllib.loads((ROOT / "pyproject.toml").read_text())["build-system"]["requires"]
+    locked = [  # what `make lock` pins them from
+        line.strip()
+        for line in (ROOT / "requirements" / "build.in").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
+    assert sorted(map(str, map(Requirement, locked))) == sorted(map(str, map(Requirement, build)))
     for req in map(Requirement, build):
         assert any(s.operator in ("<", "<=", "==", "~=") for s in req.specifier), req
         for lock in (BASE, DEV, ROOT / "requirements" / "oldest.txt"):

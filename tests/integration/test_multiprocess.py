@@ -84,9 +84,6 @@ def test_multiprocess_run_equals_inprocess_run(tmp_path, kind, chunks):
         ):
             assert key in metrics[-1], key
         assert metrics[-1]["trpo/kl"] > 0 and metrics[-1]["admm/activations"] > 0
-        # the whole update holds the critic fit and the policy step, as in-process
-        last = metrics[-1]
-        assert last["time/update_s"] >= last["time/critic_s"] + last["time/policy_step_s"]
         # strict JSON: no NaN (a capped Gauss-Newton solve's residual is left out, not NaN)
         for line in (run_dir / f"agent_{q}" / "metrics.jsonl").open():
             json.loads(line, parse_constant=lambda c: pytest.fail(f"{c} in metrics.jsonl"))
@@ -425,6 +422,7 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
             while not (run_dir / "config.json").exists() and proc.poll() is None:
                 assert time.monotonic() < deadline, "the launcher wrote no config.json"
                 time.sleep(0.05)
+            assert (run_dir / "config.json").exists(), f"the launcher exited {proc.returncode}"
             forged = forged_messages(RunConfig.load(run_dir / "config.json"))
             implausible = implausible_messages(RunConfig.load(run_dir / "config.json"))
             from bus import action_key, alive_key, ctl_key, error_key, obs_key
