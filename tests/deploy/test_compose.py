@@ -447,7 +447,7 @@ def test_dockerfile_installs_cpu_torch_then_the_lock_then_the_project():
     assert "ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu" in text
     torch_at = text.index('RUN pip install "${TORCH_SPEC}" ${TORCH_INDEX_URL:+--index-url')
     lock_at = text.index("RUN pip install -r requirements/base.lock")
-    assert torch_at < lock_at < text.index("RUN pip install --no-deps .")
+    assert torch_at < lock_at < text.index("RUN pip install --no-build-isolation --no-deps .")
     for line in text.splitlines():
         if line.startswith("COPY "):
             for src in line.split()[1:-1]:
