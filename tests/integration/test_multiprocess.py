@@ -191,22 +191,30 @@ class Recorder:
             self.samples.append(got)
 
 
-def inprocess_sums(cfg: RunConfig) -> list[list[float]]:
-    """Per iteration, every agent's Σ(centred Â)² in the in-process reference run."""
+def inprocess_sums(cfg: RunConfig) -> tuple[list[list[float]], list[bytes]]:
+    """Per iteration, every agent's Σ(centred Â)² in the in-process reference run; and the
+    float32 bytes of every agent's critic values V(o) and value targets of every iteration
+    (the same numbers an agent process computes from the same samples)."""
     torch.set_num_threads(1)
-    agents, sums = make_learners(cfg), []
+    agents, sums, critic = make_learners(cfg), [], []
     for agent in agents:
 
-        def prepare(original=agent.prepare, q=agent.q):
+        def prepare(original=agent.prepare, q=agent.q, agent=agent):
             value = original()
             if q == 0:
                 sums.append([])
             sums[-1].append(value)
+            batch = agent._batch
+            with torch.no_grad():
+                values = agent.critic(batch["critic_obs"])
+            critic.extend(
+                t.numpy().astype(np.float32).tobytes() for t in (values, batch["targets"])
+            )
             return value
 
         agent.prepare = prepare
     train_inprocess(cfg, agents=agents)
-    return sums
+    return sums, critic
 
 
 def test_agents_publish_only_actions_link_ratios_and_masked_shares(tmp_path):
@@ -267,7 +275,7 @@ def test_agents_publish_only_actions_link_ratios_and_masked_shares(tmp_path):
     # the secure sum: one public key per agent, one share per agent and iteration
     assert sorted(m.sender for m in by_kind["kx"]) == list(range(N))
     assert len(by_kind["scale"]) == cfg.iterations * N
-    sums = inprocess_sums(cfg)
+    sums, critic_values = inprocess_sums(cfg)
     for k, values in enumerate(sums):
         shares = {m.sender: int.from_bytes(m.share.tobytes(), "little")
                   for m in by_kind["scale"] if m.iteration == k}  # fmt: skip
@@ -279,9 +287,12 @@ def test_agents_publish_only_actions_link_ratios_and_masked_shares(tmp_path):
                 seen = from_fixed(sum(shares[q] for q in subset) % MODULUS)
                 for guess in itertools.combinations(values, size):  # any agents' values
                     assert abs(seen - sum(guess)) > 1e-3 * sum(guess) + 1.0, (k, subset)
-    # no agent payload carries private bytes: observations, rewards, and the policy and critic
-    # parameters of every iteration (the initial ones, built as the processes build them, and
-    # each checkpoint's: the processes keep iterations 1 and 2)
+    # no agent payload carries private bytes: observations, rewards, critic values and value
+    # targets, and the policy and critic parameters of every iteration (the initial ones, built
+    # as the processes build them, and each checkpoint's: the processes keep iterations 1 and 2)
+    # (the reference's numbers are the processes' own: the total of their shares above equals,
+    # exactly, the fixed-point total of the reference's Σ(centred Â)², which the values enter)
+    secrets += critic_values
     states = [
         {"policy": a.policy.state_dict(), "critic": a.critic.state_dict()}
         for a in make_learners(cfg)
