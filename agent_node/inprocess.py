@@ -38,6 +38,14 @@ def scale_advantages(cfg: RunConfig, agents: list[Agent]) -> None:
         agent.set_scale(scale)
 
 
+def record_update_time(agent: Agent, scaling: float) -> None:
+    """`time/update_s`: the agent's share `scaling` of the advantages, its critic fit and its
+    policy step, the whole update as an agent process measures it."""
+    agent.stats["time/update_s"] = (
+        scaling + agent.stats["time/critic_s"] + agent.stats["time/policy_step_s"]
+    )
+
+
 def update_agents(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
     """Advantages, critic fits and the policy update of every agent for one iteration.
 
@@ -65,9 +73,7 @@ def update_agents(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
             agent.finish_admm(learners[agent.q])
             agent.stats["time/policy_step_s"] = elapsed / len(agents)
     for agent in agents:
-        agent.stats["time/update_s"] = (
-            scaling + agent.stats["time/critic_s"] + agent.stats["time/policy_step_s"]
-        )
+        record_update_time(agent, scaling)
 
 
 def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
@@ -93,9 +99,7 @@ def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: i
             agent.fit_critic()
         with timed(agent, "time/policy_step_s"):
             agent.trpo_update()
-        agent.stats["time/update_s"] = (
-            scaling + agent.stats["time/critic_s"] + agent.stats["time/policy_step_s"]
-        )
+        record_update_time(agent, scaling)
 
 
 @dataclass
