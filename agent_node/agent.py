@@ -42,6 +42,7 @@ from agent_node.policy import (
 )
 from agent_node.trpo import trpo_step
 from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
+from run_contract.options import HistoryKind
 from run_contract.roles import Mode
 from run_contract.rundir import atomic_write
 from run_contract.spaces import ActionSpace
@@ -197,10 +198,10 @@ class Agent:
         Rows are independent, so acting on chunks of the B episodes in turn gives the rows of
         acting on all B at once, and the features `prepare` computes from the rollout."""
         h = self.policy_history
-        if h.kind == "none":
+        if h.kind is HistoryKind.NONE:
             return obs
         if first is None:
-            raise ValueError(f"policy_history {h.kind!r}: pass first= (episode starts)")
+            raise ValueError(f"policy_history '{h.kind}': pass first= (episode starts)")
         first = np.asarray(first, dtype=bool)
         b, stop = obs.shape[0], offset + obs.shape[0]
         if first.shape != (b,):

@@ -4,7 +4,7 @@ The paper's policy and critic see the current observation o_t only. A local obse
 the other agents' relative positions but not their velocities, so the networks cannot tell
 where a neighbour is heading; a frame difference or a short stack of frames carries that
 information (docs/algorithm.md, "Own-observation history"). The kinds
-(`run_contract.hyperparameters.HISTORIES`), for observations of size D:
+(`run_contract.options.HistoryKind`), for observations of size D:
 
 - ``none``:  o_t                                    (D, the paper; the default)
 - ``diff``:  [o_t, o_t − o_{t−1}]                    (2D)
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from run_contract.hyperparameters import HISTORIES
+from run_contract.options import HistoryKind, option
 
 
 def start_frames(obs: np.ndarray, m: int) -> np.ndarray:
@@ -68,23 +68,23 @@ def next_frames(frames: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class History:
-    """One network's input features: `kind` in HISTORIES, `k` the frames of 'stack'."""
+    """One network's input features: `kind` a HistoryKind, `k` the frames of 'stack'."""
 
-    kind: str = "none"
-    """'none', 'diff' or 'stack'."""
+    kind: HistoryKind = HistoryKind.NONE
+    """'none', 'diff' or 'stack' (a string becomes its HistoryKind)."""
     k: int = 4
     """observations 'stack' concatenates (ignored by the other kinds)."""
 
     def __post_init__(self) -> None:
-        if self.kind not in HISTORIES:
-            raise ValueError(f"history must be one of {HISTORIES}, got {self.kind!r}")
+        object.__setattr__(self, "kind", option(HistoryKind, self.kind, "history"))
         if self.k < 2:
             raise ValueError(f"history frames must be >= 2, got {self.k}")
 
     @property
     def n_frames(self) -> int:
         """m, the observations the features are made of: 1 (none), 2 (diff), k (stack)."""
-        return {"none": 1, "diff": 2, "stack": self.k}[self.kind]
+        frames = {HistoryKind.NONE: 1, HistoryKind.DIFF: 2, HistoryKind.STACK: self.k}
+        return frames[self.kind]
 
     def dim(self, obs_dim: int) -> int:
         """Feature size for observations of size D = obs_dim: D, 2D or kD."""
@@ -92,9 +92,9 @@ class History:
 
     def features(self, frames: np.ndarray) -> np.ndarray:
         """The network input from a buffer: frames (..., m, D) → (..., dim(D))."""
-        if self.kind == "none":
+        if self.kind is HistoryKind.NONE:
             return frames[..., 0, :]
-        if self.kind == "diff":
+        if self.kind is HistoryKind.DIFF:
             now, before = frames[..., 0, :], frames[..., 1, :]
             return np.concatenate([now, now - before], axis=-1)
         return frames.reshape(*frames.shape[:-2], -1)
@@ -107,7 +107,7 @@ class History:
         o_t, and of each o_{t+1} (for the value bootstrap; the final observation at an
         episode's end, with the history of the episode it ends). 'none' returns the arrays
         themselves."""
-        if self.kind == "none":
+        if self.kind is HistoryKind.NONE:
             return obs, next_obs
         frames = rollout_frames(obs, ends, self.n_frames)
         if next_obs is None:

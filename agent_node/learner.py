@@ -41,6 +41,7 @@ from agent_node.linearised import LinearisedMLP, ScoreJacobian
 from agent_node.log_ratio import AutogradJacobian
 from agent_node.policy import HeadPolicy, head_params
 from run_contract.hyperparameters import UpdateConfig
+from run_contract.options import LinkValues, OtherHeads, PrimalStep
 from topology import Edge, incidence_sign
 
 log = logging.getLogger("agent_node.learner")
@@ -80,7 +81,7 @@ class MatrpoLearner:
         cfg: update hyperparameters.
         warm_start: an optional (D,) initial CG guess (e.g. last iteration's final solution).
 
-    With ``cfg.other_heads == 'copies'`` the non-acting heads' log-ratios are free variables
+    With ``cfg.other_heads`` 'copies' the non-acting heads' log-ratios are free variables
     u (N, M) (row q unused) instead of network heads. Only the acting head is a policy, so
     only it is in the trust region (½xᵀH̄x ≤ δ/N over head q; at consensus uⁿ is agent n's
     own head n, inside agent n's region, and the joint KL is at most N·δ/N = δ, problem 7).
@@ -116,13 +117,13 @@ class MatrpoLearner:
         self.links = tuple(links)
         self._index = {e: k for k, e in enumerate(self.links)}
         self.signs = torch.tensor([incidence_sign(e, agent) for e in self.links], dtype=adv.dtype)
-        self.copies = cfg.other_heads == "copies"
+        self.copies = cfg.other_heads is OtherHeads.COPIES
         # the heads the network carries in the consensus and the trust region
         net_heads = [agent] if self.copies else None
         self._net_mask = head_mask(n_heads, net_heads)
         if self._net_mask is not None:
             self._net_mask = self._net_mask.to(adv.dtype)
-        fisher = cfg.primal in ("fisher", "exact")
+        fisher = cfg.primal.uses_fisher
         self._jac: ScoreJacobian | AutogradJacobian
         if cfg.closed_form_jacobians:
             # one forward pass at θ_old serves V, Jx and G: the heads' scores δ_k per layer
@@ -136,7 +137,9 @@ class MatrpoLearner:
             with torch.no_grad():
                 params_old = head_params(policy, self.theta_old, obs)
         self._gvp = (
-            gauss_newton_product(self._jac, cfg.gn_damping) if cfg.primal == "exact" else None
+            gauss_newton_product(self._jac, cfg.gn_damping)
+            if cfg.primal is PrimalStep.EXACT
+            else None
         )
         self._step_image: Tensor | None = None
         """J x (|heads|, M) of the last primal step's x ('gauss_newton': from its solve)."""
@@ -165,9 +168,9 @@ class MatrpoLearner:
         """J of `solution` (|heads|, M) once a Gauss-Newton solve made it (a warm start from
         the previous iteration has none: its J was another θ_old's)."""
         self._recycler: KrylovRecycler | GaussNewtonRecycler | None = None
-        if cfg.cg_recycle > 0 and cfg.primal == "fisher":
+        if cfg.cg_recycle > 0 and cfg.primal is PrimalStep.FISHER:
             self._recycler = KrylovRecycler(cfg.cg_recycle)
-        elif cfg.cg_recycle > 0 and cfg.primal == "gauss_newton":
+        elif cfg.cg_recycle > 0 and cfg.primal is PrimalStep.GAUSS_NEWTON:
             self._recycler = GaussNewtonRecycler(cfg.cg_recycle, cfg.gn_damping)
         self._pending: dict[Edge, tuple[Tensor, ActivationStats]] = {}
         self._evaluated: list[tuple[Tensor, Tensor, float, float]] = []
@@ -291,7 +294,7 @@ class MatrpoLearner:
             u = w * (1.0 - self._net_mask) / penalty
         else:
             w_net, u = w, self.u  # no copies: u stays zero
-        if cfg.primal == "gauss_newton":
+        if cfg.primal is PrimalStep.GAUSS_NEWTON:
             solve = self._gauss_newton_solve(w_net)
             # Vᵀs = (1/M) Σₙ wⁿ·Jⁿs, from the solve's image
             vs = float((w_net[list(self._jac.heads)] * solve.image).sum()) / self._jac.n_samples
@@ -299,7 +302,7 @@ class MatrpoLearner:
             self._step_image = solve.image / step.scale
             return step.x, u, solve, step.on_boundary, 1
         v = self._net_transpose(w_net)
-        if cfg.primal == "fisher":
+        if cfg.primal is PrimalStep.FISHER:
             solve = self._fisher_solve(v)
             step = admm_primal_step(
                 float(torch.dot(v, solve.x)), solve.x, n_links, cfg.beta, cfg.max_kl
@@ -372,7 +375,7 @@ class MatrpoLearner:
             # the KL is only logged: with the guard off it is not worth a forward pass here
             self.theta, fraction, kl = self.theta_old + x, 1.0, float("nan")
             self.u = u
-        if cfg.link_values == "exact":
+        if cfg.link_values is LinkValues.EXACT:
             lr = self._evaluate(self.theta)[0]
         else:
             if self._step_image is not None and not cfg.guard:  # θ − θ_old is the step x

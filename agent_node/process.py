@@ -65,6 +65,7 @@ from bus.schemas import TAG_BYTES, VALUE, DecodeError, Message, decode
 from run_contract import rundir
 from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import RunConfig
+from run_contract.options import AdvScale, OtherHeads
 from run_contract.plumbing import (
     ExitCode,
     exit_on_stop_signal,
@@ -394,10 +395,9 @@ class AgentProcess:
         rounds = schedule(self.graph, cfg.schedule, cfg.update.admm_activations, cfg.seed, k)
         shape = (cfg.agents, cfg.samples)
         bound = link_ratio_bound(cfg.update)  # every agent of the run has the same update config
-        copies = cfg.update.other_heads == "copies"
-        copies_bound = (
-            copies_ratio_bound(cfg.update, cfg.agents) if scale_mode(cfg) == "pooled" else math.inf
-        )
+        copies = cfg.update.other_heads is OtherHeads.COPIES
+        pooled = scale_mode(cfg) is AdvScale.POOLED
+        copies_bound = copies_ratio_bound(cfg.update, cfg.agents) if pooled else math.inf
 
         def plausible(msg: LinkMsg) -> str | None:
             return implausible_link_ratios(

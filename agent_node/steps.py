@@ -15,6 +15,7 @@ from agent_node.advantages import common_scale
 from agent_node.agent import Agent
 from agent_node.secure_sum import pooled_total
 from run_contract.config import RunConfig
+from run_contract.options import AdvScale
 from run_contract.spaces import ActionSpace
 
 
@@ -110,10 +111,10 @@ def record_step(
     )
 
 
-def scale_mode(cfg: RunConfig) -> str:
+def scale_mode(cfg: RunConfig) -> AdvScale:
     """How advantages are scaled: MATRPO agents as configured; each baseline learner by its own
     std (the baselines have no team statistic to share)."""
-    return cfg.critic.adv_scale if cfg.mode.runs_admm else "own"
+    return cfg.critic.adv_scale if cfg.mode.runs_admm else AdvScale.OWN
 
 
 def pooled_scale(sums: Sequence[float], n_samples: int) -> float:
@@ -125,15 +126,14 @@ def pooled_scale(sums: Sequence[float], n_samples: int) -> float:
 
 def needs_secure_sum(cfg: RunConfig) -> bool:
     """Whether the learners' advantage scale is the team's, summed securely over the bus."""
-    return scale_mode(cfg) == "pooled" and cfg.agents > 1
+    return scale_mode(cfg) is AdvScale.POOLED and cfg.agents > 1
 
 
 def own_scale(cfg: RunConfig, sum_squares: float, n_samples: int) -> float | None:
     """A learner's advantage scale from its own Σ(centred Â)² over n_samples alone: 1 for
     'none', its own std for 'own' (the baselines); None when it is the team's (`pooled_scale`
     of every learner's sum, `needs_secure_sum`)."""
-    mode = scale_mode(cfg)
-    if mode == "none":
+    if scale_mode(cfg) is AdvScale.NONE:
         return 1.0
     if not needs_secure_sum(cfg):
         return common_scale(sum_squares, n_samples)

@@ -11,6 +11,7 @@ import numpy as np
 from env_server.mpe2_backend import Mpe2Backend
 from env_server.parallel_backend import ParallelEnvBackend, build_env, inspect_env
 from run_contract.config import BACKENDS, RunConfig
+from run_contract.options import EnvBackend
 from run_contract.spaces import ActionSpace, box_dim
 
 logger = logging.getLogger(__name__)
@@ -67,9 +68,9 @@ FACTORY = "factory"
 def _make_backend(task: str, n_envs: int, backend: str, env_kwargs: dict[str, Any]) -> Any:
     if backend == FACTORY:
         return ParallelEnvBackend(lambda: build_env(task, **env_kwargs), n_envs)
-    if backend == "mpe2":
+    if backend == EnvBackend.MPE2:
         return Mpe2Backend(task, n_envs, **env_kwargs)
-    if backend == "vector":
+    if backend == EnvBackend.VECTOR:
         from env_server.vector import make_vector_backend
 
         return make_vector_backend(task, n_envs, **env_kwargs)

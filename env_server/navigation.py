@@ -31,7 +31,7 @@ from mpe2._mpe_utils.core import Agent
 from mpe2._mpe_utils.simple_env import SimpleEnv
 from mpe2.simple_spread import simple_spread
 
-from run_contract.config import REWARD_MODES
+from run_contract.options import RewardMode, option
 
 #: mpe2's default weight of the local (collision) term in ``simple_spread``'s shared reward.
 MPE2_LOCAL_RATIO = 0.5
@@ -41,11 +41,10 @@ PAPER_MAX_CYCLES = 100
 REWARDED_AGENT = 0
 
 
-def check_reward_mode(reward_mode: str) -> str:
-    """Return ``reward_mode`` if it is one of :data:`REWARD_MODES`, else raise ``ValueError``."""
-    if reward_mode not in REWARD_MODES:
-        raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
-    return reward_mode
+def check_reward_mode(reward_mode: str) -> RewardMode:
+    """``reward_mode`` as a :class:`~run_contract.options.RewardMode`; ValueError if it is
+    none of them."""
+    return option(RewardMode, reward_mode, "reward_mode")
 
 
 class NavigationScenario(simple_spread.Scenario):
@@ -65,7 +64,7 @@ class NavigationScenario(simple_spread.Scenario):
     def reward(self, agent: Agent, world: simple_spread.ExtendedWorld) -> float:
         """``paper``: collisions for all, plus coverage for agent 0; ``shared``: mpe2's."""
         collisions = super().reward(agent, world)
-        if self.reward_mode == "shared":
+        if self.reward_mode is RewardMode.SHARED:
             return collisions
         if agent is world.agents[REWARDED_AGENT]:
             return collisions + self.global_reward(world)
@@ -103,7 +102,7 @@ class NavigationEnv(simple_spread.raw_env):
             max_cycles=max_cycles,
             continuous_actions=False,
             # The paper's rewards are per agent: SimpleEnv then uses scenario.reward alone.
-            local_ratio=local_ratio if reward_mode == "shared" else None,
+            local_ratio=local_ratio if scenario.reward_mode is RewardMode.SHARED else None,
             dynamic_rescaling=dynamic_rescaling,
         )
         self.metadata["name"] = "matrpo_navigation_v0"

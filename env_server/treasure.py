@@ -40,6 +40,7 @@ from mpe2.collect_treasure import collect_treasure
 from mpe2.collect_treasure.collect_treasure import ExtendedAgent, ExtendedWorld
 
 from env_server.navigation import PAPER_MAX_CYCLES, check_reward_mode
+from run_contract.options import RewardMode
 
 #: Penalty per other hunter a hunter overlaps (mpe2's value, kept by the paper).
 COLLISION_PENALTY = 5.0
@@ -81,7 +82,7 @@ class TreasureScenario(collect_treasure.Scenario):
 
     def reward(self, agent: ExtendedAgent, world: ExtendedWorld) -> float:
         """``paper``: banks get collection reward and hunter shaping, hunters collisions."""
-        if self.reward_mode == "shared":
+        if self.reward_mode is RewardMode.SHARED:
             return super().reward(agent, world)
         if agent.collector:
             return -COLLISION_PENALTY * self.hunter_collisions(agent, world)

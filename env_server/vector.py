@@ -17,8 +17,14 @@ import numpy as np
 from gymnasium.utils import seeding
 
 from env_server.factory import make_raw_env
-from env_server.navigation import MPE2_LOCAL_RATIO, PAPER_MAX_CYCLES, REWARDED_AGENT
+from env_server.navigation import (
+    MPE2_LOCAL_RATIO,
+    PAPER_MAX_CYCLES,
+    REWARDED_AGENT,
+    check_reward_mode,
+)
 from env_server.treasure import COLLISION_PENALTY, SHAPING_WEIGHT
+from run_contract.options import RewardMode
 from run_contract.tasks import Task
 
 #: Unit force of each discrete action {stay, left, right, down, up} (mpe2's ``_set_action``).
@@ -194,11 +200,11 @@ class VectorNavigation(_VectorBase):
         env_kwargs = dict(
             n_agents=n_agents, reward_mode=reward_mode, max_cycles=max_cycles, **kwargs
         )
-        if reward_mode == "shared":
+        self.reward_mode = check_reward_mode(reward_mode)
+        if self.reward_mode is RewardMode.SHARED:
             env_kwargs["local_ratio"] = local_ratio
         super().__init__(n_envs, env_kwargs)
         self.n = n_agents
-        self.reward_mode = reward_mode
         self.local_ratio = local_ratio
         self.pos = np.zeros((n_envs, n_agents, 2))
         self.vel = np.zeros((n_envs, n_agents, 2))
@@ -230,7 +236,7 @@ class VectorNavigation(_VectorBase):
         coverage = np.zeros(self.n_envs)
         for lm in range(nearest.shape[1]):  # mpe2 subtracts landmark by landmark
             coverage = coverage - nearest[:, lm]
-        if self.reward_mode == "shared":
+        if self.reward_mode is RewardMode.SHARED:
             return coverage[:, None] * (1 - self.local_ratio) + collisions * self.local_ratio
         rewards = collisions
         rewards[:, REWARDED_AGENT] = collisions[:, REWARDED_AGENT] + coverage
@@ -291,7 +297,7 @@ class VectorTreasure(_VectorBase):
         super().__init__(n_envs, env_kwargs)
         self.h, self.k, self.t = hunters, banks, treasures
         self.n = hunters + banks
-        self.reward_mode = reward_mode
+        self.reward_mode = check_reward_mode(reward_mode)
         self.world_rngs = [copy.deepcopy(r) for r in self.rngs]
         self.pos = np.zeros((n_envs, self.n, 2))
         self.vel = np.zeros((n_envs, self.n, 2))
@@ -390,7 +396,7 @@ class VectorTreasure(_VectorBase):
         dist = self._hunter_distance()
         collisions = self._hunter_collisions()
         rewards = np.zeros((self.n_envs, self.n))
-        if self.reward_mode == "paper":
+        if self.reward_mode is RewardMode.PAPER:
             rewards[:, : self.h] = -COLLISION_PENALTY * collisions
             shaping = dist.sum(axis=1)
             rewards[:, self.h :] = (global_reward - SHAPING_WEIGHT * shaping)[:, None]

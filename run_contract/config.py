@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
+from run_contract.options import EnvBackend, RewardMode, ScheduleKind, choices, option
 from run_contract.roles import Mode
 from run_contract.rundir import PUBLIC_FILE, atomic_write
 from run_contract.sizes import obs_dims
@@ -29,15 +30,15 @@ from run_contract.tasks import TASKS, Task
 
 log = logging.getLogger("run_contract.config")
 
-BACKENDS = ("vector", "mpe2")
+BACKENDS = choices(EnvBackend)
 """env steppers: numpy-vectorised copies, or mpe2's own environments one by one."""
 NAMED_TOPOLOGIES = ("ring", "line", "star", "complete")
 """communication graphs built from N alone (topology.build)."""
 TOPOLOGIES = (*NAMED_TOPOLOGIES, "edges")
 """every graph kind: the named ones, or an explicit edge list (RunConfig.edges)."""
-SCHEDULES = ("cyclic", "random", "matching", "jacobi")
+SCHEDULES = choices(ScheduleKind)
 """ADMM activation schedules (topology.schedule)."""
-REWARD_MODES = ("paper", "shared")
+REWARD_MODES = choices(RewardMode)
 """the paper's private rewards, or mpe2's own shared reward."""
 PAPER_TABLE: dict[tuple[str, int], tuple[float, int, float]] = {
     # (task, N): (δ/N, ADMM activations K, β) -- the paper's Table I
@@ -77,11 +78,11 @@ class RunConfig:
     """treasure: number of hunters."""
     banks: int = 2
     """treasure: number of banks."""
-    reward_mode: str = "paper"
+    reward_mode: RewardMode = RewardMode.PAPER
     """'paper' (private rewards of the paper's modified tasks) or 'shared' (mpe2's own)."""
     max_cycles: int = 100
     """episode length of the environment."""
-    env_backend: str = "vector"
+    env_backend: EnvBackend = EnvBackend.VECTOR
     """'vector' (numpy, batched) or 'mpe2' (mpe2's own per-env loop)."""
     mode: Mode = Mode.MATRPO
     """the learner roles: matrpo, independent (independent TRPO) or centralized (one TRPO
@@ -102,7 +103,7 @@ class RunConfig:
     """communication graph: ring, line, star, complete or edges."""
     edges: tuple[tuple[int, int], ...] = ()
     """the edge list when topology == 'edges'."""
-    schedule: str = "jacobi"
+    schedule: ScheduleKind = ScheduleKind.JACOBI
     """ADMM activation schedule: cyclic, random, matching or jacobi (every link each round)."""
     update: UpdateConfig = field(default_factory=UpdateConfig)
     """the policy update."""
@@ -144,14 +145,17 @@ class RunConfig:
             object.__setattr__(self, "mode", Mode(self.mode))  # "matrpo" -> Mode.MATRPO
         else:
             problems.append(f"mode must be one of {[str(m) for m in MODES]}, got {self.mode!r}")
-        for name, allowed in (
-            ("env_backend", BACKENDS),
-            ("topology", TOPOLOGIES),
-            ("schedule", SCHEDULES),
-            ("reward_mode", REWARD_MODES),
+        for name, kind in (
+            ("env_backend", EnvBackend),
+            ("schedule", ScheduleKind),
+            ("reward_mode", RewardMode),
         ):
-            if getattr(self, name) not in allowed:
-                problems.append(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+            try:  # "cyclic" -> ScheduleKind.CYCLIC
+                object.__setattr__(self, name, option(kind, getattr(self, name), name))
+            except ValueError as err:
+                problems.append(str(err))
+        if self.topology not in TOPOLOGIES:
+            problems.append(f"topology must be one of {TOPOLOGIES}, got {self.topology!r}")
         for name in (
             "iterations",
             "episodes",
@@ -450,9 +454,9 @@ def parse_value(raw: str, hint: Any) -> Any:
         if type(None) in args and text.lower() in ("none", "null"):
             return None
         errors = []
-        for option in (a for a in args if a is not type(None)):
+        for alternative in (a for a in args if a is not type(None)):
             try:
-                return parse_value(raw, option)
+                return parse_value(raw, alternative)
             except ValueError as err:
                 errors.append(str(err))
         raise ValueError("; ".join(errors))

@@ -7,16 +7,9 @@ silent, the authors' public code (where this project departs from them: docs/alg
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 
-HISTORIES = ("none", "diff", "stack")
-"""network input features from a learner's own observation stream (agent_node/features.py):
-o_t; [o_t, o_t − o_{t−1}]; the last k observations, newest first."""
-
-PRIMAL_STEPS = ("fisher", "gauss_newton", "exact")
-"""how the ADMM primal step is solved (UpdateConfig.primal)."""
-OTHER_HEADS = ("network", "copies")
-"""what carries the non-acting heads' log-ratios (UpdateConfig.other_heads)."""
-
+from run_contract.options import AdvScale, HistoryKind, LinkValues, OtherHeads, PrimalStep, option
 
 PAPER_STEP = {
     "primal": "fisher",
@@ -77,7 +70,7 @@ class UpdateConfig:
     Galerkin projection onto the last `cg_recycle` CG directions and solutions of this
     iteration (same H̄ for every activation; supersedes `warm_start` once a first solve has
     run; `cg.GaussNewtonRecycler`, `cg.KrylovRecycler`); 0 = off."""
-    link_values: str = "linear"
+    link_values: LinkValues = LinkValues.LINEAR
     """'linear': r = Jx, the paper's model of the log-ratio (eqs. 17/19), from the
     'gauss_newton' solve's own products (no product of its own; with `guard`, or another
     primal step: one JVP);
@@ -104,14 +97,14 @@ class UpdateConfig:
     """step fraction multiplier per backtrack (ADMM guard and TRPO line search)."""
     line_search_backtracks: int = 10
     """maximum backtracks of the TRPO line search (baselines, and `final_line_search`)."""
-    primal: str = "gauss_newton"
+    primal: PrimalStep = PrimalStep.GAUSS_NEWTON
     """the primal step's H̄ (problem 28): 'fisher': the stride-sampled Fisher + cg_damping·I
     in the closed form of eqs. 33–37 (exact only if H̄ = G); 'gauss_newton': H̄ = G + gn_damping·I
     with G = (1/M) Σₙ JⁿᵀJⁿ (eq. 32), where the closed form is exact; 'exact': H̄ the Fisher, the
     penalty's G, (λH̄ + |E(q)|βG)x = V with λ found by a 1-D search on the KL boundary."""
     gn_damping: float = 1e-3
     """ε of H̄ = G + εI in the 'gauss_newton' and 'exact' primal steps (G is rank ≤ N·M)."""
-    other_heads: str = "copies"
+    other_heads: OtherHeads = OtherHeads.COPIES
     """'network': the N heads are network heads (the paper); 'copies': only the acting head
     is a network head, the others' log-ratios are free per-sample variables (docs/algorithm.md)."""
     final_line_search: bool = True
@@ -131,6 +124,17 @@ class UpdateConfig:
     """'exact' primal: most linear solves per activation in the search for λ."""
 
     def __post_init__(self) -> None:
+        bad = []
+        kinds: dict[str, type[StrEnum]] = {
+            "primal": PrimalStep,
+            "other_heads": OtherHeads,
+            "link_values": LinkValues,
+        }
+        for name, kind in kinds.items():  # "fisher" -> PrimalStep.FISHER
+            try:
+                object.__setattr__(self, name, option(kind, getattr(self, name), name))
+            except ValueError:
+                bad.append(name)
         checks = {
             "max_kl": self.max_kl > 0,
             "beta": self.beta > 0,
@@ -140,24 +144,21 @@ class UpdateConfig:
             "cg_recycle": self.cg_recycle >= 0,
             "cg_damping": self.cg_damping >= 0,
             "fisher_stride": self.fisher_stride >= 1,
-            "link_values": self.link_values in ("exact", "linear"),
             "guard_kl_factor": self.guard_kl_factor >= 1,
             "line_search_shrink": 0 < self.line_search_shrink < 1,
             "line_search_backtracks": self.line_search_backtracks >= 1,
             "guard_backtracks": self.guard_backtracks >= 1,
-            "primal": self.primal in PRIMAL_STEPS,
             "gn_damping": self.gn_damping > 0,
-            "other_heads": self.other_heads in OTHER_HEADS,
             "final_kl_factor": self.final_kl_factor >= 1,
             "admm_tol": self.admm_tol >= 0,
             "admm_patience": self.admm_patience >= 0,
             "tr_search_tol": 0 < self.tr_search_tol < 1,
             "tr_search_evals": self.tr_search_evals >= 2,
         }
-        bad = [name for name, ok in checks.items() if not ok]
+        bad += [name for name, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"invalid UpdateConfig fields: {', '.join(bad)} ({self})")
-        if self.guard and self.other_heads == "copies":
+        if self.guard and self.other_heads is OtherHeads.COPIES:
             raise ValueError(
                 "the ADMM guard backtracks network parameters only: use guard=False "
                 "(and final_line_search=True) with other_heads='copies'"
@@ -178,10 +179,10 @@ class CriticConfig:
     """passes over the iteration's samples."""
     minibatch: int = 64
     """samples per Adam step."""
-    adv_scale: str = "pooled"
+    adv_scale: AdvScale = AdvScale.POOLED
     """'pooled': one std over all agents (team-consistent); 'none': centre only; 'own': per-agent
     std (re-weights the team objective; kept for comparison)."""
-    history: str = "none"
+    history: HistoryKind = HistoryKind.NONE
     """the critic's input (fitted, and evaluated for GAE): 'none' o_t (the paper); 'diff'
     [o_t, o_t − o_{t−1}]; 'stack' the last `history_frames` observations; within an episode,
     from the learner's own observations only (agent_node/features.py)."""
@@ -193,10 +194,8 @@ class CriticConfig:
             raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1 ({self})")
         if self.lr <= 0 or self.epochs < 0 or self.minibatch < 1:
             raise ValueError(f"need lr > 0, epochs >= 0, minibatch >= 1 ({self})")
-        if self.adv_scale not in ("pooled", "none", "own"):
-            raise ValueError(f"adv_scale must be pooled, none or own, got {self.adv_scale!r}")
-        if self.history not in HISTORIES:
-            raise ValueError(f"history must be one of {HISTORIES}, got {self.history!r}")
+        object.__setattr__(self, "adv_scale", option(AdvScale, self.adv_scale, "adv_scale"))
+        object.__setattr__(self, "history", option(HistoryKind, self.history, "history"))
         if self.history_frames < 2:
             raise ValueError(f"need history_frames >= 2, got {self.history_frames}")
 
@@ -207,7 +206,7 @@ class NetworkConfig:
 
     hidden: tuple[int, ...] = field(default=(128, 128))
     """hidden layer widths (SELU units)."""
-    policy_history: str = "none"
+    policy_history: HistoryKind = HistoryKind.NONE
     """the policy's input, kinds as CriticConfig.history. Here and not in CriticConfig: it
     changes what the agent acts on (its rollout, a trained team's interface in matrpo-render)
     and every quantity of the policy update, not only the advantage estimate; like `hidden`
@@ -219,9 +218,7 @@ class NetworkConfig:
     parameter of the policy, trained with it); unused for Discrete actions."""
 
     def __post_init__(self) -> None:
-        if self.policy_history not in HISTORIES:
-            raise ValueError(
-                f"policy_history must be one of {HISTORIES}, got {self.policy_history!r}"
-            )
+        kind = option(HistoryKind, self.policy_history, "policy_history")
+        object.__setattr__(self, "policy_history", kind)
         if self.policy_history_frames < 2:
             raise ValueError(f"need policy_history_frames >= 2, got {self.policy_history_frames}")

@@ -16,7 +16,6 @@ from topology.graph import (
     star,
 )
 from topology.schedule import (
-    SCHEDULE_KINDS,
     Schedule,
     colour_classes,
     edge_colouring,
@@ -26,7 +25,6 @@ from topology.schedule import (
 
 __all__ = [
     "GRAPH_KINDS",
-    "SCHEDULE_KINDS",
     "Edge",
     "Graph",
     "Schedule",

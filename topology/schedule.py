@@ -10,9 +10,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from run_contract.options import ScheduleKind, option
 from topology.graph import Edge, Graph
-
-SCHEDULE_KINDS = ("cyclic", "random", "matching", "jacobi")
 
 Schedule = list[tuple[Edge, ...]]
 
@@ -62,7 +61,7 @@ def _edge_probs(graph: Graph, psi: Mapping[Edge, float] | Sequence[float] | None
 
 def schedule(
     graph: Graph,
-    kind: str,
+    kind: ScheduleKind | str,
     n_activations: int,
     seed: int = 0,
     iteration: int = 0,
@@ -85,18 +84,17 @@ def schedule(
         raise ValueError(f"seed and iteration must be >= 0, got {seed}, {iteration}")
     if graph.n_edges == 0:
         raise ValueError("a graph without edges has no activations")
-    if kind == "cyclic":
+    kind = option(ScheduleKind, kind, "schedule")
+    if kind is ScheduleKind.CYCLIC:
         return [(graph.edges[k % graph.n_edges],) for k in range(n_activations)]
-    if kind == "random":
+    if kind is ScheduleKind.RANDOM:
         rng = np.random.default_rng([seed, iteration])
         idx = rng.choice(graph.n_edges, size=n_activations, p=_edge_probs(graph, psi))
         return [(graph.edges[int(i)],) for i in idx]
-    if kind == "matching":
+    if kind is ScheduleKind.MATCHING:
         classes = colour_classes(graph)
         return [classes[k % len(classes)] for k in range(n_activations)]
-    if kind == "jacobi":
-        return [graph.edges] * n_activations
-    raise ValueError(f"unknown schedule {kind!r}; choose one of {', '.join(SCHEDULE_KINDS)}")
+    return [graph.edges] * n_activations  # ScheduleKind.JACOBI
 
 
 def rounds_of(sched: Sequence[tuple[Edge, ...]], q: int) -> list[tuple[int, tuple[Edge, ...]]]:

@@ -36,6 +36,7 @@ from matrpo.policies import load_final_policies
 from matrpo.render import seed_actions, team_actions
 from matrpo.sweep import POLICIES
 from run_contract.config import RunConfig
+from run_contract.options import RewardMode
 from run_contract.tasks import Task
 
 HERE = Path(__file__).resolve().parent
@@ -136,7 +137,7 @@ def episode_length(cfg: RunConfig) -> int:
 def check_measurable(cfg: RunConfig, path: Path) -> None:
     """ValueError unless the terms above are the run's reward: one of the paper's tasks with
     the paper's reward."""
-    if cfg.env or cfg.task not in TERMS or cfg.reward_mode != "paper":
+    if cfg.env or cfg.task not in TERMS or cfg.reward_mode is not RewardMode.PAPER:
         raise ValueError(
             f"{path}: only the paper's two tasks with the paper's reward are split into terms"
             f" (this run: {cfg.env or cfg.task}, reward mode {cfg.reward_mode})"

@@ -88,7 +88,7 @@ def test_random_respects_psi():
 
 
 def test_schedule_errors():
-    with pytest.raises(ValueError, match="unknown schedule"):
+    with pytest.raises(ValueError, match="schedule must be one of"):
         schedule(ring(3), "roundrobin", 3)
     with pytest.raises(ValueError, match="non-negative int"):
         schedule(ring(3), "cyclic", -1)
