@@ -60,7 +60,7 @@ test-oldest:
 # A short MATRPO training of Cooperative Navigation (N = 3) over Zenoh with an embedded router:
 # separate processes for the router, the env server and each agent; leaves runs/demo/.
 DEMO_ARGS ?= --task navigation --agents 3 --iterations 40 --episodes 20 --steps 100 \
-	--admm-activations 30 --seed 0 --run-dir runs/demo
+	--admm-activations 30 --seed 0 --run-dir runs/demo --overwrite
 demo: $(STAMP)
 	$(VENV)/bin/matrpo-run $(DEMO_ARGS)
 

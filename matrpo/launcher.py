@@ -78,6 +78,7 @@ from run_contract.plumbing import LOG_FORMAT, ExitCode, on_stop_signals, signal_
 from run_contract.rundir import (
     PUBLIC_FILE,
     atomic_write,
+    held_run,
     open_private,
     private_dir,
     resume_point,
@@ -185,6 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from "
                    "the last iteration every process completed (its config.json is the base; "
                    "only --iterations and timeouts may change)")  # fmt: skip
+    g.add_argument("--overwrite", action="store_true", help="start afresh in a --run-dir "
+                   "that holds a run, replacing its returns, checkpoints and metrics "
+                   "(without it, or --resume, matrpo-run refuses such a directory)")  # fmt: skip
     g.add_argument("--step-timeout-s", type=float, default=None, help="env server: wait for "
                    "one step's actions; agents: for an observation "
                    f"(default: {d.step_timeout_s:g})")  # fmt: skip
@@ -197,7 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("run")
     g.add_argument("--run-dir", type=Path, required=True, help="directory for every output")
     g.add_argument("--run-id", default=None, help="names the key space matrpo/<run_id>/ "
-                   "(default: the run dir's name, sanitised)")  # fmt: skip
+                   "(default: the run dir's name, sanitised; with --resume, the run's "
+                   "own)")  # fmt: skip
     g.add_argument("--config", type=Path, default=None, help="a RunConfig JSON to start from "
                    "(default: none: RunConfig's defaults, with Table I's "
                    "where it applies)")  # fmt: skip
@@ -300,7 +305,9 @@ def build_config(args: argparse.Namespace) -> RunConfig:
         f: getattr(args, a) for a, f in TOP_FLAGS.items() if getattr(args, a) is not None
     }
     upd = {f: getattr(args, a) for a, f in UPDATE_FLAGS.items() if getattr(args, a) is not None}
-    top["run_id"] = args.run_id or sanitise_run_id(Path(args.run_dir).resolve().name)
+    # a resumed run keeps its key space; a new run is named after its directory
+    own = base.run_id if args.resume else sanitise_run_id(Path(args.run_dir).resolve().name)
+    top["run_id"] = args.run_id or own
     cfg = dataclasses.replace(base, **top)
     if not args.config:  # a fresh run takes δ/N, K and β of Table I where it lists the task
         cfg = paper_update(cfg)
@@ -825,6 +832,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"--listen {args.listen}: the embedded router serves this host's processes over "
             "tcp/; for TLS between hosts run a router from matrpo-access --tls and --connect "
             "to its tls/ endpoint with --credentials"
+        )
+    if args.resume and args.overwrite:
+        parser.error("give --resume (continue the run) or --overwrite (start it again), not both")
+    held = None if args.resume or args.overwrite else held_run(args.run_dir)
+    if held and args.write_config is None:
+        parser.error(
+            f"--run-dir {args.run_dir} holds a run ({held}): --resume continues it, "
+            "--overwrite starts it again"
         )
     args.run_dir.mkdir(parents=True, exist_ok=True)
     if args.write_config is not None:

@@ -175,6 +175,20 @@ def resume_point(run_dir: Path, learners: Iterable[str]) -> int:
     return max(k for k in common if k <= env_done)
 
 
+def held_run(run_dir: Path) -> str | None:
+    """What of a run ``run_dir`` already holds, for a refusal to start over it (None: nothing,
+    e.g. a fresh folder, or only a config.json): the iterations the env server recorded, else
+    the folders with checkpoints (of any learner names: the run may have had another mode)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return None
+    recorded = jsonl_iterations(run_dir / "env_server" / "returns.jsonl")
+    if recorded:
+        return f"{len(recorded)} iteration(s) in env_server/returns.jsonl"
+    folders = sorted(p.name for p in run_dir.iterdir() if p.is_dir() and completed(p))
+    return f"checkpoints in {', '.join(folders)}" if folders else None
+
+
 def truncate_jsonl(path: Path, iteration: int) -> int:
     """Keep only the complete lines of ``path`` with ``iteration`` < the given one (atomic
     rewrite; untouched when nothing goes). Returns the number of lines kept."""

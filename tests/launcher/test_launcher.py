@@ -187,6 +187,31 @@ def test_run_completes_and_leaves_the_run_directory(tmp_path):
     _assert_nothing_left(run_dir, port)
 
 
+def test_a_run_directory_that_holds_a_run_is_refused_unless_resumed_or_overwritten(tmp_path):
+    run_dir = tmp_path / "run"
+    code, _, err = _finish(_launch(run_dir, "--run-id", "custom"))
+    assert code == 0, err
+    returns = run_dir / "env_server" / "returns.jsonl"
+    kept = returns.read_bytes()
+    code, _, err = _finish(_launch(run_dir))  # a fresh start would replace the returns
+    assert code == 2
+    assert "holds a run (2 iteration(s) in env_server/returns.jsonl)" in err
+    assert "--resume continues it, --overwrite starts it again" in err
+    assert returns.read_bytes() == kept
+    code, _, err = _finish(_launch(run_dir, "--resume", "--overwrite"))
+    assert code == 2 and "not both" in err
+    # the resumed run keeps the key space it was started with, not the directory's name
+    code, out, err = _finish(_launch(run_dir, "--resume", "--no-progress"))
+    assert code == 0, err
+    assert "matrpo/custom/" in out
+    assert RunConfig.load(run_dir / "config.json").run_id == "custom"
+    code, out, err = _finish(_launch(run_dir, "--overwrite", "--no-progress"))
+    assert code == 0, err
+    assert RunConfig.load(run_dir / "config.json").run_id == "run"
+    assert len(returns.read_text().splitlines()) == 2
+    _assert_nothing_left(run_dir)
+
+
 def test_verbose_prints_the_launcher_log_on_the_terminal(tmp_path):
     run_dir = tmp_path / "run"
     code, out, err = _finish(_launch(run_dir, "--no-progress", "--verbose"))
