@@ -44,6 +44,7 @@ from agent_node.steps import (
 from bus import (
     ActionMsg,
     Bus,
+    ConnectError,
     CtlMsg,
     DropCounter,
     KxMsg,
@@ -59,7 +60,6 @@ from bus import (
     obs_key,
     scale_key,
 )
-from bus.access import credentials_from_env
 from bus.control import peer_error
 from bus.schemas import TAG_BYTES, VALUE, DecodeError, Message, decode
 from run_contract import rundir
@@ -520,7 +520,11 @@ def serve(argv: list[str] | None, role: Mode | None) -> int:
     """Entry point shared by the agent process and the centralized learner."""
     args = parse_args(argv, with_id=role is None)
     setup_logging(args.log_level)
-    cfg = RunConfig.load(args.config)
+    try:
+        cfg = RunConfig.load(args.config)
+    except (OSError, ValueError, TypeError) as exc:
+        logging.getLogger("agent_node").error("cannot load config %s: %s", args.config, exc)
+        return ExitCode.FAILURE
     if (role is Mode.CENTRALIZED) != cfg.mode.is_central:
         logging.getLogger("agent_node").error(
             "%s: the run's mode is %s", "matrpo-central" if role else "matrpo-agent", cfg.mode
@@ -561,12 +565,11 @@ def serve(argv: list[str] | None, role: Mode | None) -> int:
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
     drops = DropCounter(name)
     try:
-        auth = credentials_from_env()
-        bus = Bus.client(args.connect, name=name, drops=drops, **auth)
-    except ValueError as err:  # a bad credentials file, a tls/ endpoint without its CA
-        log.error("cannot connect to %s: %s", args.connect, err)
+        bus = Bus.connect_process(args.connect, name, drops, retry_s=cfg.start_timeout_s)
+    except ConnectError as err:
+        log.error("%s", err)
         return ExitCode.FAILURE
-    with bus.open(retry_s=cfg.start_timeout_s):
+    with bus:
         proc = AgentProcess(cfg, args.run_dir, bus, agent_id, drops=drops)
         try:
             proc.run(agent)

@@ -36,13 +36,14 @@ from bus.schemas import (
     decode,
     encode,
 )
-from bus.session import Bus
+from bus.session import Bus, ConnectError
 
 __all__ = [
     "DEFAULT_ENDPOINT",
     "REASONS",
     "SCHEMA_VERSION",
     "ActionMsg",
+    "ConnectError",
     "Bus",
     "CtlMsg",
     "DecodeError",

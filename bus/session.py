@@ -30,6 +30,7 @@ from collections.abc import Callable, Iterable, Iterator
 
 import zenoh
 
+from bus.access import credentials_from_env
 from bus.config import MAX_MESSAGE_BYTES, client_config, init_zenoh_log
 from bus.schemas import OVERFLOW, DropCounter
 
@@ -87,6 +88,10 @@ class _SampleQueue:
             return len(self._items)
 
 
+class ConnectError(RuntimeError):
+    """A run process could not open its session to the router (`Bus.connect_process`)."""
+
+
 class Bus:
     """One Zenoh session (context manager).
 
@@ -122,6 +127,19 @@ class Bus:
         self._tracked: set[str] = set()
         self._live: dict[str, bool] = {}
         self._live_cond = threading.Condition()
+
+    @classmethod
+    def connect_process(cls, connect: str, name: str, drops: DropCounter, retry_s: float) -> Bus:
+        """The open client session of run process ``name`` (the env server, a learner) to the
+        router at ``connect``, with its credentials from ``$MATRPO_CREDENTIALS`` (if set),
+        retrying for ``retry_s`` while the router comes up. ConnectError naming the endpoint
+        and why: a bad credentials file, a tls/ endpoint without its CA, no router."""
+        try:
+            return cls.client(connect, name=name, drops=drops, **credentials_from_env()).open(
+                retry_s=retry_s
+            )
+        except (ValueError, OSError, zenoh.ZError) as exc:
+            raise ConnectError(f"cannot connect to {connect}: {exc}") from exc
 
     @classmethod
     def client(

@@ -30,6 +30,7 @@ import numpy as np
 from bus import (
     ActionMsg,
     Bus,
+    ConnectError,
     CtlMsg,
     DecodeError,
     DropCounter,
@@ -43,7 +44,6 @@ from bus import (
     error_key,
     obs_key,
 )
-from bus.access import credentials_from_env
 from bus.control import peer_error
 from bus.schemas import SENDER, STALE, VALUE
 from env_server.batched import StepResult, open_env
@@ -495,14 +495,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
     drops = DropCounter(PROCESS)
     try:
-        bus = Bus.client(args.connect, name="env_server", drops=drops, **credentials_from_env())
-    except ValueError as exc:  # a bad credentials file, a tls/ endpoint without its CA
-        log.error("cannot connect to %s: %s", args.connect, exc)
-        return ExitCode.FAILURE
-    try:
-        bus.open(retry_s=min(10.0, cfg.start_timeout_s))
-    except Exception as exc:
-        log.error("cannot connect to %s: %s", args.connect, exc)
+        bus = Bus.connect_process(args.connect, PROCESS, drops, retry_s=cfg.start_timeout_s)
+    except ConnectError as exc:
+        log.error("%s", exc)
         return ExitCode.FAILURE
     server = None
     try:

@@ -171,6 +171,20 @@ def test_resume_point_is_the_last_iteration_every_process_completed(tmp_path):
     assert rundir.resume_point(tmp_path, [*LEARNERS, "agent_3"]) == 0
 
 
+def test_held_run_names_what_a_fresh_start_would_replace(tmp_path):
+    assert rundir.held_run(tmp_path / "absent") is None
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "config.json").write_text("{}")
+    assert rundir.held_run(tmp_path) is None  # a config alone (--write-config) is no run
+    make_learner_dir(tmp_path / "central", [1, 2], 2)  # e.g. a centralized run before
+    make_learner_dir(tmp_path / "agent_0", [], 0)
+    assert rundir.held_run(tmp_path) == "checkpoints in central"
+    returns = tmp_path / "env_server" / "returns.jsonl"
+    returns.parent.mkdir()
+    returns.write_text('{"iteration": 0}\n{"iteration": 1}\n{"iterat')
+    assert rundir.held_run(tmp_path) == "2 iteration(s) in env_server/returns.jsonl"
+
+
 def test_preparing_a_learner_dir_drops_later_state_and_temporaries(tmp_path):
     out = tmp_path / "agent_0"
     make_learner_dir(out, [4, 5], 6)
@@ -426,3 +440,36 @@ def test_baseline_modes_resume_after_a_killed_learner(tmp_path, mode):
     assert code == 0, out
     assert_same_as(run_dir, states_of(reference(run_dir)), iterations)
     assert processes_mentioning(str(run_dir)) == []
+
+
+@pytest.mark.parametrize("module", ["env_server.server", "agent_node.process"])
+def test_a_process_without_its_router_or_config_exits_naming_why(tmp_path, module):
+    """The env server and a learner retry the router for start_timeout_s, then exit 1 with one
+    error line naming the endpoint (no traceback); a config they cannot load, likewise."""
+    import subprocess
+    import sys
+
+    from tests.procs import free_port
+
+    RunConfig(start_timeout_s=2.0, iterations=1, episodes=2, steps=4).save(tmp_path / "config.json")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody listens
+    ids = ["--id", "0"] if module == "agent_node.process" else []
+
+    def run(config: Path) -> tuple[int, str, float]:
+        cmd = [sys.executable, "-m", module, "--config", str(config), "--run-dir", str(tmp_path)]
+        start = time.monotonic()
+        done = subprocess.run(
+            [*cmd, "--connect", endpoint, *ids], capture_output=True, text=True, timeout=60
+        )
+        return done.returncode, done.stdout + done.stderr, time.monotonic() - start
+
+    code, out, took = run(tmp_path / "config.json")
+    assert code == 1, out
+    assert f"ERROR cannot connect to {endpoint}" in out
+    assert "Traceback" not in out
+    assert took >= 2.0  # it waited for the router as long as the config says
+    (tmp_path / "bad.json").write_text('{"mode": "central"}')
+    code, out, _ = run(tmp_path / "bad.json")
+    assert code == 1, out
+    assert "cannot load config" in out and "mode must be one of" in out
+    assert "Traceback" not in out
