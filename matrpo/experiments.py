@@ -253,7 +253,7 @@ def run_job(
         logging.shutdown()
         os._exit(ExitCode.FAILURE)
     except Exception as err:  # reported by the sweep, which carries on with the other runs
-        log.debug("%s failed", run_dir.name, exc_info=True)
+        log.error("%s failed", run_dir.name, exc_info=True)  # the traceback, in the sweep's log
         return index, None, "".join(traceback.format_exception_only(err)).strip()
 
 
@@ -824,12 +824,12 @@ def train_pending(
                     final_team_return=rows[-1]["team_return"],
                     sessions=run_dirs[index].sessions(),
                 )
-                log.warning(
-                    "done: %s seed %d, final team return %.2f",
-                    entry["method"],
-                    entry["seed"],
-                    rows[-1]["team_return"],
+                # the sweep's progress: on stdout, whatever the log level
+                sys.stdout.write(
+                    f"matrpo-experiment: done: {entry['method']} seed {entry['seed']}, "
+                    f"final team return {rows[-1]['team_return']:.2f}\n"
                 )
+                sys.stdout.flush()
             sweep.save_manifest(out, manifest)
             write_returns(out, sweep_rows(out, manifest))
             if rows is not None:

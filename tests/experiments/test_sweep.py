@@ -298,6 +298,9 @@ def test_set_reaches_every_run_and_is_recorded_and_resume_keeps_to_the_manifest(
     sets = ["--set", "update.beta=3", "--set", "critic.epochs=1", "--set", "schedule=random"]
     args = ["--methods", "matrpo", "--seeds", "0", "1", "--iterations", "1", *TINY, "--jobs", "2"]
     assert main([*args, *sets, "--out", str(out)]) == 0
+    shown = capsys.readouterr().out  # each finished run, whatever the log level
+    for seed in (0, 1):
+        assert f"matrpo-experiment: done: matrpo seed {seed}, final team return" in shown
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["overrides"] == ["update.beta=3", "critic.epochs=1", "schedule=random"]
     assert [e["name"] for e in manifest["runs"]] == [
@@ -341,6 +344,20 @@ def test_set_reaches_every_run_and_is_recorded_and_resume_keeps_to_the_manifest(
     rows = read_csv(out / "returns.csv")
     assert main(["--resume", str(out), "--jobs", "1"]) == 0
     assert read_csv(out / "returns.csv") == rows and len(rows) == 4
+
+
+def test_a_failed_run_reports_its_error_and_logs_its_traceback(tmp_path, caplog):
+    from matrpo.experiments import run_job, this_session
+
+    blocked = tmp_path / "blocked"
+    blocked.write_text("a file where the run's folder goes")
+    cfg = RunConfig(iterations=1, episodes=2, steps=4)
+    with caplog.at_level("ERROR", logger="matrpo.experiments"):
+        index, rows, error = run_job((3, "matrpo", cfg, blocked, this_session()))
+    assert (index, rows) == (3, None)
+    assert error.startswith(("FileExistsError", "NotADirectoryError")), error
+    record = next(r for r in caplog.records if "blocked failed" in r.getMessage())
+    assert record.levelname == "ERROR" and record.exc_info is not None
 
 
 def test_status_estimates_the_hours_left_from_each_method_s_seconds_per_iteration(tmp_path):
