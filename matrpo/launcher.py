@@ -774,14 +774,15 @@ RANDOM_FILE = "random_returns.json"
 
 def random_reference(cfg: RunConfig, run_dir: Path) -> list[float] | None:
     """The uniform-random policy's team return per iteration of ``cfg`` (the plot's reference
-    line), from ``run_dir/random_returns.json`` when it was computed for the same task, size
-    and seed, else computed now and stored there (about 0.03 s per 10k steps on navigation
-    N = 3, 0.3 s on treasure 9 + 3: minutes for a paper-size treasure run). None, with a
-    warning, when it cannot be computed: the run's plot goes without the line."""
+    line), from ``run_dir/random_returns.json`` when it was computed for the same task (or env
+    factory), size and seed, else computed now and stored there (about 0.03 s per 10k steps
+    on navigation N = 3, 0.3 s on treasure 9 + 3: minutes for a paper-size treasure run).
+    None, with a warning, when it cannot be computed: the run's plot goes without the line."""
     from env_server.random_policy import random_team_returns
 
     key = {
         "task": cfg.task,
+        "factory": cfg.env,  # two env factories may take the same keyword arguments
         "env": cfg.env_kwargs(),
         "backend": cfg.env_backend,
         "seed": cfg.seed,

@@ -60,6 +60,29 @@ def test_the_random_reference_is_computed_once_per_task_size_and_seed(tmp_path, 
     assert random_reference(other, tmp_path) == random_reference(other, tmp_path / "fresh")
 
 
+def test_the_random_reference_of_one_env_factory_is_not_taken_for_another(tmp_path, monkeypatch):
+    from env_server import with_env_spaces
+
+    def cfg(factory: str) -> RunConfig:
+        return with_env_spaces(
+            RunConfig(
+                env=factory, env_options={"max_cycles": 5}, iterations=2, episodes=2, steps=5
+            )  # fmt: skip
+        )
+
+    spread = cfg("mpe2.simple_spread_v4:parallel_env")
+    speaker = cfg("mpe2.simple_speaker_listener_v4:parallel_env")
+    assert spread.env_kwargs() == speaker.env_kwargs()  # the same keyword arguments
+    random_reference(spread, tmp_path)
+    calls = []
+    import env_server.random_policy as rp
+
+    real = rp.random_team_returns
+    monkeypatch.setattr(rp, "random_team_returns", lambda c: calls.append(c) or real(c))
+    assert random_reference(speaker, tmp_path) == random_reference(speaker, tmp_path / "own")
+    assert len(calls) == 2  # computed for speaker_listener, not read from spread's file
+
+
 @pytest.mark.parametrize("present", [[0, 2], []])
 def test_learner_metrics_reads_what_this_host_has(tmp_path, present):
     cfg = RunConfig(n_agents=3)
