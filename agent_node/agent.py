@@ -13,7 +13,6 @@ Three roles share the class:
 
 from __future__ import annotations
 
-import logging
 import math
 import pickle
 import random
@@ -47,8 +46,6 @@ from run_contract.roles import Mode
 from run_contract.rundir import atomic_write
 from run_contract.spaces import ActionSpace
 from topology import Edge
-
-log = logging.getLogger("agent_node")
 
 N_ACTIONS = 5
 """{stay, left, right, down, up} in both particle tasks (the default of every agent)."""

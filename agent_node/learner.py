@@ -10,7 +10,6 @@ what makes the two compute identical results.
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -43,8 +42,6 @@ from agent_node.policy import HeadPolicy, head_params
 from run_contract.hyperparameters import UpdateConfig
 from run_contract.options import LinkValues, OtherHeads, PrimalStep
 from topology import Edge, incidence_sign
-
-log = logging.getLogger("agent_node.learner")
 
 
 @dataclass

@@ -34,8 +34,13 @@ def test_even_ring_uses_two_colours():
     assert len(colour_classes(ring(3))) == 3
 
 
-def test_colouring_deterministic():
-    assert edge_colouring(complete(6)) == edge_colouring(complete(6))
+def test_colouring_is_the_greedy_one_over_sorted_edges():
+    """Every process derives the same schedule from the colouring, so it is pinned: worked by
+    hand, each edge in sorted order takes the smallest colour free at both its ends."""
+    assert edge_colouring(ring(4)) == {(0, 1): 0, (0, 3): 1, (1, 2): 1, (2, 3): 0}
+    assert edge_colouring(complete(4)) == {
+        (0, 1): 0, (0, 2): 1, (0, 3): 2, (1, 2): 2, (1, 3): 1, (2, 3): 0,
+    }  # fmt: skip
 
 
 def test_cyclic_walks_edges_in_order_and_wraps():
