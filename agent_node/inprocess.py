@@ -22,11 +22,12 @@ from agent_node.steps import (
     make_learners,
     pooled_scale,
     record_step,
+    run_graph,
 )
 from env_server import BatchedEnv, open_env
 from run_contract.config import RunConfig
 from run_contract.roles import Mode
-from topology import build, incident_edges, schedule
+from topology import incident_edges, schedule
 
 log = logging.getLogger("agent_node.inprocess")
 
@@ -63,7 +64,7 @@ def update_agents(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
             with timed(agent, "time/policy_step_s"):
                 agent.trpo_update()
     else:
-        graph = build(cfg.topology, cfg.agents, cfg.edges or None)
+        graph = run_graph(cfg)
         start = time.perf_counter()
         learners = {a.q: a.learner(incident_edges(graph, a.q)) for a in agents}
         rounds = schedule(graph, cfg.schedule, cfg.update.admm_activations, cfg.seed, iteration)

@@ -39,6 +39,7 @@ from agent_node.steps import (
     needs_secure_sum,
     own_scale,
     record_step,
+    run_graph,
     scale_mode,
 )
 from bus import (
@@ -76,7 +77,7 @@ from run_contract.plumbing import (
 from run_contract.roles import CENTRAL, Mode
 from run_contract.spaces import box_dim
 from run_contract.tensorboard import ScalarWriter
-from topology import build, incident_edges, other_end, rounds_of, schedule
+from topology import incident_edges, other_end, rounds_of, schedule
 
 POLL_S = 0.05
 """how often a waiting loop checks for peer failures between messages."""
@@ -136,7 +137,7 @@ class AgentProcess:
         # one counter with the bus's own (queue overflows), so the drops metric has them all
         self.drops = DropCounter(self.name) if drops is None else drops
         self.out_dir = rundir.private_dir(run_dir / self.name)  # 0700, its files 0600
-        self.graph = build(cfg.topology, cfg.agents, cfg.edges or None)
+        self.graph = run_graph(cfg)
         self.lost: set[str] = set()
         """peers (process names: "agent_1", "env_server") whose liveliness token disappeared."""
         self._lost_lock = threading.Lock()

@@ -17,6 +17,7 @@ from agent_node.secure_sum import pooled_total
 from run_contract.config import RunConfig
 from run_contract.options import AdvScale
 from run_contract.spaces import ActionSpace
+from topology import Graph, build
 
 
 def run_obs_dims(cfg: RunConfig) -> list[int]:
@@ -109,6 +110,11 @@ def record_step(
         truncated,
         learner_input(agent, view_final_obs),
     )
+
+
+def run_graph(cfg: RunConfig) -> Graph:
+    """The run's communication graph: its named topology over N agents, or its edge list."""
+    return build(cfg.topology, cfg.agents, cfg.edges or None)
 
 
 def scale_mode(cfg: RunConfig) -> AdvScale:
