@@ -452,7 +452,7 @@ class AgentProcess:
                 agent.trpo_update()
         agent.stats["time/update_s"] = time.perf_counter() - t0
         metrics = agent.end_iteration()
-        metrics["drops"] = float(self.drops.total)
+        metrics["bus/drops"] = float(self.drops.total)
         return metrics
 
     def run(self, agent: Agent) -> None:

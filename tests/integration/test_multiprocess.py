@@ -489,7 +489,7 @@ def test_malformed_messages_are_dropped_and_do_not_change_the_result(tmp_path):
         clean_theta, _ = checkpoint_params(clean_dir, q)
         assert torch.allclose(forged_theta, clean_theta, atol=1e-5, rtol=0), q
     drops = [
-        json.loads(line)["drops"]
+        json.loads(line)["bus/drops"]
         for q in range(N)
         for line in (run_dir / f"agent_{q}" / "metrics.jsonl").open()
     ]

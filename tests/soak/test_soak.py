@@ -126,7 +126,7 @@ def last_drops(run_dir: Path) -> dict[str, float]:
     out = {}
     for name in ("agent_0", "agent_2"):
         rows = (run_dir / name / "metrics.jsonl").read_text().splitlines()
-        out[name] = json.loads(rows[-1])["drops"]
+        out[name] = json.loads(rows[-1])["bus/drops"]
     rows = (run_dir / "env_server" / "returns.jsonl").read_text().splitlines()
     out["env_server"] = sum(json.loads(rows[-1])["drops"].values())
     return out
