@@ -64,7 +64,9 @@ from bus.tls import (
     write_router_files,
 )
 from run_contract.cli import DefaultsHelpFormatter
-from run_contract.config import RunConfig
+from run_contract.config import NAMED_TOPOLOGIES, RunConfig
+from run_contract.options import choices
+from run_contract.roles import Mode
 from topology import Graph, build
 
 log = logging.getLogger("matrpo.access")
@@ -109,6 +111,7 @@ def zenohd_config(
 
 
 def build_parser() -> argparse.ArgumentParser:
+    d = RunConfig()
     p = argparse.ArgumentParser(
         prog="matrpo-access",
         description="Write per-process credentials and a zenohd.json5 (user/password "
@@ -126,17 +129,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--agents",
         type=int,
         default=None,
-        help="navigation: number of agents N (default: --config's, else 3)",
+        help=f"navigation: number of agents N (default: --config's, else {d.n_agents})",
     )
     p.add_argument(
         "--topology",
+        choices=NAMED_TOPOLOGIES,
         default=None,
-        help="ring, line, star or complete (default: --config's, else ring)",
+        help=f"the communication graph (default: --config's, else {d.topology})",
     )
     p.add_argument(
         "--mode",
+        choices=choices(Mode),
         default=None,
-        help="matrpo, independent or centralized (default: --config's, else matrpo)",
+        help=f"the learner roles (default: --config's, else {d.mode})",
     )
     p.add_argument(
         "--run-id",

@@ -434,9 +434,10 @@ def build_parser(only_given: bool = False) -> argparse.ArgumentParser:
         metavar="JSON",
         help="keyword arguments of the --env factory, a JSON object (default: {})",
     )
-    add("--agents", type=int, default=3, help="navigation: N")
-    add("--hunters", type=int, default=6, help="treasure: hunters")
-    add("--banks", type=int, default=2, help="treasure: banks")
+    d = RunConfig()
+    add("--agents", type=int, default=d.n_agents, help="navigation: N")
+    add("--hunters", type=int, default=d.hunters, help="treasure: hunters")
+    add("--banks", type=int, default=d.banks, help="treasure: banks")
     add("--seeds", type=int, nargs="+", default=[0, 1, 2], help="run seeds")
     add("--iterations", type=int, default=500, help="policy iterations per run")
     add("--episodes", type=int, default=100, help="B episodes per iteration")

@@ -193,6 +193,12 @@ def test_matrpo_access_writes_a_zenohd_config(tmp_path):
     # no password is ever printed
     for line in (out / PASSWORDS_FILE).read_text().splitlines():
         assert line.split(":", 1)[1] not in done.stdout + done.stderr
+    # a mode or topology it does not know is refused before anything is written
+    for flag, value in (("--mode", "central"), ("--topology", "torus")):
+        bad = subprocess.run([*cmd[:3], "--out", str(tmp_path / "bad"), "--run-id", "x", flag,
+                              value], capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert bad.returncode == 2 and f"argument {flag}: invalid choice: '{value}'" in bad.stderr
+    assert not (tmp_path / "bad").exists()
 
 
 def test_matrpo_access_per_process_dirs_give_each_reader_only_its_files(tmp_path):
