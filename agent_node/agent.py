@@ -179,7 +179,7 @@ class Agent:
         self._act_seen = np.zeros(0, dtype=bool)
         """(B,): the rows whose episode `_act_frames` holds."""
         self.stats: dict[str, float] = {}
-        """this iteration's metrics (names as in the README)."""
+        """this iteration's metrics (names and meanings: docs/metrics.md)."""
 
     # ------------------------------------------------------------------ acting
 
