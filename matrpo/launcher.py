@@ -96,7 +96,9 @@ CENTRAL_MODULE = "agent_node.central"
 ENV_MODULE = "env_server.server"
 ROUTER_MODULE = "bus.router"
 POLL_S = 0.1
+"""how often the supervisor looks at its children and the progress bar is updated."""
 ROUTER_READY_S = 15.0
+"""how long the embedded router may take to accept on its endpoint before the run fails."""
 
 
 class LaunchError(RuntimeError):
