@@ -28,7 +28,7 @@ FLAGS = [
     "--task", "--agents", "--hunters", "--banks", "--iterations", "--episodes", "--steps",
     "--seed", "--run-dir", "--mode", "--schedule", "--topology", "--admm-activations", "--beta",
     "--max-kl", "--cg-recycle", "--rollout-chunks", "--env-backend", "--listen", "--connect",
-    "--run-id", "--config", "--set",
+    "--run-id", "--config", "--set", "--resume", "--overwrite",
     "--log-level",
     "--no-progress", "--timeout-s", "--grace-s",
 ]  # fmt: skip
