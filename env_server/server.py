@@ -430,11 +430,7 @@ class EnvServer:
 
     def fail(self, reason: str) -> None:
         """Log the failure and tell every process on ``ctl/error``."""
-        log.error("%s", reason)
-        try:
-            self.bus.put(error_key(self.run, SOURCE), CtlMsg.error(reason, SOURCE).encode())
-        except Exception as exc:  # the session may be gone; the exit code still tells
-            log.debug("could not publish the error: %s", exc)
+        publish_failure(self.bus, self.run, reason)
 
     def run_all(self) -> int:
         """Start, run every iteration; the process exit code."""
@@ -447,6 +443,10 @@ class EnvServer:
         except RunFailure as exc:
             self.fail(str(exc))
             return ExitCode.PEER_FAILURE
+        except Exception as exc:  # its own failure: the traceback here, the reason to the peers
+            log.exception("the env server failed")
+            self.fail(f"{type(exc).__name__}: {exc}")
+            return ExitCode.FAILURE
         self.linger()
         log.info("done: %d iterations, %d dropped messages %s", self.cfg.iterations,
                  self.drops.total, self.drops.counts)  # fmt: skip
@@ -455,6 +455,15 @@ class EnvServer:
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+def publish_failure(bus: Bus, run: str, reason: str) -> None:
+    """Log the env server's fatal error and put it on ``ctl/error/env`` for every process."""
+    log.error("%s", reason)
+    try:
+        bus.put(error_key(run, SOURCE), CtlMsg.error(reason, SOURCE).encode())
+    except Exception as exc:  # the session may be gone; the exit code still tells
+        log.debug("could not publish the error: %s", exc)
 
 
 # ---------------------------------------------------------------------- CLI
@@ -505,8 +514,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg, args.run_dir, bus, stop, start=max(0, args.resume_from), drops=drops
         )
         code = server.run_all()
-    except ValueError as exc:
-        log.error("bad configuration: %s", exc)
+    except ValueError as exc:  # before the server exists: tell the peers here
+        publish_failure(bus, cfg.run_id, f"bad configuration: {exc}")
         code = ExitCode.FAILURE
     finally:
         if server is not None:

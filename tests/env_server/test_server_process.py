@@ -203,6 +203,27 @@ def test_killed_agent_makes_the_server_fail_naming_it(tmp_path, router):
     assert len(read_returns(run_dir)) == 1  # iteration 0 completed, iteration 1 did not
 
 
+def test_a_failure_of_its_own_is_put_on_its_error_key_and_stops_the_agents(tmp_path, router):
+    endpoint, _ = router
+    errors: list[CtlMsg] = []
+
+    def listen_error(cfg):
+        with Bus.client(endpoint, name="listener") as bus:
+            bus.subscribe(all_error_keys(cfg.run_id))
+            item = bus.recv(all_error_keys(cfg.run_id), timeout=30)
+            if item is not None:
+                errors.append(CtlMsg.decode(item[1]))
+
+    # where returns.jsonl goes, a directory: the server cannot open it once its agents are up
+    (tmp_path / "run" / "env_server" / "returns.jsonl").mkdir(parents=True)
+    cfg, run_dir, codes, log = _run(tmp_path, endpoint, during=listen_error)
+    assert codes[0] == ExitCode.FAILURE, log
+    assert "the env server failed" in log and "Traceback" in log  # its log has the cause
+    assert errors and errors[0].op == "error" and errors[0].source == "env"
+    assert errors[0].body["reason"].startswith("IsADirectoryError")
+    assert codes[1:] == [ExitCode.PEER_FAILURE] * cfg.agents  # they stopped on ctl/error
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_server_stops_promptly_on_signal(tmp_path, router, sig):
     endpoint, _ = router
