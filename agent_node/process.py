@@ -142,6 +142,8 @@ class AgentProcess:
         """peers (process names: "agent_1", "env_server") whose liveliness token disappeared."""
         self._lost_lock = threading.Lock()
         self.agent: Agent | None = None
+        self.first = 0
+        """the first iteration this process runs (its resume point)."""
         self.secure: SecureSum | None = None
         """this process's end of the secure sum, from its first `scale` on."""
         # which agents' observations this process reads and whose actions it sends
@@ -272,7 +274,7 @@ class AgentProcess:
         kind = {"last_action": "<i8" if box is None else "<f4"}
         previous: list[np.ndarray] | None = None
         for t in range(cfg.steps + 1):
-            timeout = cfg.step_timeout_s if t == 0 else cfg.step_budget_s(t - 1) + OBS_MARGIN_S
+            timeout = cfg.step_budget_s(t - 1) + OBS_MARGIN_S if t else self.first_obs_budget_s(k)
             chunks: list[list[ObsMsg]] = []
             for c in range(cfg.rollout_chunks):
                 msgs = [
@@ -455,8 +457,17 @@ class AgentProcess:
         metrics["bus/drops"] = float(self.drops.total)
         return metrics
 
+    def first_obs_budget_s(self, k: int) -> float:
+        """How long to wait for step 0 of iteration k: step_timeout_s; at the first iteration
+        this process runs, also start_timeout_s, as long as the env server may still wait
+        for a late peer's token before it sends step 0 (this process waited only for its own
+        peers: in the baseline modes, for the env server alone)."""
+        late_peers = self.cfg.start_timeout_s if k == self.first else 0.0
+        return self.cfg.step_timeout_s + late_peers
+
     def run(self, agent: Agent) -> None:
         self.agent = agent
+        self.first = agent.iteration
         self.setup()
         metrics_path = self.out_dir / "metrics.jsonl"
         tb = (

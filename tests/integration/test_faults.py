@@ -473,3 +473,51 @@ def test_a_process_without_its_router_or_config_exits_naming_why(tmp_path, modul
     assert code == 1, out
     assert "cannot load config" in out and "mode must be one of" in out
     assert "Traceback" not in out
+
+
+def test_an_agent_started_late_within_start_timeout_is_waited_for_by_every_peer(tmp_path):
+    """Independent TRPO: an agent waits only for the env server's token, and the env server
+    for every agent's (start_timeout_s) before it sends step 0. Agents up early must wait for
+    step 0 that long too, not blame the env server after step_timeout_s."""
+    import subprocess
+    import sys
+
+    from tests.procs import free_port
+
+    from .cluster import router
+
+    cfg = RunConfig(run_id="late", mode="independent", iterations=1, episodes=2, steps=5,
+                    step_timeout_s=2.0, start_timeout_s=60.0, seed=1)  # fmt: skip
+    cfg.save(tmp_path / "config.json")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = ["--config", str(tmp_path / "config.json"), "--run-dir", str(tmp_path)]
+    common += ["--connect", endpoint]
+    logs = tmp_path / "logs"
+    logs.mkdir()
+
+    def start(module: str, name: str, *extra: str) -> subprocess.Popen:
+        with open(logs / f"{name}.log", "wb") as out:
+            return subprocess.Popen([sys.executable, "-m", module, *common, *extra],
+                                    stdout=out, stderr=subprocess.STDOUT)  # fmt: skip
+
+    procs: list[subprocess.Popen] = []
+    with router(port):
+        try:
+            procs.append(start("env_server.server", "env_server"))
+            procs += [start("agent_node.process", f"agent_{q}", "--id", str(q)) for q in (0, 1)]
+            ready = [logs / f"agent_{q}.log" for q in (0, 1)]
+            assert wait_until(lambda: all("ready" in p.read_text() for p in ready), 60)
+            time.sleep(3 * cfg.step_timeout_s)  # agent 2 comes up well after step_timeout_s
+            procs.append(start("agent_node.process", "agent_2", "--id", "2"))
+            assert wait_until(lambda: all(p.poll() is not None for p in procs), 90)
+            codes = [p.returncode for p in procs]
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait(timeout=10)
+    text = {p.name: p.read_text() for p in logs.iterdir()}
+    assert codes == [0, 0, 0, 0], text
+    assert len((tmp_path / "env_server" / "returns.jsonl").read_text().splitlines()) == 1
+    assert processes_mentioning(str(tmp_path)) == []
