@@ -30,9 +30,8 @@ import numpy as np
 import torch
 
 from agent_node.admm import copies_ratio_bound, implausible_link_ratios, link_ratio_bound
-from agent_node.advantages import common_scale
 from agent_node.agent import Agent, load_checkpoint, timed
-from agent_node.secure_sum import InvalidKey, SecureSum, from_fixed, implausible_total
+from agent_node.secure_sum import InvalidKey, SecureSum, implausible_total
 from agent_node.steps import (
     act_on,
     make_learner,
@@ -41,6 +40,7 @@ from agent_node.steps import (
     record_step,
     run_graph,
     scale_mode,
+    team_scale,
 )
 from bus import (
     ActionMsg,
@@ -358,7 +358,7 @@ class AgentProcess:
                 f"{self.name}: implausible secure sum of iteration {k}: {why} (an agent sent a "
                 "share its masks do not explain)"
             )
-        return common_scale(from_fixed(total), n * cfg.samples)
+        return team_scale(total, n, cfg.samples)
 
     def secure_sum(self, k: int) -> SecureSum:
         """This process's end of the secure sum. At the first call (iteration k, the first this

@@ -13,7 +13,8 @@ recovery):
    float64's last bit is ≥ 2^-64 there); smaller ones are rounded to a multiple of 2^-64
    (absolute error ≤ 2.7e-20). The integer total is exact and the same whatever the order of
    the terms; it goes back to float64 rounded once (`from_fixed`), so the in-process reference
-   (`steps.pooled_scale`, through `pooled_total`) gets the identical float.
+   (`steps.pooled_scale`, through `steps.team_scale` as an agent process) gets the identical
+   float.
 2. **Key agreement, once per run.** Each agent draws an X25519 key pair and publishes the public
    key (`bus.KxMsg` on `kx/<q>`). Every pair {i, j} of agents (all pairs, not only the links of
    the communication graph: see below) shares secret = X25519(own private, other public).
@@ -100,11 +101,6 @@ def fixed_total(values: Iterable[float]) -> int:
     if len(values) > MAX_AGENTS:
         raise ValueError(f"secure sum: {len(values)} values, at most {MAX_AGENTS}")
     return sum(to_fixed(v) for v in values)
-
-
-def pooled_total(values: Iterable[float]) -> float:
-    """The total of the secure sum as a float: what every agent process computes."""
-    return from_fixed(fixed_total(values))
 
 
 def implausible_total(total: int, own: int, n_agents: int) -> str | None:

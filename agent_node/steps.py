@@ -13,7 +13,7 @@ import numpy as np
 
 from agent_node.advantages import common_scale
 from agent_node.agent import Agent
-from agent_node.secure_sum import pooled_total
+from agent_node.secure_sum import fixed_total, from_fixed
 from run_contract.config import RunConfig
 from run_contract.options import AdvScale
 from run_contract.spaces import ActionSpace
@@ -123,11 +123,17 @@ def scale_mode(cfg: RunConfig) -> AdvScale:
     return cfg.critic.adv_scale if cfg.mode.runs_admm else AdvScale.OWN
 
 
+def team_scale(total: int, n_agents: int, n_samples: int) -> float:
+    """The team's advantage scale from the secure sum's fixed-point total of the N agents'
+    Σ(centred Â)² over n_samples each (back to float64 once): what every agent process
+    computes from the shares it gets."""
+    return common_scale(from_fixed(total), n_agents * n_samples)
+
+
 def pooled_scale(sums: Sequence[float], n_samples: int) -> float:
-    """One scale for all agents from every agent's Σ(centred Â)² over n_samples each: the
-    total of the secure sum (the exact sum of the fixed-point values, back to float64 once),
-    as every agent process gets it."""
-    return common_scale(pooled_total(sums), n_samples * len(sums))
+    """One scale for all agents from every agent's Σ(centred Â)², computed in one place
+    (the in-process run): `team_scale` of the total the secure sum gives."""
+    return team_scale(fixed_total(sums), len(sums), n_samples)
 
 
 def needs_secure_sum(cfg: RunConfig) -> bool:

@@ -29,7 +29,6 @@ from agent_node.secure_sum import (
     from_fixed,
     implausible_total,
     mask_share,
-    pooled_total,
     to_fixed,
 )
 from agent_node.steps import pooled_scale
@@ -37,6 +36,11 @@ from bus import KxMsg, ScaleMsg, decode
 from bus.schemas import KEY_BYTES, SHARE_BYTES, TAG_BYTES
 
 RUN = "secure"
+
+
+def pooled_total(values: list[float]) -> float:
+    """The secure sum's total as a float, computed in one place."""
+    return from_fixed(fixed_total(values))
 
 
 def keys_from(rng: np.random.Generator) -> X25519PrivateKey:
