@@ -181,16 +181,23 @@ def test_malformed_actions_are_counted_drops_and_change_nothing(tmp_path, router
     assert "dropped message" in log
 
 
-def test_killed_agent_makes_the_server_fail_naming_it(tmp_path, router):
-    endpoint, _ = router
-    errors: list[CtlMsg] = []
+def _first_error(endpoint: str, errors: list[CtlMsg]):
+    """A `during` for `_run`: listen on every ctl/error key and keep the first message."""
 
-    def listen_error(cfg):
+    def listen(cfg):
         with Bus.client(endpoint, name="listener") as bus:
             bus.subscribe(all_error_keys(cfg.run_id))
             item = bus.recv(all_error_keys(cfg.run_id), timeout=30)
             if item is not None:
                 errors.append(CtlMsg.decode(item[1]))
+
+    return listen
+
+
+def test_killed_agent_makes_the_server_fail_naming_it(tmp_path, router):
+    endpoint, _ = router
+    errors: list[CtlMsg] = []
+    listen_error = _first_error(endpoint, errors)
 
     env = {"FAKE_AGENT_DIE": "1:1:3"}  # agent 1 SIGKILLs itself at iteration 1, step 3
     cfg, run_dir, codes, log = _run(tmp_path, endpoint, agent_env=env, during=listen_error)
@@ -206,13 +213,7 @@ def test_killed_agent_makes_the_server_fail_naming_it(tmp_path, router):
 def test_a_failure_of_its_own_is_put_on_its_error_key_and_stops_the_agents(tmp_path, router):
     endpoint, _ = router
     errors: list[CtlMsg] = []
-
-    def listen_error(cfg):
-        with Bus.client(endpoint, name="listener") as bus:
-            bus.subscribe(all_error_keys(cfg.run_id))
-            item = bus.recv(all_error_keys(cfg.run_id), timeout=30)
-            if item is not None:
-                errors.append(CtlMsg.decode(item[1]))
+    listen_error = _first_error(endpoint, errors)
 
     # where returns.jsonl goes, a directory: the server cannot open it once its agents are up
     (tmp_path / "run" / "env_server" / "returns.jsonl").mkdir(parents=True)
