@@ -257,10 +257,32 @@ def run_job(
         return index, None, "".join(traceback.format_exception_only(err)).strip()
 
 
+TRAINING_CODE = (
+    "agent_node.inprocess",
+    "agent_node.agent",
+    "agent_node.steps",
+    "env_server.random_policy",
+    "env_server.vector",
+    "matrpo.policies",
+)
+"""what a sweep trains with and imports only when it trains (`--status` needs no torch)."""
+
+
+def load_training_code() -> None:
+    """Import all of `TRAINING_CODE` now, as a sweep starts: a process that ran for hours and
+    imported a module only at its first use would take whatever the checkout holds by then,
+    and a worker of old modules and new ones fails (an update merged into the checkout of
+    running sweeps did that: 'str' object has no attribute 'uses_fisher')."""
+    for name in TRAINING_CODE:
+        importlib.import_module(name)
+
+
 def _worker_init(level: str) -> None:
-    """Pool workers: the sweep's log level; Ctrl-C is the sweep process's to handle."""
+    """Pool workers: the sweep's log level, the training code loaded at once; Ctrl-C is the
+    sweep process's to handle."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    load_training_code()
 
 
 def row(
@@ -807,6 +829,7 @@ def train_pending(
     `session` recorded in each, recording each in the manifest and returns.csv as it
     finishes."""
     entries, failed = manifest["runs"], []
+    load_training_code()  # this process keeps the final policies (matrpo.policies)
     work = [(i, entries[i]["method"], run_dirs[i].cfg, run_dirs[i].path, session) for i in pending]
     pool = get_context("spawn").Pool(
         processes=min(jobs, len(work)), initializer=_worker_init, initargs=(level,)

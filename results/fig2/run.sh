@@ -15,6 +15,8 @@
 # in the settings' order. A sweep of 5 runs at two at a time leaves a core idle while its last
 # run finishes alone (up to an hour for MATRPO); two lanes keep both cores busy until one lane
 # is done. LANES=1 runs the sweeps in turn, setting by setting, with JOBS runs at a time.
+# ONLY=matrpo (or ONLY=baselines) runs that one lane: to restart a lane that stopped while the
+# other runs on (a second run.sh of both lanes would find the other's sweep locked and stop).
 # FIG2_OUT and FIG2_BUDGET replace the output folder and the budget, to try the script small.
 # Regenerate the figure and tables with .venv/bin/python results/fig2/fig2.py at any time.
 set -euo pipefail
@@ -24,6 +26,8 @@ cd "$(dirname "$0")/../.."
 OUT=${FIG2_OUT:-results/fig2}
 BUDGET=${FIG2_BUDGET:-"--seeds 0 1 2 3 4 --iterations 500 --episodes 100 --steps 100"}
 LANES=${LANES:-2}
+ONLY=${ONLY:-}  # with two lanes: run only this one (baselines or matrpo), e.g. to restart it
+case "$ONLY" in ""|baselines|matrpo) ;; *) echo "run.sh: ONLY must be baselines or matrpo" >&2; exit 2;; esac
 JOBS=${JOBS:-2}
 [ "$LANES" = 1 ] || JOBS=1
 sweep() {  # sweep DIR ARGS...: start it, or resume it if a session already started it
@@ -56,15 +60,19 @@ if [ "$LANES" = 1 ]; then
     matrpo treasure12 "$TR12"
     paper_rows
 else
-    (baselines nav3 "$NAV3"; joint_bound nav3 "$NAV3" 0.009
-     baselines nav6 "$NAV6"; joint_bound nav6 "$NAV6" 0.018
-     baselines treasure8 "$TR8"; joint_bound treasure8 "$TR8" 0.008
-     baselines treasure12 "$TR12"; joint_bound treasure12 "$TR12" 0.012
-     paper_rows) & first=$!
-    (matrpo nav3 "$NAV3"; matrpo nav6 "$NAV6"; matrpo treasure8 "$TR8"
-     matrpo treasure12 "$TR12") & second=$!
+    lanes=()
+    if [ "$ONLY" != matrpo ]; then
+        (baselines nav3 "$NAV3"; joint_bound nav3 "$NAV3" 0.009
+         baselines nav6 "$NAV6"; joint_bound nav6 "$NAV6" 0.018
+         baselines treasure8 "$TR8"; joint_bound treasure8 "$TR8" 0.008
+         baselines treasure12 "$TR12"; joint_bound treasure12 "$TR12" 0.012
+         paper_rows) & lanes+=($!)
+    fi
+    if [ "$ONLY" != baselines ]; then
+        (matrpo nav3 "$NAV3"; matrpo nav6 "$NAV6"; matrpo treasure8 "$TR8"
+         matrpo treasure12 "$TR12") & lanes+=($!)
+    fi
     status=0
-    wait "$first" || status=$?
-    wait "$second" || status=$?
+    for lane in "${lanes[@]}"; do wait "$lane" || status=$?; done
     exit "$status"
 fi

@@ -346,6 +346,38 @@ def test_set_reaches_every_run_and_is_recorded_and_resume_keeps_to_the_manifest(
     assert read_csv(out / "returns.csv") == rows and len(rows) == 4
 
 
+LOADED_LATE = """
+import sys
+from pathlib import Path
+from matrpo import experiments
+from run_contract.config import RunConfig
+OURS = ("agent_node", "bus", "env_server", "matrpo", "run_contract", "topology")
+
+def ours():
+    return {m for m in sys.modules if m.split(".")[0] in OURS}
+
+experiments.load_training_code()
+before = ours()
+out = Path(sys.argv[1])
+for mode, method in (("matrpo", "matrpo"), ("independent", "independent")):
+    cfg = RunConfig(mode=mode, iterations=1, episodes=2, steps=5)
+    run = experiments.RunDir(out / "runs" / method, cfg, method)
+    experiments.run_one(method, cfg, run.path)
+    experiments.keep_final_policies(out, run)
+experiments.run_random(RunConfig(iterations=1, episodes=2, steps=5), out / "runs" / "random")
+print(sorted(ours() - before))
+"""
+
+
+def test_a_sweep_loads_all_its_training_code_when_it_starts(tmp_path):
+    """Nothing a run needs is imported later: a sweep that runs for hours must not take
+    modules of a newer checkout beside the ones it started with."""
+    done = subprocess.run([sys.executable, "-c", LOADED_LATE, str(tmp_path)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "[]", done.stdout
+
+
 def test_a_failed_run_reports_its_error_and_logs_its_traceback(tmp_path, caplog):
     from matrpo.experiments import run_job, this_session
 
