@@ -94,10 +94,15 @@ def test_primal_step_inside_when_penalty_dominates():
     assert torch.allclose(step.x, x_ref, atol=1e-9, rtol=1e-7)
 
 
-def test_primal_step_validates_arguments():
+@pytest.mark.parametrize(
+    ("n_links", "beta", "max_kl"), [(1, 0.0, 0.1), (0, 1.0, 0.1), (1, 1.0, 0.0), (2, -1.0, 0.1)]
+)
+def test_primal_step_validates_arguments(n_links, beta, max_kl):
     v = torch.ones(3)
-    with pytest.raises(ValueError, match="beta"):
-        admm_primal_step(1.0, v, 1, 0.0, 0.1)
+    with pytest.raises(ValueError) as caught:
+        admm_primal_step(1.0, v, n_links, beta, max_kl)
+    assert str(caught.value).endswith(f"got {n_links}, {beta}, {max_kl}")
+    admm_primal_step(1.0, v, max(n_links, 1), abs(beta) or 1.0, max_kl or 0.1)  # valid: runs
 
 
 def test_link_update_keeps_z_antisymmetric_and_y_identical_exactly():

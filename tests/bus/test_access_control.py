@@ -333,8 +333,10 @@ def test_agent_can_report_an_error_only_in_its_own_name(acl_router):
         for other in ("agent_2", "env"):  # declared before the subscriptions' probes finish
             a1.publisher(error_key(RUN, other))
         deliver(a1, error_key(RUN, "agent_1"), env, errors)
+        got = 0
         while a0.recv(errors, timeout=0.5) is not None:  # a0 got the positive control too
-            pass
+            got += 1
+        assert got >= 5, got  # at least deliver's n messages after its probes
         while env.recv(errors, timeout=0) is not None:
             pass
         for _ in range(5):

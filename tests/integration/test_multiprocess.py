@@ -60,11 +60,13 @@ def test_multiprocess_run_equals_inprocess_run(tmp_path, kind, chunks):
     assert code == 0, out
     assert "(authenticated, access control)" in out  # the default: docs/security.md
     reference = inprocess_params(run_dir)
+    initial = make_learners(RunConfig.load(run_dir / "config.json"))
     for q in range(N):
         theta, state = checkpoint_params(run_dir, q)
         assert state["iteration"] == 2
         assert torch.allclose(theta, reference[q], atol=1e-5, rtol=0), (q, kind)
-        assert not torch.equal(theta, torch.zeros_like(theta))
+        # trained: moved away from its initial θ, by more than the agreement above
+        assert (theta - initial[q].theta).abs().max() > 1e-4, q
     lines = (run_dir / "env_server" / "returns.jsonl").read_text().splitlines()
     assert [json.loads(x)["iteration"] for x in lines] == [0, 1]
     for q in range(N):

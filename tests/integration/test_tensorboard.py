@@ -53,7 +53,7 @@ def test_each_process_writes_its_own_scalars_and_a_resume_purges_redone_steps(tm
     assert processes_mentioning(str(run_dir)) == []
 
 
-def test_tensorboard_without_the_package_is_a_clear_error(tmp_path, monkeypatch):
+def test_tensorboard_without_the_package_is_a_clear_error(tmp_path, monkeypatch, capsys):
     from matrpo import launcher
     from run_contract import tensorboard
 
@@ -61,6 +61,7 @@ def test_tensorboard_without_the_package_is_a_clear_error(tmp_path, monkeypatch)
     with pytest.raises(SystemExit) as exc:
         launcher.main(["--run-dir", str(tmp_path / "r"), "--tensorboard"])
     assert exc.value.code == 2
+    assert tensorboard.MISSING in capsys.readouterr().err
 
 
 def test_a_writer_that_starts_again_at_step_k_hides_the_earlier_attempt_from_k_on(tmp_path):
