@@ -222,8 +222,16 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
 
 
-def test_a_checkpoint_restores_every_random_stream_and_the_optimizer():
-    """Save after some use, keep going, load into a fresh agent: it continues identically."""
+def test_a_checkpoint_restores_every_random_stream_and_the_optimizer(tmp_path):
+    """Save after some use, load into a fresh agent through the file: the networks, the
+    optimizer, the iteration and every random stream (the agent's own and the global torch,
+    numpy and Python ones) continue as they would have."""
+    import random
+
+    import numpy as np
+
+    from agent_node.agent import load_checkpoint
+
     cfg = RunConfig(episodes=2, steps=10, iterations=2, seed=3)
     upd, crit, net = (
         UpdateConfig(admm_activations=2),
@@ -232,16 +240,29 @@ def test_a_checkpoint_restores_every_random_stream_and_the_optimizer():
     )
     cfg = RunConfig(**{**cfg.to_dict(), "update": upd, "critic": crit, "network": net})
     torch.set_num_threads(1)
-    first = train_inprocess(cfg)
-    state = first[1].state_dict()
+    first = train_inprocess(cfg)[1]
+    path = tmp_path / "checkpoint.pt"
+    first.save_checkpoint(path)
+    # what the global streams give next, had the process gone on
+    expected = (torch.rand(4), np.random.random(4), [random.random() for _ in range(4)])
+    torch.manual_seed(11), np.random.seed(12), random.seed(13)  # another process's streams
     fresh = Agent("matrpo", 1, 14, 3, 99, upd, crit, net)  # another seed: nothing shared
-    fresh.load_state_dict(state)
-    obs = torch.randn(5, 14).numpy()
-    assert (fresh.act(obs) == first[1].act(obs)).all()
-    assert torch.equal(fresh.critic_gen.get_state(), first[1].critic_gen.get_state())
-    adam, adam_fresh = first[1].optimizer.state_dict(), fresh.optimizer.state_dict()
+    fresh.load_state_dict(load_checkpoint(path))
+    assert torch.equal(torch.rand(4), expected[0])
+    assert np.array_equal(np.random.random(4), expected[1])
+    assert [random.random() for _ in range(4)] == expected[2]
+    assert fresh.iteration == first.iteration == 2
+    for mine, theirs in ((fresh.policy, first.policy), (fresh.critic, first.critic)):
+        a, b = mine.state_dict(), theirs.state_dict()
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    adam, adam_fresh = first.optimizer.state_dict(), fresh.optimizer.state_dict()
+    assert adam["state"] and adam["state"].keys() == adam_fresh["state"].keys()
     for k, v in adam["state"].items():
-        assert torch.equal(v["exp_avg"], adam_fresh["state"][k]["exp_avg"])
+        for name in ("exp_avg", "exp_avg_sq", "step"):
+            assert torch.equal(v[name], adam_fresh["state"][k][name]), (k, name)
+    assert torch.equal(fresh.critic_gen.get_state(), first.critic_gen.get_state())
+    obs = np.random.default_rng(0).standard_normal((5, 14)).astype(np.float32)
+    assert (fresh.act(obs) == first.act(obs)).all()  # the acting stream too
 
 
 def test_resume_refuses_what_would_change_the_computation(tmp_path, capsys):
