@@ -194,6 +194,19 @@ class DenseJacobian:
         return torch.einsum("hmd,hm->d", self.j, w) / self.m
 
 
+def krylov_reference(h: torch.Tensor, v: torch.Tensor, k: int, x0: torch.Tensor | None):
+    """CG's k-th iterate, independently: the minimiser of ½xᵀHx − vᵀx over x₀ + K_k, the
+    Krylov space of r₀ = v − Hx₀ (the Galerkin projection onto an orthonormal basis of
+    [r₀, Hr₀, ..., H^{k−1}r₀], by dense linear algebra)."""
+    x0 = torch.zeros_like(v) if x0 is None else x0
+    r0 = v - h @ x0
+    basis = [r0]
+    for _ in range(k - 1):
+        basis.append(h @ basis[-1])
+    q, _ = torch.linalg.qr(torch.stack(basis, dim=1))
+    return x0 + q @ torch.linalg.solve(q.T @ h @ q, q.T @ r0)
+
+
 @pytest.mark.parametrize("iters", [1, 2, 5])
 @pytest.mark.parametrize("start", ["zero", "warm"])
 def test_gauss_newton_cg_takes_cgs_path_on_the_dense_system_with_two_products_per_direction(
@@ -209,6 +222,10 @@ def test_gauss_newton_cg_takes_cgs_path_on_the_dense_system_with_two_products_pe
     ref = conjugate_gradient(lambda p: h @ p, v, iters, tol=0.0, x0=x0)
     assert out.iterations == ref.iterations == iters
     assert torch.allclose(out.x, ref.x, rtol=1e-9, atol=1e-12)
+    # and both are CG's truncated iterate, computed without CG
+    krylov = krylov_reference(h, v, iters, x0)
+    assert torch.allclose(out.x, krylov, rtol=1e-7, atol=1e-10)
+    assert torch.allclose(ref.x, krylov, rtol=1e-7, atol=1e-10)
     assert torch.allclose(out.image, torch.einsum("hmd,d->hm", jac.j, out.x), atol=1e-10)
     # r₀ is one VJP; each direction a JVP, each but the last a VJP: 2·iters, not 1 + 2·iters
     # (+ ‖V‖ for the stop, from a start with more than one direction)
