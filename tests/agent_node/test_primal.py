@@ -167,7 +167,9 @@ def learner_with_state(cfg, seed=0, links=((0, 1), (0, 2))):
 
 def dense_problem(learner, cfg):
     """V, Q = c·(penalty curvature), H̄ of problem (28) for the learner, built from dense
-    Jacobians: over x (D,) for network heads, over [x, u] with copies."""
+    Jacobians: over x (D,) for network heads, over [x, u] with copies. The penalty's
+    curvature is G = (1/M) Σ JⁿᵀJⁿ + ε_GN·I ('gauss_newton', 'exact'), or the damped Fisher
+    itself ('fisher', the closed form's model)."""
     policy, theta, obs, actions = learner.policy, learner.theta_old, learner.obs, learner.actions
     m, c, q = obs.shape[0], len(learner.links) * cfg.beta, learner.agent
     jac = dense_jacobian(policy, theta, obs, actions)
@@ -188,6 +190,8 @@ def dense_problem(learner, cfg):
             return kl_of_logits(old[:, heads], head_logits(policy, th, obs)[:, heads])
 
         h = hessian(kl, theta) + cfg.cg_damping * torch.eye(d)
+        if cfg.primal == "fisher":  # H̄ = F + damping·I is the penalty's curvature too (eq. 33)
+            g = h
     if cfg.other_heads == "copies":
         others = [n for n in range(N_HEADS) if n != q]
         k = len(others) * m
@@ -197,7 +201,7 @@ def dense_problem(learner, cfg):
     return v, c * g, h
 
 
-@pytest.mark.parametrize("primal", ["gauss_newton", "exact"])
+@pytest.mark.parametrize("primal", ["gauss_newton", "exact", "fisher"])
 @pytest.mark.parametrize("other_heads", ["network", "copies"])
 @pytest.mark.parametrize("max_kl", [1e-3, 10.0])
 def test_learner_primal_step_solves_problem_28(primal, other_heads, max_kl):
