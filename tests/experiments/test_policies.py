@@ -201,9 +201,9 @@ def test_behaviour_splits_the_team_return_into_coverage_and_collisions():
     actions = [rng.integers(0, 5, (behaviour.EPISODES, cfg.n_agents)) for _ in range(cfg.steps)]
     ref = BatchedEnv(cfg.task, behaviour.EPISODES, 0, max_cycles=cfg.steps + 5, n_agents=4)
     ref.reset(seed=behaviour.EVAL_SEED)
-    coverage = collisions = 0.0
+    coverage = collisions = team = 0.0
     for act in actions:
-        ref.step(act)
+        team += float(ref.step(act).rewards.sum())  # the env's own rewards, every agent
         world = ref.snapshot()
         for pos, landmarks in zip(world["agent_pos"], world["landmark_pos"], strict=True):
             for lm in landmarks:
@@ -226,7 +226,9 @@ def test_behaviour_splits_the_team_return_into_coverage_and_collisions():
     # the rewards are float32: 1e-4 is far below one collision in 100 episodes (0.01)
     assert terms["collisions"] == pytest.approx(collisions / n, abs=1e-4)
     assert collisions < 0  # some agents touch: the collision term is tested too
-    assert terms["team"] == pytest.approx(terms["coverage"] + terms["collisions"])
+    # the env's team return is what the two terms add up to (the rewards: float32)
+    assert terms["team"] == pytest.approx(team / n, abs=1e-4)
+    assert (coverage + collisions) / n == pytest.approx(team / n, abs=1e-4)
     assert 0 < terms["away"] == far / n
     assert terms["leavers"] == leavers and 0 < len(leavers) < cfg.n_agents
 
@@ -261,7 +263,7 @@ def test_behaviour_counts_treasure_pickups_and_deliveries_and_splits_by_role():
     ref = BatchedEnv(cfg.task, n, 0, hunters=3, banks=1, max_cycles=cfg.steps + 5)
     obs = ref.reset(seed=behaviour.EVAL_SEED)
     before = ref.snapshot()["holding"]
-    pickups = deliveries = banks = collisions = 0.0
+    pickups = deliveries = banks = collisions = team = 0.0
     act = greedy_hunters(ref)
     for _ in range(cfg.steps):
         res = ref.step(act(obs, None))
@@ -272,6 +274,7 @@ def test_behaviour_counts_treasure_pickups_and_deliveries_and_splits_by_role():
                 deliveries += before[b, h] != -1 and after[b, h] == -1
                 collisions += res.rewards[b, h]
             banks += res.rewards[b, cfg.hunters]
+            team += float(res.rewards[b].sum())
         before, obs = after, res.obs
     ref.close()
     env = behaviour.open_episodes(cfg)
@@ -281,7 +284,7 @@ def test_behaviour_counts_treasure_pickups_and_deliveries_and_splits_by_role():
     assert terms["deliveries"] == pytest.approx(deliveries / n) and deliveries > 0
     assert terms["banks"] == pytest.approx(banks / n, rel=1e-6)
     assert terms["collisions"] == pytest.approx(collisions / n, abs=1e-6) and collisions < 0
-    assert terms["team"] == pytest.approx(terms["banks"] + terms["collisions"])
+    assert terms["team"] == pytest.approx(team / n, rel=1e-6)
 
 
 def test_behaviour_tables_a_setting_from_its_sweeps_policy_files(tmp_path):
