@@ -22,12 +22,11 @@ from agent_node.steps import (
     make_learners,
     pooled_scale,
     record_step,
-    run_graph,
 )
 from env_server import BatchedEnv, open_env
 from run_contract.config import RunConfig
 from run_contract.roles import Mode
-from topology import incident_edges, schedule
+from topology import incident_edges, run_graph, schedule
 
 log = logging.getLogger("agent_node.inprocess")
 

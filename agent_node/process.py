@@ -38,7 +38,6 @@ from agent_node.steps import (
     needs_secure_sum,
     own_scale,
     record_step,
-    run_graph,
     scale_mode,
     team_scale,
 )
@@ -77,7 +76,7 @@ from run_contract.plumbing import (
 from run_contract.roles import CENTRAL, Mode
 from run_contract.spaces import box_dim
 from run_contract.tensorboard import ScalarWriter
-from topology import incident_edges, other_end, rounds_of, schedule
+from topology import incident_edges, other_end, rounds_of, run_graph, schedule
 
 POLL_S = 0.05
 """how often a waiting loop checks for peer failures between messages."""

@@ -17,7 +17,6 @@ from agent_node.secure_sum import fixed_total, from_fixed
 from run_contract.config import RunConfig
 from run_contract.options import AdvScale
 from run_contract.spaces import ActionSpace
-from topology import Graph, build
 
 
 def run_obs_dims(cfg: RunConfig) -> list[int]:
@@ -110,11 +109,6 @@ def record_step(
         truncated,
         learner_input(agent, view_final_obs),
     )
-
-
-def run_graph(cfg: RunConfig) -> Graph:
-    """The run's communication graph: its named topology over N agents, or its edge list."""
-    return build(cfg.topology, cfg.agents, cfg.edges or None)
 
 
 def scale_mode(cfg: RunConfig) -> AdvScale:

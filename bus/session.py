@@ -129,14 +129,22 @@ class Bus:
         self._live_cond = threading.Condition()
 
     @classmethod
-    def connect_process(cls, connect: str, name: str, drops: DropCounter, retry_s: float) -> Bus:
+    def connect_process(
+        cls,
+        connect: str,
+        name: str,
+        drops: DropCounter,
+        retry_s: float,
+        stopped: Callable[[], bool] | None = None,
+    ) -> Bus:
         """The open client session of run process ``name`` (the env server, a learner) to the
         router at ``connect``, with its credentials from ``$MATRPO_CREDENTIALS`` (if set),
-        retrying for ``retry_s`` while the router comes up. ConnectError naming the endpoint
-        and why: a bad credentials file, a tls/ endpoint without its CA, no router."""
+        retrying for ``retry_s`` while the router comes up (or until ``stopped()``).
+        ConnectError naming the endpoint and why: a bad credentials file, a tls/ endpoint
+        without its CA, no router."""
         try:
             return cls.client(connect, name=name, drops=drops, **credentials_from_env()).open(
-                retry_s=retry_s
+                retry_s=retry_s, stopped=stopped
             )
         except (ValueError, OSError, zenoh.ZError) as exc:
             raise ConnectError(f"cannot connect to {connect}: {exc}") from exc
@@ -150,12 +158,13 @@ class Bus:
 
     # ------------------------------------------------------------------ lifecycle
 
-    def open(self, retry_s: float = 0.0) -> Bus:
+    def open(self, retry_s: float = 0.0, stopped: Callable[[], bool] | None = None) -> Bus:
         """Open the session in the calling process.
 
         A client whose router is not (yet) reachable fails at once with ``zenoh.ZError``;
         ``retry_s`` keeps retrying for that many seconds (for processes started together with
-        the router) before re-raising the last error.
+        the router) before re-raising the last error, or sooner once ``stopped()`` is true
+        (a process asked to stop meanwhile).
         """
         if self._session is not None:
             raise RuntimeError(f"{self.name}: session already open")
@@ -166,7 +175,7 @@ class Bus:
                 self._session = zenoh.open(self._config)
                 break
             except zenoh.ZError as exc:
-                if time.monotonic() >= deadline:
+                if time.monotonic() >= deadline or (stopped is not None and stopped()):
                     raise
                 log.debug("%s: open failed (%s), retrying", self.name, exc)
                 time.sleep(0.1)

@@ -504,8 +504,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     # $MATRPO_CREDENTIALS: this process's user/password for an authenticating router
     drops = DropCounter(PROCESS)
     try:
-        bus = Bus.connect_process(args.connect, PROCESS, drops, retry_s=cfg.start_timeout_s)
+        bus = Bus.connect_process(
+            args.connect, PROCESS, drops, retry_s=cfg.start_timeout_s, stopped=stop.is_set
+        )
     except ConnectError as exc:
+        if stop.is_set():  # asked to stop while the router was not up yet
+            log.warning("exited on %s", signal.Signals(stop.signum).name)
+            return signal_exit_code(stop.signum)
         log.error("%s", exc)
         return ExitCode.FAILURE
     server = None
@@ -514,8 +519,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg, args.run_dir, bus, stop, start=max(0, args.resume_from), drops=drops
         )
         code = server.run_all()
-    except ValueError as exc:  # before the server exists: tell the peers here
-        publish_failure(bus, cfg.run_id, f"bad configuration: {exc}")
+    except Exception as exc:  # before the server exists (a bad config, an env that fails to
+        # open): the reason to the peers, and the traceback here unless the config said it all
+        if isinstance(exc, ValueError):
+            reason = f"bad configuration: {exc}"
+        else:
+            log.exception("the env server could not start")
+            reason = f"{type(exc).__name__}: {exc}"
+        publish_failure(bus, cfg.run_id, reason)
         code = ExitCode.FAILURE
     finally:
         if server is not None:

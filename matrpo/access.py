@@ -67,18 +67,13 @@ from run_contract.cli import DefaultsHelpFormatter
 from run_contract.config import NAMED_TOPOLOGIES, RunConfig
 from run_contract.options import choices
 from run_contract.roles import Mode
-from topology import Graph, build
+from topology import run_graph
 
 log = logging.getLogger("matrpo.access")
 
 ZENOHD_FILE = "zenohd.json5"
 ROUTER_DIR = "router"
 """With ``--per-process-dirs``: the router's subdirectory (no user is named so)."""
-
-
-def run_graph(cfg: RunConfig) -> Graph:
-    """The run's communication graph, built as the agent processes build it."""
-    return build(cfg.topology, cfg.agents, cfg.edges or None)
 
 
 def write_run_access(cfg: RunConfig, directory: Path) -> tuple[Path, Path]:

@@ -42,6 +42,7 @@ flags override them, and `--set SECTION.FIELD=VALUE` (repeatable; `update.beta=3
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import importlib.metadata
@@ -848,15 +849,15 @@ def train_pending(
                     final_team_return=rows[-1]["team_return"],
                     sessions=run_dirs[index].sessions(),
                 )
-                # the sweep's progress: on stdout, whatever the log level
-                sys.stdout.write(
-                    f"matrpo-experiment: done: {entry['method']} seed {entry['seed']}, "
-                    f"final team return {rows[-1]['team_return']:.2f}\n"
-                )
-                sys.stdout.flush()
             sweep.save_manifest(out, manifest)
             write_returns(out, sweep_rows(out, manifest))
-            if rows is not None:
+            if rows is not None:  # the sweep's progress on stdout, whatever the log level
+                with contextlib.suppress(OSError):  # a closed terminal must not stop the sweep
+                    sys.stdout.write(
+                        f"matrpo-experiment: done: {entry['method']} seed {entry['seed']}, "
+                        f"final team return {rows[-1]['team_return']:.2f}\n"
+                    )
+                    sys.stdout.flush()
                 keep_final_policies(out, run_dirs[index])
         pool.close()
     except BaseException:

@@ -187,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("faults")
     g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from "
                    "the last iteration every process completed (its config.json is the base; "
-                   "only --iterations and timeouts may change)")  # fmt: skip
+                   "only --iterations, the timeouts and --tensorboard may change)")  # fmt: skip
     g.add_argument("--overwrite", action="store_true", help="start afresh in a --run-dir "
                    "that holds a run, replacing its returns, checkpoints and metrics "
                    "(without it, or --resume, matrpo-run refuses such a directory)")  # fmt: skip
@@ -838,8 +838,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     if args.resume and args.overwrite:
         parser.error("give --resume (continue the run) or --overwrite (start it again), not both")
-    held = None if args.resume or args.overwrite else held_run(args.run_dir)
-    if held and args.write_config is None:
+    try:
+        held = None if args.resume or args.overwrite else held_run(args.run_dir)
+    except (OSError, UnicodeDecodeError) as exc:
+        parser.error(f"--run-dir {args.run_dir}: cannot tell what it holds: {exc}")
+    run_config = (args.run_dir / "config.json").resolve()
+    replaces_config = args.write_config is None or (
+        Path(args.write_config or run_config).resolve() == run_config
+    )  # compose writes public/config.json beside the run's: that replaces nothing of it
+    if held and replaces_config:
         parser.error(
             f"--run-dir {args.run_dir} holds a run ({held}): --resume continues it, "
             "--overwrite starts it again"

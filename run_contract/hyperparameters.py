@@ -133,8 +133,8 @@ class UpdateConfig:
         for name, kind in kinds.items():  # "fisher" -> PrimalStep.FISHER
             try:
                 object.__setattr__(self, name, option(kind, getattr(self, name), name))
-            except ValueError:
-                bad.append(name)
+            except ValueError as err:
+                bad.append(str(err))  # names the field and its allowed values
         checks = {
             "max_kl": self.max_kl > 0,
             "beta": self.beta > 0,
@@ -157,7 +157,7 @@ class UpdateConfig:
         }
         bad += [name for name, ok in checks.items() if not ok]
         if bad:
-            raise ValueError(f"invalid UpdateConfig fields: {', '.join(bad)} ({self})")
+            raise ValueError(f"invalid UpdateConfig fields: {'; '.join(bad)} ({self})")
         if self.guard and self.other_heads is OtherHeads.COPIES:
             raise ValueError(
                 "the ADMM guard backtracks network parameters only: use guard=False "

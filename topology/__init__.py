@@ -13,6 +13,7 @@ from topology.graph import (
     neighbours,
     other_end,
     ring,
+    run_graph,
     star,
 )
 from topology.schedule import (
@@ -29,6 +30,7 @@ __all__ = [
     "Graph",
     "Schedule",
     "build",
+    "run_graph",
     "colour_classes",
     "complete",
     "edge_colouring",

@@ -8,6 +8,10 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from run_contract.config import RunConfig
 
 Edge = tuple[int, int]
 
@@ -146,6 +150,12 @@ def build(name: str, n: int, edges: Iterable[Sequence[int]] | None = None) -> Gr
     if name not in builders:
         raise ValueError(f"unknown topology {name!r}; choose one of {', '.join(GRAPH_KINDS)}")
     return builders[name](n)
+
+
+def run_graph(cfg: RunConfig) -> Graph:
+    """A run's communication graph, as every process of it (and its access policy) builds it:
+    the named topology over its N agents, or its edge list."""
+    return build(cfg.topology, cfg.agents, cfg.edges or None)
 
 
 def incidence_sign(edge: Edge, q: int) -> int:

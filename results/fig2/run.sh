@@ -28,6 +28,7 @@ BUDGET=${FIG2_BUDGET:-"--seeds 0 1 2 3 4 --iterations 500 --episodes 100 --steps
 LANES=${LANES:-2}
 ONLY=${ONLY:-}  # with two lanes: run only this one (baselines or matrpo), e.g. to restart it
 case "$ONLY" in ""|baselines|matrpo) ;; *) echo "run.sh: ONLY must be baselines or matrpo" >&2; exit 2;; esac
+[ -z "$ONLY" ] || [ "$LANES" != 1 ] || { echo "run.sh: ONLY picks one of the two lanes: not with LANES=1" >&2; exit 2; }
 JOBS=${JOBS:-2}
 [ "$LANES" = 1 ] || JOBS=1
 sweep() {  # sweep DIR ARGS...: start it, or resume it if a session already started it

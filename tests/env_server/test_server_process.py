@@ -225,6 +225,22 @@ def test_a_failure_of_its_own_is_put_on_its_error_key_and_stops_the_agents(tmp_p
     assert codes[1:] == [ExitCode.PEER_FAILURE] * cfg.agents  # they stopped on ctl/error
 
 
+def test_server_stops_promptly_on_signal_while_it_waits_for_the_router(tmp_path):
+    run_dir = tmp_path / "run"
+    _, cfg_path = small_config(run_dir, start_timeout_s=60.0)
+    server = start_server(cfg_path, run_dir, f"tcp/127.0.0.1:{free_port()}")  # no router
+    try:
+        time.sleep(2.0)  # retrying the router by now
+        assert server.poll() is None
+        t0 = time.monotonic()
+        server.send_signal(signal.SIGTERM)
+        assert wait_until(lambda: server.poll() is not None, 10)
+        assert time.monotonic() - t0 < 5.0  # not start_timeout_s
+        assert server.returncode == 128 + signal.SIGTERM
+    finally:
+        kill(server)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_server_stops_promptly_on_signal(tmp_path, router, sig):
     endpoint, _ = router

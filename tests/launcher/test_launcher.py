@@ -212,6 +212,26 @@ def test_a_run_directory_that_holds_a_run_is_refused_unless_resumed_or_overwritt
     _assert_nothing_left(run_dir)
 
 
+def test_write_config_does_not_replace_the_config_of_a_run_it_holds(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    (run_dir / "env_server").mkdir(parents=True)
+    (run_dir / "env_server" / "returns.jsonl").write_text('{"iteration": 0}\n')
+    with pytest.raises(SystemExit) as exc:
+        launcher.main(["--run-dir", str(run_dir), "--write-config", "--beta", "5"])
+    assert exc.value.code == 2 and "holds a run" in capsys.readouterr().err
+    assert not (run_dir / "config.json").exists()
+    # a config written elsewhere (compose's public/config.json) replaces nothing of the run
+    other = run_dir / "public" / "config.json"
+    assert launcher.main(["--run-dir", str(run_dir), "--write-config", str(other)]) == 0
+    assert RunConfig.load(other).run_id == "run" and not (run_dir / "config.json").exists()
+    # a run directory it cannot read is an error that says so, not a traceback
+    (run_dir / "env_server" / "returns.jsonl").unlink()
+    (run_dir / "env_server" / "returns.jsonl").mkdir()
+    with pytest.raises(SystemExit) as exc:
+        launcher.main(["--run-dir", str(run_dir)])
+    assert exc.value.code == 2 and "cannot tell what it holds" in capsys.readouterr().err
+
+
 def test_verbose_prints_the_launcher_log_on_the_terminal(tmp_path):
     run_dir = tmp_path / "run"
     code, out, err = _finish(_launch(run_dir, "--no-progress", "--verbose"))

@@ -86,9 +86,10 @@ def test_only_the_fisher_steps_use_fisher_products():
     assert [p for p in PrimalStep if p.uses_fisher] == [PrimalStep.FISHER, PrimalStep.EXACT]
 
 
-def test_the_update_config_lists_every_bad_option_together():
+def test_the_update_config_lists_every_bad_option_together_with_its_allowed_values():
     with pytest.raises(ValueError) as caught:
         UpdateConfig(primal="newton", link_values="cubic", beta=-1)
-    assert "primal" in str(caught.value)
-    assert "link_values" in str(caught.value)
-    assert "beta" in str(caught.value)
+    text = str(caught.value)
+    assert "primal must be one of 'fisher', 'gauss_newton', 'exact', got 'newton'" in text
+    assert "link_values must be one of 'linear', 'exact', got 'cubic'" in text
+    assert "; beta (" in text
