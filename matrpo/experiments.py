@@ -65,7 +65,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from matrpo import sweep
-from matrpo.sweep import DONE, FAILED, MANIFEST, RANDOM, RUNS, RunDir, Session, SweepError
+from matrpo.sweep import DONE, FAILED, MANIFEST, PENDING, RANDOM, RUNS, RunDir, Session, SweepError
 from run_contract.cli import DefaultsHelpFormatter, json_object
 from run_contract.config import (
     MODES,
@@ -783,6 +783,10 @@ def run_sweep(
             with (out / "commands.txt").open("a") as f:
                 f.write(f"resumed: {command}\nmachine: {session.machine}\ncode: {session.code}\n")
         manifest["jobs"] = jobs
+        for entry in entries:  # a run that failed before is trained again: pending, not failed
+            if entry["status"] == FAILED:
+                entry["status"] = PENDING
+                entry.pop("error", None)
         sweep.save_manifest(out, manifest)
         write_returns(out, sweep_rows(out, manifest))
         for entry, run in zip(entries, run_dirs, strict=True):

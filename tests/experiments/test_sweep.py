@@ -378,6 +378,25 @@ def test_a_sweep_loads_all_its_training_code_when_it_starts(tmp_path):
     assert done.stdout.strip().splitlines()[-1] == "[]", done.stdout
 
 
+def test_a_resume_trains_a_failed_run_again_as_pending(tmp_path, monkeypatch):
+    from matrpo import experiments
+
+    out = tmp_path / "s"
+    args = ["--methods", "matrpo", "--seeds", "0", "--iterations", "1", *TINY, "--jobs", "1"]
+    assert main([*args, "--out", str(out)]) == 0
+    manifest = sweep.load_manifest(out)
+    manifest["runs"][1].update(status="failed", error="AttributeError: an earlier session's")
+    sweep.save_manifest(out, manifest)
+    seen = []
+    monkeypatch.setattr(
+        experiments, "train_pending", lambda out, manifest, *rest: seen.append(rest[1]) or 0
+    )
+    assert main(["--resume", str(out)]) == 0
+    assert seen == [[1]]  # it is trained again
+    entry = sweep.load_manifest(out)["runs"][1]
+    assert entry["status"] == "pending" and "error" not in entry  # --status says so meanwhile
+
+
 def test_a_failed_run_reports_its_error_and_logs_its_traceback(tmp_path, caplog):
     from matrpo.experiments import run_job, this_session
 
