@@ -9,7 +9,7 @@ TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-all test-oldest lock lint bench bench-admm clean
+.PHONY: demo test test-all test-oldest lock lint bench bench-admm bench-critic clean
 
 # Exact versions of every package but torch come from the lock (requirements/dev.lock), so a fresh
 # clone installs the tested set on any day; torch comes from TORCH_SPEC.
@@ -75,6 +75,9 @@ bench: $(STAMP)
 
 bench-admm: $(STAMP)
 	$(PY) benchmarks/bench_admm.py
+
+bench-critic: $(STAMP)
+	$(PY) benchmarks/bench_critic.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .

@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from agent_node.advantages import centre, flatten_time_major, gae
+from agent_node.critic_fit import adam_step, linear_layers, value_loss_and_grads
 from agent_node.features import History, push
 from agent_node.fisher import make_fisher_vector_product, mean_kl
 from agent_node.learner import MatrpoLearner
@@ -288,22 +289,24 @@ class Agent:
     # ------------------------------------------------------------------ critic
 
     def fit_critic(self) -> float:
-        """Adam on ½(V(o) − target)² over minibatches; returns the last epoch's mean loss."""
+        """Adam on ½(V(o) − target)² over minibatches; returns the last epoch's mean loss.
+        Each step is `critic_fit`'s: the same arithmetic as loss.backward() and Adam.step()."""
         cfg, batch = self.critic_cfg, self._batch
         obs, targets = batch["critic_obs"], batch["targets"]
         n = obs.shape[0]
         mean_loss = float("nan")
-        for _ in range(cfg.epochs):
-            order = torch.randperm(n, generator=self.critic_gen)
-            total = 0.0
-            for start in range(0, n, cfg.minibatch):
-                idx = order[start : start + cfg.minibatch]
-                loss = 0.5 * (self.critic(obs[idx]) - targets[idx]).pow(2).mean()
-                self.optimizer.zero_grad()
-                loss.backward()
-                self.optimizer.step()
-                total += loss.item() * idx.numel()
-            mean_loss = total / n
+        layers = linear_layers(self.critic.body)
+        params = [t for layer in layers for t in (layer.weight, layer.bias)]
+        with torch.no_grad():  # the gradients are computed by hand, bit-identical to autograd
+            for _ in range(cfg.epochs):
+                order = torch.randperm(n, generator=self.critic_gen)
+                total = 0.0
+                for start in range(0, n, cfg.minibatch):
+                    idx = order[start : start + cfg.minibatch]
+                    loss, grads = value_loss_and_grads(layers, obs[idx], targets[idx])
+                    adam_step(self.optimizer, params, grads)
+                    total += loss.item() * idx.numel()
+                mean_loss = total / n
         self.stats["critic/loss"] = float(mean_loss)
         return mean_loss
 
