@@ -31,6 +31,8 @@ def linear_layers(body: nn.Sequential) -> list[nn.Linear]:
     expected = [nn.Linear] + [nn.SELU, nn.Linear] * ((len(layers) - 1) // 2)
     if kinds != expected or layers[-1].out_features != 1:
         raise TypeError(f"need Linear, (SELU, Linear)* ending in one output, got {kinds}")
+    if any(m.bias is None for m in layers if isinstance(m, nn.Linear)):
+        raise TypeError("need every Linear layer with a bias")
     return [m for m in layers if isinstance(m, nn.Linear)]
 
 
@@ -42,7 +44,19 @@ def value_loss_and_grads(
     layers: the k Linear layers (`linear_layers`), the last with one output; obs: (M, d);
     targets: (M,). Returns the loss (scalar) and the gradients [∂W_1, ∂b_1, …, ∂W_k, ∂b_k],
     each shaped as its parameter. Computed with autograd's own backward formulas
-    (addmm, SELU's elu_backward, mean, pow) in autograd's order; call it under no_grad."""
+    (addmm, SELU's elu_backward, mean, pow) in autograd's order; call it under no_grad.
+    Raises ValueError for other shapes, or for obs, targets and layers of different dtypes."""
+    if obs.dim() != 2 or targets.shape != obs.shape[:1]:
+        raise ValueError(
+            f"need obs (M, d) and targets (M,), got {tuple(obs.shape)}, {tuple(targets.shape)}"
+        )
+    dtypes = {obs.dtype, targets.dtype} | {
+        t.dtype for layer in layers for t in (layer.weight, layer.bias)
+    }
+    if len(dtypes) != 1:
+        raise ValueError(
+            f"obs, targets and the layers must share one dtype, got {sorted(map(str, dtypes))}"
+        )
     inputs, pre = [obs], []
     h = obs
     for i, layer in enumerate(layers):
@@ -57,7 +71,7 @@ def value_loss_and_grads(
     loss = 0.5 * diff.pow(2).mean()
     m = diff.shape[0]
     # d loss / d V: the backward of 0.5 · mean(·) · pow(2), as autograd chains it
-    g = (torch.full((), 0.5).expand(m) / m * (2.0 * diff)).unsqueeze(-1)
+    g = (diff.new_full((), 0.5).expand(m) / m * (2.0 * diff)).unsqueeze(-1)
     grads: list[Tensor] = []
     for i in range(len(layers) - 1, -1, -1):
         # addmm's backward for its column-major weight Wᵀ: ∂W = gᵀh, ∂b = Σ_rows g, ∂h = gW
@@ -77,7 +91,8 @@ def adam_step(
     """`optimizer.step()` for these gradients (torch.optim.Adam's default single-tensor update,
     as _foreach ops), on the optimizer's own state, so its state_dict (checkpoints) is the
     same. params: the optimizer's one parameter group, in order; grads: shaped as them.
-    Raises ValueError for the options it does not implement (amsgrad, weight decay, ...)."""
+    Raises ValueError, before changing anything, for the options it does not implement
+    (amsgrad, weight decay, tensor-valued lr or betas, ...) and for an incomplete state."""
     group = optimizer.param_groups[0]
     if (
         len(optimizer.param_groups) != 1
@@ -85,14 +100,22 @@ def adam_step(
         or any(a is not b for a, b in zip(group["params"], params, strict=True))
     ):
         raise ValueError("adam_step needs the optimizer's one parameter group, in order")
+    if len(grads) != len(params) or any(
+        g.shape != p.shape for g, p in zip(grads, params, strict=False)
+    ):
+        raise ValueError("adam_step needs one gradient shaped as each parameter")
     for name, default in (("amsgrad", False), ("weight_decay", 0), ("maximize", False)):
         if group[name] != default:
             raise ValueError(f"adam_step implements Adam with {name}={default} only")
     for name in ("capturable", "differentiable", "fused"):
         if group.get(name):
             raise ValueError(f"adam_step does not implement Adam's {name} mode")
-    beta1, beta2 = group["betas"]
+    lr, (beta1, beta2), eps = group["lr"], group["betas"], group["eps"]
+    if not all(isinstance(v, float | int) for v in (lr, beta1, beta2, eps)):
+        raise ValueError("adam_step needs lr, betas and eps as numbers, not tensors")
     states = [optimizer.state[p] for p in params]
+    if any(state and set(state) != ADAM_STATE for state in states):
+        raise ValueError(f"adam_step needs each parameter's state to hold {sorted(ADAM_STATE)}")
     for p, state in zip(params, states, strict=True):
         if not state:  # Adam's lazy initialisation
             state["step"] = torch.tensor(0.0, dtype=_step_dtype())
@@ -105,14 +128,16 @@ def adam_step(
     torch._foreach_lerp_(exp_avg, grads, 1 - beta1)
     torch._foreach_mul_(exp_avg_sq, beta2)
     torch._foreach_addcmul_(exp_avg_sq, grads, grads, value=1 - beta2)
-    step = steps[0].item()
-    if any(s.item() != step for s in steps):
-        raise ValueError("adam_step needs every parameter at the same step")
-    bias_correction2_sqrt = (1 - beta2**step) ** 0.5
+    # each parameter's own step count, as torch's per-parameter loop uses it
+    counts = [s.item() for s in steps]
     denom = torch._foreach_sqrt(exp_avg_sq)
-    torch._foreach_div_(denom, bias_correction2_sqrt)
-    torch._foreach_add_(denom, group["eps"])
-    torch._foreach_addcdiv_(params, exp_avg, denom, value=-(group["lr"] / (1 - beta1**step)))
+    torch._foreach_div_(denom, [(1 - beta2**k) ** 0.5 for k in counts])
+    torch._foreach_add_(denom, eps)
+    torch._foreach_addcdiv_(params, exp_avg, denom, [-(lr / (1 - beta1**k)) for k in counts])
+
+
+ADAM_STATE = {"step", "exp_avg", "exp_avg_sq"}
+"""the state torch.optim.Adam keeps per parameter without amsgrad."""
 
 
 def _step_dtype() -> torch.dtype:

@@ -4,6 +4,7 @@ bit-identical gradients, optimizer states and fitted critics, in float32 (the ru
 from __future__ import annotations
 
 import copy
+import math
 
 import pytest
 import torch
@@ -78,6 +79,78 @@ def test_adam_step_equals_torch_adam_across_a_state_reload(dtype):
         assert s["step"].item() == 40
 
 
+@pytest.mark.parametrize(
+    "built, fitted", [(torch.float64, torch.float32), (torch.float32, torch.float64)]
+)
+def test_a_critic_is_differentiated_in_its_own_dtype_whatever_the_default(built, fitted):
+    with default_dtype(built):
+        torch.manual_seed(4)
+        critic = Critic(5, (9,))
+        obs, targets = torch.randn(13, 5), torch.randn(13)
+    with default_dtype(fitted):
+        ref_loss, ref_grads = autograd_loss_and_grads(critic, obs, targets)
+        with torch.no_grad():
+            loss, grads = value_loss_and_grads(linear_layers(critic.body), obs, targets)
+    assert loss.dtype == built and torch.equal(loss, ref_loss)
+    assert all(torch.equal(g, r) for g, r in zip(grads, ref_grads, strict=True))
+
+
+def test_adam_step_keeps_each_parameters_own_step_count():
+    """A state whose parameters are at different steps (torch.optim allows it): each bias
+    correction uses the parameter's own count, as Adam.step() does."""
+    torch.manual_seed(5)
+    ours = Critic(4, (6,))
+    ref = copy.deepcopy(ours)
+    opts = [torch.optim.Adam(m.parameters(), lr=1e-2) for m in (ours, ref)]
+    params = list(ours.parameters())
+    for opt, module in zip(opts, (ours, ref), strict=True):
+        for k, p in enumerate(module.parameters()):
+            opt.state[p] = {
+                "step": torch.tensor(float(3 + 5 * k)),
+                "exp_avg": torch.full_like(p, 0.01 * (k + 1)),
+                "exp_avg_sq": torch.full_like(p, 1e-4 * (k + 1)),
+            }
+    grads = [torch.randn(p.shape) for p in params]
+    adam_step(opts[0], params, grads)
+    for p, g in zip(ref.parameters(), grads, strict=True):
+        p.grad = g.clone()
+    opts[1].step()
+    for p, r in zip(ours.parameters(), ref.parameters(), strict=True):
+        assert torch.equal(p, r)
+
+
+def test_a_refused_step_changes_nothing():
+    critic = Critic(3, (4,))
+    params = list(critic.parameters())
+    opt = torch.optim.Adam(params)
+    adam_step(opt, params, [torch.ones_like(p) for p in params])
+    del opt.state[params[0]]["exp_avg_sq"]  # a state that cannot be Adam's
+    before = copy.deepcopy(opt.state_dict()), [p.clone() for p in params]
+    with pytest.raises(ValueError, match="state"):
+        adam_step(opt, params, [torch.ones_like(p) for p in params])
+    after = opt.state_dict()
+    for k, s in before[0]["state"].items():
+        assert all(torch.equal(v, after["state"][k][name]) for name, v in s.items())
+    assert all(torch.equal(p, b) for p, b in zip(params, before[1], strict=True))
+    with pytest.raises(ValueError, match="gradient"):
+        adam_step(torch.optim.Adam(params), params, [torch.ones(2)] * len(params))
+    with pytest.raises(ValueError, match="numbers"):
+        adam_step(
+            torch.optim.Adam(params, lr=torch.tensor(0.1)),
+            params,
+            [torch.ones_like(p) for p in params],
+        )
+
+
+def test_bad_samples_are_refused():
+    critic = Critic(3, (4,))
+    layers = linear_layers(critic.body)
+    with pytest.raises(ValueError, match="targets"):
+        value_loss_and_grads(layers, torch.randn(5, 3), torch.randn(5, 1))
+    with pytest.raises(ValueError, match="dtype"):
+        value_loss_and_grads(layers, torch.randn(5, 3), torch.randn(5, dtype=torch.float32))
+
+
 def autograd_fit(agent: Agent) -> float:
     """Agent.fit_critic as it was written with autograd and optimizer.step()."""
     cfg, batch = agent.critic_cfg, agent._batch
@@ -96,10 +169,15 @@ def autograd_fit(agent: Agent) -> float:
     return total / n
 
 
-def test_fit_critic_equals_the_autograd_fit_over_two_iterations():
-    with default_dtype(torch.float32):  # as the runs fit it
+@pytest.mark.parametrize(
+    "dtype, epochs, minibatch",
+    [(torch.float32, 2, 24), (torch.float64, 2, 24), (torch.float32, 1, 500)],
+)
+def test_fit_critic_equals_the_autograd_fit_over_two_iterations(dtype, epochs, minibatch):
+    """float32 as the runs fit; one minibatch larger than the batch is one step of it all."""
+    with default_dtype(dtype):
         agent = Agent(
-            "matrpo", 0, 9, 3, 5, UpdateConfig(), CriticConfig(epochs=2, minibatch=24),
+            "matrpo", 0, 9, 3, 5, UpdateConfig(), CriticConfig(epochs=epochs, minibatch=minibatch),
             NetworkConfig(hidden=(32, 32)),
         )  # fmt: skip
         ref = copy.deepcopy(agent)
@@ -118,6 +196,17 @@ def test_fit_critic_equals_the_autograd_fit_over_two_iterations():
         for name, value in s.items():
             assert torch.equal(mine[k][name], value)
     assert torch.equal(agent.critic_gen.get_state(), ref.critic_gen.get_state())
+
+
+def test_no_epochs_fit_nothing():
+    with default_dtype(torch.float32):
+        agent = Agent("matrpo", 0, 4, 3, 5, UpdateConfig(), CriticConfig(epochs=0),
+                      NetworkConfig(hidden=(8,)))  # fmt: skip
+        before = [p.clone() for p in agent.critic.parameters()]
+        agent._batch = {"critic_obs": torch.randn(10, 4), "targets": torch.randn(10)}
+        assert math.isnan(agent.fit_critic())
+    assert all(torch.equal(p, b) for p, b in zip(agent.critic.parameters(), before, strict=True))
+    assert not agent.optimizer.state
 
 
 def test_other_networks_and_optimizers_are_refused():
