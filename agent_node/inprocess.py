@@ -156,22 +156,24 @@ def train_inprocess(
     agents = agents if agents is not None else make_learners(cfg)
     start = time.perf_counter()
     first = agents[0].iteration
-    for k in range(first, cfg.iterations):
-        t0 = time.perf_counter()
-        totals = rollout(cfg, env, agents, k)
-        for a in agents:
-            a.stats["time/rollout_s"] = time.perf_counter() - t0
-        update(cfg, agents, k)
-        result = IterationResult(
-            k,
-            float(totals.sum(1).mean()),
-            totals.mean(0).tolist(),
-            cfg.samples * (k + 1),
-            time.perf_counter() - start,
-            [a.end_iteration() for a in agents],
-        )
-        log.info("iteration %d team_return %.3f", k, result.team_return)
-        if on_iteration is not None:
-            on_iteration(result)
-    env.close()
+    try:
+        for k in range(first, cfg.iterations):
+            t0 = time.perf_counter()
+            totals = rollout(cfg, env, agents, k)
+            for a in agents:
+                a.stats["time/rollout_s"] = time.perf_counter() - t0
+            update(cfg, agents, k)
+            result = IterationResult(
+                k,
+                float(totals.sum(1).mean()),
+                totals.mean(0).tolist(),
+                cfg.samples * (k + 1),
+                time.perf_counter() - start,
+                [a.end_iteration() for a in agents],
+            )
+            log.info("iteration %d team_return %.3f", k, result.team_return)
+            if on_iteration is not None:
+                on_iteration(result)
+    finally:  # an error or a stop mid-run (Orphaned) must not leave the env open
+        env.close()
     return agents

@@ -387,7 +387,8 @@ class EnvServer:
             return 0.0
         try:
             return float(json.loads(path.read_text(encoding="utf-8").splitlines()[-1])["wall_s"])
-        except (OSError, IndexError, ValueError, KeyError, TypeError):
+        except (OSError, IndexError, ValueError, KeyError, TypeError) as exc:
+            log.warning("%s: no wall time to continue from (%s); wall_s restarts at 0", path, exc)
             return 0.0
 
     def loop(self) -> None:
@@ -493,6 +494,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point (see the module docstring for exit codes)."""
     args = parse_args(argv)
     setup_logging(args.log_level)
+    if args.resume_from < 0:  # as the agents refuse it
+        log.error("--resume-from %d: must be >= 0", args.resume_from)
+        return ExitCode.USAGE
     stop = StopFlag()
     on_stop_signals(stop)
     try:
@@ -515,9 +519,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return ExitCode.FAILURE
     server = None
     try:
-        server = EnvServer(
-            cfg, args.run_dir, bus, stop, start=max(0, args.resume_from), drops=drops
-        )
+        server = EnvServer(cfg, args.run_dir, bus, stop, start=args.resume_from, drops=drops)
         code = server.run_all()
     except Exception as exc:  # before the server exists (a bad config, an env that fails to
         # open): the reason to the peers, and the traceback here unless the config said it all

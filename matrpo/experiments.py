@@ -58,6 +58,8 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -361,9 +363,8 @@ def summary(rows: Sequence[dict]) -> str:
     lines += [f"{m:13s} {mean:9.2f} ± {half:.2f}" for m, (mean, half) in final.items()]
     if {"random", "centralized", "matrpo"} <= set(final):
         rnd, cen, mat = (final[m][0] for m in ("random", "centralized", "matrpo"))
-        lines.append(
-            f"MATRPO closes {(mat - rnd) / (cen - rnd):.1%} of the random → centralized gap"
-        )
+        share = f"{(mat - rnd) / (cen - rnd):.1%}" if cen != rnd else "n/a (no gap)"
+        lines.append(f"MATRPO closes {share} of the random → centralized gap")
     return "\n".join(lines) + "\n"
 
 
@@ -836,11 +837,29 @@ def train_pending(
     entries, failed = manifest["runs"], []
     load_training_code()  # this process keeps the final policies (matrpo.policies)
     work = [(i, entries[i]["method"], run_dirs[i].cfg, run_dirs[i].path, session) for i in pending]
-    pool = get_context("spawn").Pool(
-        processes=min(jobs, len(work)), initializer=_worker_init, initargs=(level,)
+    pool = ProcessPoolExecutor(
+        max_workers=min(jobs, len(work)),
+        mp_context=get_context("spawn"),
+        initializer=_worker_init,
+        initargs=(level,),
     )
     try:
-        for index, rows, error in pool.imap_unordered(run_job, work):
+        futures = [pool.submit(run_job, job) for job in work]
+        for future in as_completed(futures):
+            try:
+                index, rows, error = future.result()
+            except BrokenProcessPool:
+                # a worker died without a word (SIGKILL, the out-of-memory killer): its run
+                # and the ones queued behind it cannot report; their checkpoints are kept
+                unfinished = [e["name"] for e in entries if e["status"] != DONE]
+                log.error(
+                    "a worker process died without reporting (killed? out of memory?); "
+                    "not finished: %s; every finished iteration is checkpointed: continue "
+                    "with matrpo-experiment --resume %s",
+                    ", ".join(unfinished),
+                    out,
+                )
+                return ExitCode.FAILURE
             entry = entries[index]
             if rows is None:
                 entry.update(status=FAILED, error=error)
@@ -863,16 +882,28 @@ def train_pending(
                     )
                     sys.stdout.flush()
                 keep_final_policies(out, run_dirs[index])
-        pool.close()
     except BaseException:
-        pool.terminate()
+        stop_workers(pool)
         raise
     finally:
-        pool.join()
+        pool.shutdown(wait=True, cancel_futures=True)
     if failed:
         log.error("%d run(s) failed: %s; rerun them with --resume %s", len(failed), failed, out)
         return ExitCode.FAILURE
     return ExitCode.OK
+
+
+def stop_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGTERM to every worker of `pool` (a stop signal or an error in the sweep process): a
+    worker stops at once, and its run keeps its last finished iteration. The executor has no
+    public way to do this before Python 3.14's terminate_workers."""
+    terminate = getattr(pool, "terminate_workers", None)
+    if terminate is not None:
+        terminate()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        with contextlib.suppress(OSError, ValueError):  # gone already
+            process.terminate()
 
 
 def keep_final_policies(out: Path, run: RunDir) -> None:

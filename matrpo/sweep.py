@@ -57,6 +57,11 @@ SESSIONS = "sessions.jsonl"
 """per run: the sessions that trained it (`RunDir.record_session`)."""
 SWEEP_LOCK = "sweep.lock"
 RUN_LOCK = "run.lock"
+RUN_LOCK_WAIT_S = 900.0
+"""how long a run waits for its lock: a worker of an earlier session finishes its iteration
+first (the slowest measured, a paper-faithful treasure N = 12 one, took about 370 s)."""
+RUN_LOCK_POLL_S = 0.5
+"""how often the waiting run tries the lock again."""
 FORMAT = 1
 """the manifest's format version."""
 RANDOM = "random"
@@ -319,12 +324,26 @@ class RunDir:
         rundir.atomic_write(self.rows_path, text)
 
     @contextlib.contextmanager
-    def locked(self) -> Iterator[None]:
-        """Hold the run's lock while training it: waits for a worker of an earlier session that
-        is still finishing its iteration (it stops once it sees its sweep process gone)."""
+    def locked(self, wait_s: float = RUN_LOCK_WAIT_S) -> Iterator[None]:
+        """Hold the run's lock while training it: waits up to `wait_s` for a worker of an
+        earlier session that is still finishing its iteration (it stops once it sees its sweep
+        process gone); SweepError naming the holder if it is held longer (a stopped process)."""
         self.path.mkdir(parents=True, exist_ok=True)
+        deadline = time.monotonic() + wait_s
         with open(self.path / RUN_LOCK, "a+") as f:
-            fcntl.flock(f, fcntl.LOCK_EX)
+            while True:
+                try:
+                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() >= deadline:
+                        f.seek(0)
+                        pid = f.read().strip() or "?"
+                        raise SweepError(
+                            f"{self.path.name}: process {pid} has held {RUN_LOCK} for more than "
+                            f"{wait_s:.0f} s; stop it, then --resume"
+                        ) from None
+                    time.sleep(RUN_LOCK_POLL_S)
             with _holding(f):
                 yield
 

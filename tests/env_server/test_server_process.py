@@ -25,6 +25,7 @@ from launcher_procs import (  # noqa: E402
     read_returns,
     recompute,
     small_config,
+    spawn,
     start_agent,
     start_router,
     start_server,
@@ -237,6 +238,20 @@ def test_server_stops_promptly_on_signal_while_it_waits_for_the_router(tmp_path)
         assert wait_until(lambda: server.poll() is not None, 10)
         assert time.monotonic() - t0 < 5.0  # not start_timeout_s
         assert server.returncode == 128 + signal.SIGTERM
+    finally:
+        kill(server)
+
+
+def test_a_negative_resume_point_is_refused_as_the_agents_refuse_it(tmp_path):
+    run_dir = tmp_path / "run"
+    _, cfg_path = small_config(run_dir)
+    args = ["-m", "env_server.server", "--config", str(cfg_path), "--run-dir", str(run_dir)]
+    args += ["--connect", f"tcp/127.0.0.1:{free_port()}", "--resume-from", "-1"]
+    server = spawn(args, run_dir / "logs" / "env_server.log")
+    try:
+        assert wait_until(lambda: server.poll() is not None, 30)  # before any router is tried
+        assert server.returncode == ExitCode.USAGE
+        assert "--resume-from -1: must be >= 0" in (run_dir / "logs" / "env_server.log").read_text()
     finally:
         kill(server)
 

@@ -119,6 +119,10 @@ def test_final_returns_and_gap():
     assert final["matrpo"][0] == pytest.approx(-3.5)
     assert final["random"][0] == pytest.approx(-9.5)
     assert "MATRPO closes 75.0% of the random → centralized gap" in summary(rows)
+    # centralized no better than random: no gap to share, and a summary all the same
+    flat = [r for r in rows if r["method"] != "centralized"]
+    flat += [dict(r, method="centralized") for r in rows if r["method"] == "random"]
+    assert "MATRPO closes n/a (no gap) of the random → centralized gap" in summary(flat)
 
 
 def test_confidence_band_is_the_student_t_interval():

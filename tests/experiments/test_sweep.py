@@ -3,6 +3,7 @@ bit for bit, `--status` reports without starting anything, `--set` reaches every
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -192,6 +193,64 @@ def snapshot(folder: Path) -> dict[str, tuple[int, int]]:
     }
 
 
+def pool_workers(pid: int) -> list[int]:
+    """The multiprocessing workers (spawn_main) among the children of process `pid`."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except (OSError, IndexError, ValueError):  # gone meanwhile
+            continue
+        if ppid == pid and b"spawn_main" in cmdline:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def test_a_sweep_whose_worker_is_killed_stops_and_resumes(tmp_path):
+    """A worker killed without a word (SIGKILL, the out-of-memory killer) stops the sweep
+    with exit 1 naming the unfinished runs; before, the sweep waited for it forever."""
+    args = ["--methods", "matrpo", "--seeds", "0", "1", "--iterations", "60", *TINY]
+    out, log = tmp_path / "sweep", tmp_path / "sweep.log"
+    with log.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "matrpo.experiments", *args, "--jobs", "1", "--out", str(out)],
+            cwd=ROOT,
+            start_new_session=True,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
+    try:
+        rows = out / "runs" / "matrpo_seed0" / "rows.jsonl"
+        deadline = time.monotonic() + 120
+        while not (rows.exists() and rows.read_text().count("\n") >= 2):
+            assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got going"
+            time.sleep(0.005)
+        workers = pool_workers(proc.pid)
+        assert len(workers) == 1, workers
+        os.kill(workers[0], signal.SIGKILL)
+        try:
+            code = proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the sweep still waits for its killed worker after 60 s")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    text = log.read_text()
+    assert code == 1, text
+    assert "a worker process died without reporting" in text and "matrpo_seed1" in text
+    entries = sweep.load_manifest(out)["runs"]
+    assert [e["status"] for e in entries if e["method"] == "matrpo"][1] == "pending"
+    assert main(["--resume", str(out), "--jobs", "1"]) == 0
+    entries = sweep.load_manifest(out)["runs"]
+    assert {e["status"] for e in entries} == {"done"}
+    counts = {}
+    for r in read_csv(out / "returns.csv"):
+        counts[r["method"], r["seed"]] = counts.get((r["method"], r["seed"]), 0) + 1
+    assert counts == {(m, s): 60 for m in ("random", "matrpo") for s in ("0", "1")}
+
+
 def test_a_killed_sweep_resumes_to_the_results_of_an_uninterrupted_one(tmp_path, capsys):
     args = ["--methods", "matrpo", "independent", "--seeds", "0", "--iterations", "20", *TINY]
     out = tmp_path / "cut"
@@ -344,6 +403,30 @@ def test_set_reaches_every_run_and_is_recorded_and_resume_keeps_to_the_manifest(
     rows = read_csv(out / "returns.csv")
     assert main(["--resume", str(out), "--jobs", "1"]) == 0
     assert read_csv(out / "returns.csv") == rows and len(rows) == 4
+
+
+def test_a_run_waits_for_its_lock_a_bounded_time(tmp_path):
+    """A run waits while a worker of an earlier session finishes its iteration, and gives up
+    naming the holder when one holds the lock too long (a stopped process)."""
+    import fcntl
+    import threading
+
+    run = sweep.RunDir(tmp_path / "run", RunConfig(), "matrpo")
+    run.path.mkdir()
+    holder = (run.path / sweep.RUN_LOCK).open("a+")
+    fcntl.flock(holder, fcntl.LOCK_EX)
+    holder.write("4242\n")
+    holder.flush()
+    t0 = time.monotonic()
+    held = r"process 4242 has held run.lock for more than 1 s"
+    with pytest.raises(sweep.SweepError, match=held), run.locked(wait_s=1.0):
+        pass
+    assert 1.0 <= time.monotonic() - t0 < 5.0
+    # released while the run waits: the run goes on, holding it itself
+    threading.Timer(0.6, lambda: fcntl.flock(holder, fcntl.LOCK_UN)).start()
+    with run.locked(wait_s=30.0):
+        assert (run.path / sweep.RUN_LOCK).read_text() == f"{os.getpid()}\n"
+    holder.close()
 
 
 LOADED_LATE = """
