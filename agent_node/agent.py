@@ -395,8 +395,9 @@ class Agent:
         set_flat_params(self.policy, self.theta)
 
     def end_iteration(self) -> dict[str, float]:
-        """Close the iteration: return its metrics and reset the buffer."""
-        out = {"iteration": float(self.iteration), **self.stats}
+        """Close the iteration: return its metrics, with "iteration" (an int), and reset the
+        buffer."""
+        out = {"iteration": self.iteration, **self.stats}
         self.iteration += 1
         self.rollout = Rollout()
         self._batch = {}

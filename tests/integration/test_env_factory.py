@@ -62,6 +62,8 @@ def test_an_env_factory_trains_over_the_real_processes(tmp_path, name):
     for q in range(n_agents):
         metrics = [json.loads(x) for x in (run_dir / f"agent_{q}" / "metrics.jsonl").open()]
         assert len(metrics) == 2 and all(m["trpo/kl"] > 0 for m in metrics)
+        assert [m["iteration"] for m in metrics] == [0, 1]
+        assert all(type(m["iteration"]) is int for m in metrics)  # as in returns.jsonl
     assert (run_dir / "learning_curve.png").stat().st_size > 0
 
 

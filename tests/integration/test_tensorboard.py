@@ -78,3 +78,8 @@ def test_a_writer_that_starts_again_at_step_k_hides_the_earlier_attempt_from_k_o
     got = scalars(tmp_path / "agent_0" / "tb")
     assert sorted(got) == ["trpo/kl"]  # no iteration, bool or non-finite scalars
     assert got["trpo/kl"] == [(0, 0.0), (1, 1.0), (2, 12.0), (3, 13.0)]
+    # a fresh start over it (matrpo-run --overwrite) draws only its own steps
+    fresh = ScalarWriter(tmp_path, "agent_0")
+    fresh.write(0, {"trpo/kl": 7.0})
+    fresh.close()
+    assert scalars(tmp_path / "agent_0" / "tb") == {"trpo/kl": [(0, 7.0)]}
