@@ -405,6 +405,42 @@ def test_set_reaches_every_run_and_is_recorded_and_resume_keeps_to_the_manifest(
     assert read_csv(out / "returns.csv") == rows and len(rows) == 4
 
 
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_signal_to_the_sweep_process_alone_stops_its_workers(tmp_path, sig):
+    """`kill PID` of the sweep process (not its group): it stops its workers, exits 128 + N
+    and leaves no process behind; the runs resume from their checkpoints."""
+    args = ["--methods", "matrpo", "--seeds", "0", "--iterations", "400", *TINY]
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "matrpo.experiments", *args, "--jobs", "1", "--out", str(out)],
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        rows = out / "runs" / "matrpo_seed0" / "rows.jsonl"
+        deadline = time.monotonic() + 120
+        while not (rows.exists() and rows.read_text().count("\n") >= 2):
+            assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got going"
+            time.sleep(0.005)
+        workers = pool_workers(proc.pid)
+        assert len(workers) == 1, workers
+        os.kill(proc.pid, sig)
+        assert proc.wait(timeout=30) == 128 + sig
+        gone = time.monotonic() + 10
+        while Path(f"/proc/{workers[0]}").exists() and time.monotonic() < gone:
+            time.sleep(0.05)
+        assert not Path(f"/proc/{workers[0]}").exists(), "the worker outlived its sweep"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    done = len(rows.read_text().splitlines())
+    assert 2 <= done < 400
+    assert sweep.load_manifest(out)["runs"][1]["status"] == "pending"
+
+
 def test_a_run_waits_for_its_lock_a_bounded_time(tmp_path):
     """A run waits while a worker of an earlier session finishes its iteration, and gives up
     naming the holder when one holds the lock too long (a stopped process)."""
