@@ -67,7 +67,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from matrpo import sweep
-from matrpo.sweep import DONE, FAILED, MANIFEST, PENDING, RANDOM, RUNS, RunDir, Session, SweepError
+from matrpo.sweep import (
+    MANIFEST,
+    RUNS,
+    TRAINED,
+    Method,
+    RunDir,
+    RunStatus,
+    Session,
+    SweepError,
+)
 from run_contract.cli import DefaultsHelpFormatter, json_object
 from run_contract.config import (
     MODES,
@@ -103,11 +112,6 @@ FIELDS = [
     "update_s",
 ]
 CONFIDENCE = 0.95
-#: diagnostic references, trained like a method but not decentralized: method -> RunConfig mode
-#: ('team_advantage': independent-TRPO agents all stepping on Σ_q Â^q, what MATRPO's consensus
-#: converges to; `agent_node.inprocess.update_with_team_advantage`)
-REFERENCES = {"team_advantage": "independent"}
-METHODS = (*(str(m) for m in MODES), *REFERENCES)
 
 
 def mean_metric(metrics: Sequence[dict[str, float]], name: str) -> float | str:
@@ -156,11 +160,11 @@ def run_one(
     from agent_node.agent import load_checkpoint
     from agent_node.steps import make_learners
 
-    if cfg.mode != REFERENCES.get(method, method):
+    if cfg.mode != Method(method).mode:
         raise ValueError(f"method {method!r} does not run with mode {cfg.mode!r}")
     update = (
         inprocess.update_with_team_advantage
-        if method == "team_advantage"
+        if method == Method.TEAM_ADVANTAGE
         else inprocess.update_agents
     )
     torch.set_num_threads(cfg.torch_threads)
@@ -221,7 +225,7 @@ def run_random(
     in it), and a complete run's rows are read back."""
     if run_dir is None:
         return random_rows(cfg)
-    run = RunDir(run_dir, cfg, RANDOM)
+    run = RunDir(run_dir, cfg, Method.RANDOM)
     with run.locked():
         if run.resume_point() == cfg.iterations:
             run.check_config()
@@ -237,7 +241,7 @@ def random_rows(cfg: RunConfig) -> list[dict]:
     from env_server.random_policy import random_team_returns
 
     return [
-        row(cfg, RANDOM, k, cfg.samples * (k + 1), team, wall)
+        row(cfg, Method.RANDOM, k, cfg.samples * (k + 1), team, wall)
         for k, (team, wall) in enumerate(random_team_returns(cfg))
     ]
 
@@ -248,7 +252,7 @@ def run_job(
     """One run of a sweep in a pool worker: (its index, its rows or None, the error or None)."""
     index, method, cfg, run_dir, session = job
     try:
-        if method == RANDOM:
+        if method == Method.RANDOM:
             return index, run_random(cfg, run_dir, session), None
         return index, run_one(method, cfg, run_dir, session=session), None
     except Orphaned as err:  # nobody to report to; the next --resume continues the run
@@ -361,8 +365,8 @@ def summary(rows: Sequence[dict]) -> str:
     final = final_returns(rows)
     lines = ["method        final team return (last 10% of iterations, mean ± 95% half-width)"]
     lines += [f"{m:13s} {mean:9.2f} ± {half:.2f}" for m, (mean, half) in final.items()]
-    if {"random", "centralized", "matrpo"} <= set(final):
-        rnd, cen, mat = (final[m][0] for m in ("random", "centralized", "matrpo"))
+    if {Method.RANDOM, Method.CENTRALIZED, Method.MATRPO} <= set(final):
+        rnd, cen, mat = (final[m][0] for m in (Method.RANDOM, Method.CENTRALIZED, Method.MATRPO))
         share = f"{(mat - rnd) / (cen - rnd):.1%}" if cen != rnd else "n/a (no gap)"
         lines.append(f"MATRPO closes {share} of the random → centralized gap")
     return "\n".join(lines) + "\n"
@@ -400,7 +404,7 @@ def plot_methods(ax: Any, rows: Sequence[dict], title: str, label_of: Any = None
             [[float(r["team_return"]) for r in mine if int(r["seed"]) == s][:length] for s in seeds]
         )
         steps = np.array([int(r["env_steps"]) for r in mine if int(r["seed"]) == seeds[0]][:length])
-        if mine[0]["method"] == "random":
+        if mine[0]["method"] == Method.RANDOM:
             ax.axhline(curves.mean(), color="grey", linestyle="--", label="random policy")
             continue
         mean, half = confidence_band(curves)
@@ -437,7 +441,7 @@ def build_parser(only_given: bool = False) -> argparse.ArgumentParser:
     add(
         "--methods",
         nargs="+",
-        choices=METHODS,
+        choices=[str(m) for m in TRAINED],
         default=list(MODES),
         help="methods to train (default: the three of the paper; team_advantage is a "
         "diagnostic reference that pools the agents' advantages)",
@@ -592,7 +596,7 @@ def configs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
             raise OverrideError(f"{text!r}: every run's {name} is set by {flag}")
     base = with_overrides(base, assignments)
     return [
-        (m, dataclasses.replace(base, mode=REFERENCES.get(m, m), seed=s))
+        (m, dataclasses.replace(base, mode=Method(m).mode, seed=s))
         for m in args.methods
         for s in args.seeds
     ]
@@ -605,7 +609,7 @@ def sweep_runs(args: argparse.Namespace) -> list[tuple[str, RunConfig]]:
     by_seed: dict[int, RunConfig] = {}
     for _, cfg in runs:
         by_seed.setdefault(cfg.seed, cfg)
-    return [(RANDOM, by_seed[s]) for s in args.seeds] + runs
+    return [(Method.RANDOM, by_seed[s]) for s in args.seeds] + runs
 
 
 def this_session() -> Session:
@@ -648,7 +652,7 @@ def sweep_rows(out: Path, manifest: dict[str, Any]) -> list[dict]:
     recorded = recorded_rows(out)
     rows: list[dict] = []
     for entry in manifest["runs"]:
-        if entry["status"] == DONE:
+        if entry["status"] == RunStatus.DONE:
             run = RunDir(out / RUNS / entry["name"], sweep.run_config(entry), entry["method"])
             got = run.rows() or recorded.get((entry["method"], int(entry["seed"])), [])
             if not got:
@@ -785,15 +789,15 @@ def run_sweep(
                 f.write(f"resumed: {command}\nmachine: {session.machine}\ncode: {session.code}\n")
         manifest["jobs"] = jobs
         for entry in entries:  # a run that failed before is trained again: pending, not failed
-            if entry["status"] == FAILED:
-                entry["status"] = PENDING
+            if entry["status"] == RunStatus.FAILED:
+                entry["status"] = RunStatus.PENDING
                 entry.pop("error", None)
         sweep.save_manifest(out, manifest)
         write_returns(out, sweep_rows(out, manifest))
         for entry, run in zip(entries, run_dirs, strict=True):
-            if entry["status"] == DONE:  # runs finished before the sweep kept policies
+            if entry["status"] == RunStatus.DONE:  # runs finished before the sweep kept policies
                 keep_final_policies(out, run)
-        pending = [i for i, e in enumerate(entries) if e["status"] != DONE]
+        pending = [i for i, e in enumerate(entries) if e["status"] != RunStatus.DONE]
         start, code = time.perf_counter(), ExitCode.OK
         restore = (
             on_stop_signals(exit_on_stop_signal)
@@ -817,7 +821,7 @@ def run_sweep(
             with (out / "commands.txt").open("a") as f:
                 stopped = "" if code == ExitCode.OK else f" (exit code {int(code)})"
                 f.write(f"wall time: {wall:.0f} s{stopped}\n")
-        if all(e["status"] == DONE for e in entries):
+        if all(e["status"] == RunStatus.DONE for e in entries):
             finish(out, manifest)
     return code
 
@@ -851,7 +855,7 @@ def train_pending(
             except BrokenProcessPool:
                 # a worker died without a word (SIGKILL, the out-of-memory killer): its run
                 # and the ones queued behind it cannot report; their checkpoints are kept
-                unfinished = [e["name"] for e in entries if e["status"] != DONE]
+                unfinished = [e["name"] for e in entries if e["status"] != RunStatus.DONE]
                 log.error(
                     "a worker process died without reporting (killed? out of memory?); "
                     "not finished: %s; every finished iteration is checkpointed: continue "
@@ -862,13 +866,13 @@ def train_pending(
                 return ExitCode.FAILURE
             entry = entries[index]
             if rows is None:
-                entry.update(status=FAILED, error=error)
+                entry.update(status=RunStatus.FAILED, error=error)
                 failed.append(entry["name"])
                 log.error("failed: %s: %s", entry["name"], error)
             else:
                 entry.pop("error", None)
                 entry.update(
-                    status=DONE,
+                    status=RunStatus.DONE,
                     final_team_return=rows[-1]["team_return"],
                     sessions=run_dirs[index].sessions(),
                 )
@@ -912,7 +916,7 @@ def keep_final_policies(out: Path, run: RunDir) -> None:
     clone of a committed sweep). A failure is logged, not raised: the run's rows are its
     result, and are kept either way."""
     path = sweep.policy_file(out, run.path.name)
-    if run.method == RANDOM or path.exists() or not run.path.is_dir():
+    if run.method == Method.RANDOM or path.exists() or not run.path.is_dir():
         return
     from matrpo.policies import export_final_policies  # torch: not for --status
 

@@ -42,11 +42,13 @@ import statistics
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import IO, Any
 
 from run_contract import rundir
 from run_contract.config import RunConfig
+from run_contract.roles import Mode
 
 MANIFEST = "manifest.json"
 RUNS = "runs"
@@ -64,9 +66,40 @@ RUN_LOCK_POLL_S = 0.5
 """how often the waiting run tries the lock again."""
 FORMAT = 1
 """the manifest's format version."""
-RANDOM = "random"
-"""the uniform-random reference policy's method name."""
-DONE, PENDING, FAILED = "done", "pending", "failed"
+
+
+class Method(StrEnum):
+    """What a run of a sweep trains (its `method` in the manifest and in returns.csv)."""
+
+    MATRPO = "matrpo"
+    INDEPENDENT = "independent"
+    CENTRALIZED = "centralized"
+    TEAM_ADVANTAGE = "team_advantage"
+    """a diagnostic reference, not decentralized: independent-TRPO agents that all step on
+    Σ_q Â^q, what MATRPO's consensus converges to (`inprocess.update_with_team_advantage`)."""
+    RANDOM = "random"
+    """the uniform-random policy: no learners, the reference line."""
+
+    @property
+    def mode(self) -> Mode | None:
+        """The RunConfig mode its learners run; None for the random policy."""
+        if self is Method.RANDOM:
+            return None
+        return Mode.INDEPENDENT if self is Method.TEAM_ADVANTAGE else Mode(self.value)
+
+
+TRAINED = tuple(m for m in Method if m is not Method.RANDOM)
+"""the methods `--methods` takes (every sweep adds the random policy itself)."""
+
+
+class RunStatus(StrEnum):
+    """A run's status in the manifest."""
+
+    PENDING = "pending"
+    DONE = "done"
+    FAILED = "failed"
+
+
 _TEMPORARY = re.compile(r".+\.tmp\d+")
 
 
@@ -107,7 +140,7 @@ def new_manifest(
                 "seed": cfg.seed,
                 "iterations": cfg.iterations,
                 "config": cfg.to_dict(),
-                "status": PENDING,
+                "status": RunStatus.PENDING,
             }
             for method, cfg in runs
         ],
@@ -217,7 +250,7 @@ class RunDir:
 
     def __init__(self, path: Path, cfg: RunConfig, method: str) -> None:
         self.path, self.cfg, self.method = Path(path), cfg, method
-        names = [] if method == RANDOM else cfg.learner_names()
+        names = [] if method == Method.RANDOM else cfg.learner_names()
         self.learners = [self.path / name for name in names]
         self.rows_path = self.path / ROWS
         self.sessions_path = self.path / SESSIONS
@@ -423,12 +456,12 @@ def status(out: Path) -> str:
         run = RunDir(out / RUNS / entry["name"], run_config(entry), entry["method"])
         rows = run.rows()
         total = entry["iterations"]
-        done = total if entry["status"] == DONE else len(rows)
-        if entry["status"] == DONE:
+        done = total if entry["status"] == RunStatus.DONE else len(rows)
+        if entry["status"] == RunStatus.DONE:
             state = "done"
         elif lock_holder(run.path / RUN_LOCK) is not None:
             state = "running"  # a worker holds the run's lock
-        elif entry["status"] == FAILED:
+        elif entry["status"] == RunStatus.FAILED:
             state = "failed"
         else:
             state = "unfinished" if rows else "not started"

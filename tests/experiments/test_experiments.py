@@ -261,3 +261,19 @@ def test_time_metrics_mean_what_an_agent_process_measures(mode, monkeypatch):
     assert row["update_s"] == pytest.approx(
         np.mean([m["time/policy_step_s"] for m in result.agent_metrics])
     )
+
+
+def test_each_method_names_the_mode_its_learners_run():
+    from matrpo.sweep import TRAINED, Method
+    from run_contract.roles import Mode
+
+    assert {m: m.mode for m in Method} == {
+        Method.MATRPO: Mode.MATRPO,
+        Method.INDEPENDENT: Mode.INDEPENDENT,
+        Method.CENTRALIZED: Mode.CENTRALIZED,
+        Method.TEAM_ADVANTAGE: Mode.INDEPENDENT,
+        Method.RANDOM: None,
+    }
+    assert Method.RANDOM not in TRAINED and set(TRAINED) | {Method.RANDOM} == set(Method)
+    with pytest.raises(SystemExit):  # every sweep adds the random policy; it is not asked for
+        parse_args(["--methods", "random", "--out", "x"])
