@@ -49,6 +49,7 @@ import importlib.metadata
 import io
 import logging
 import multiprocessing
+import multiprocessing.connection
 import os
 import shlex
 import signal
@@ -57,7 +58,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
@@ -251,6 +252,7 @@ def run_job(
 ) -> tuple[int, list[dict] | None, str | None]:
     """One run of a sweep in a pool worker: (its index, its rows or None, the error or None)."""
     index, method, cfg, run_dir, session = job
+    _TRAINING.set()
     try:
         if method == Method.RANDOM:
             return index, run_random(cfg, run_dir, session), None
@@ -262,6 +264,8 @@ def run_job(
     except Exception as err:  # reported by the sweep, which carries on with the other runs
         log.error("%s failed", run_dir.name, exc_info=True)  # the traceback, in the sweep's log
         return index, None, "".join(traceback.format_exception_only(err)).strip()
+    finally:
+        _TRAINING.clear()
 
 
 TRAINING_CODE = (
@@ -284,12 +288,32 @@ def load_training_code() -> None:
         importlib.import_module(name)
 
 
+_TRAINING = threading.Event()
+"""set while this worker trains a run (`run_job`)."""
+ORPHAN_POLL_S = 1.0
+"""how often a worker whose sweep process is gone checks whether its run has stopped."""
+
+
 def _worker_init(level: str) -> None:
     """Pool workers: the sweep's log level, the training code loaded at once; Ctrl-C is the
-    sweep process's to handle."""
+    sweep process's to handle; and a watch on the sweep process (`_exit_when_orphaned`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     load_training_code()
+    parent = multiprocessing.parent_process()
+    if parent is not None:
+        threading.Thread(target=_exit_when_orphaned, args=(parent.sentinel,), daemon=True).start()
+
+
+def _exit_when_orphaned(sentinel: int) -> None:
+    """Once the sweep process is gone (killed without a word), end this worker when it is not
+    training: an idle executor worker waits on its task queue for ever. A worker that trains
+    stops after its iteration (`run_one`: Orphaned), keeping it."""
+    multiprocessing.connection.wait([sentinel])
+    while _TRAINING.is_set():
+        time.sleep(ORPHAN_POLL_S)
+    logging.shutdown()
+    os._exit(ExitCode.FAILURE)
 
 
 def row(
@@ -852,14 +876,18 @@ def train_pending(
         for future in as_completed(futures):
             try:
                 index, rows, error = future.result()
-            except BrokenProcessPool:
-                # a worker died without a word (SIGKILL, the out-of-memory killer): its run
-                # and the ones queued behind it cannot report; their checkpoints are kept
+            except BrokenProcessPool as err:
+                # a worker died without a word (SIGKILL, the out-of-memory killer) or could
+                # not start: its run and the others cannot report; their checkpoints are kept
                 unfinished = [e["name"] for e in entries if e["status"] != RunStatus.DONE]
+                cause = f": {err.__cause__}" if err.__cause__ is not None else ""
                 log.error(
-                    "a worker process died without reporting (killed? out of memory?); "
-                    "not finished: %s; every finished iteration is checkpointed: continue "
-                    "with matrpo-experiment --resume %s",
+                    "a worker process ended without reporting (%s%s: killed? out of memory? "
+                    "failed to start?); the other workers were stopped too; not finished: %s; "
+                    "every finished iteration is checkpointed: continue with "
+                    "matrpo-experiment --resume %s",
+                    err,
+                    cause,
                     ", ".join(unfinished),
                     out,
                 )
@@ -887,7 +915,9 @@ def train_pending(
                     sys.stdout.flush()
                 keep_final_policies(out, run_dirs[index])
     except BaseException:
-        stop_workers(pool)
+        with stop_signals_ignored():  # a second Ctrl-C must not skip the workers' stop
+            stop_workers(pool)
+            pool.shutdown(wait=True, cancel_futures=True)
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
@@ -895,6 +925,20 @@ def train_pending(
         log.error("%d run(s) failed: %s; rerun them with --resume %s", len(failed), failed, out)
         return ExitCode.FAILURE
     return ExitCode.OK
+
+
+@contextlib.contextmanager
+def stop_signals_ignored() -> Iterator[None]:
+    """SIGINT and SIGTERM ignored inside the block (in the main thread; elsewhere as they are)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def stop_workers(pool: ProcessPoolExecutor) -> None:

@@ -60,8 +60,11 @@ SESSIONS = "sessions.jsonl"
 SWEEP_LOCK = "sweep.lock"
 RUN_LOCK = "run.lock"
 RUN_LOCK_WAIT_S = 900.0
-"""how long a run waits for its lock: a worker of an earlier session finishes its iteration
-first (the slowest measured, a paper-faithful treasure N = 12 one, took about 370 s)."""
+"""how long a run waits at least for its lock: a worker of an earlier session finishes its
+iteration first (the slowest measured, a paper-faithful treasure N = 12 one, took about 370 s
+on an idle machine)."""
+RUN_LOCK_WAIT_ITERATIONS = 3.0
+"""... and at least this many times its slowest recorded iteration (a busy machine)."""
 RUN_LOCK_POLL_S = 0.5
 """how often the waiting run tries the lock again."""
 FORMAT = 1
@@ -356,12 +359,21 @@ class RunDir:
         text = "".join(json.dumps(r) + "\n" for r in rows).encode()
         rundir.atomic_write(self.rows_path, text)
 
+    def lock_wait_s(self) -> float:
+        """How long `locked` waits: RUN_LOCK_WAIT_S, or RUN_LOCK_WAIT_ITERATIONS times the
+        run's slowest recorded iteration if longer."""
+        walls = [0.0, *(float(r["wall_s"]) for r in self.rows())]
+        slowest = max((b - a for a, b in itertools.pairwise(walls)), default=0.0)
+        return max(RUN_LOCK_WAIT_S, RUN_LOCK_WAIT_ITERATIONS * slowest)
+
     @contextlib.contextmanager
-    def locked(self, wait_s: float = RUN_LOCK_WAIT_S) -> Iterator[None]:
-        """Hold the run's lock while training it: waits up to `wait_s` for a worker of an
-        earlier session that is still finishing its iteration (it stops once it sees its sweep
-        process gone); SweepError naming the holder if it is held longer (a stopped process)."""
+    def locked(self, wait_s: float | None = None) -> Iterator[None]:
+        """Hold the run's lock while training it: waits up to `wait_s` (default
+        `lock_wait_s()`) for a worker of an earlier session that is still finishing its
+        iteration (it stops once it sees its sweep process gone); SweepError naming the holder
+        if it is held longer (a stopped process)."""
         self.path.mkdir(parents=True, exist_ok=True)
+        wait_s = self.lock_wait_s() if wait_s is None else wait_s
         deadline = time.monotonic() + wait_s
         with open(self.path / RUN_LOCK, "a+") as f:
             while True:

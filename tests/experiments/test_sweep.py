@@ -239,7 +239,7 @@ def test_a_sweep_whose_worker_is_killed_stops_and_resumes(tmp_path):
         proc.wait()
     text = log.read_text()
     assert code == 1, text
-    assert "a worker process died without reporting" in text and "matrpo_seed1" in text
+    assert "a worker process ended without reporting" in text and "matrpo_seed1" in text
     entries = sweep.load_manifest(out)["runs"]
     assert [e["status"] for e in entries if e["method"] == "matrpo"][1] == "pending"
     assert main(["--resume", str(out), "--jobs", "1"]) == 0
@@ -441,6 +441,45 @@ def test_a_stop_signal_to_the_sweep_process_alone_stops_its_workers(tmp_path, si
     assert sweep.load_manifest(out)["runs"][1]["status"] == "pending"
 
 
+def test_the_workers_of_a_sweep_killed_without_a_word_end(tmp_path):
+    """SIGKILL of the sweep process alone (its workers left running): the worker that trains
+    stops after its iteration, and the idle one at once; before, an idle executor worker
+    waited on its task queue for ever."""
+    args = ["--methods", "matrpo", "--seeds", "0", "--iterations", "400", *TINY]
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "matrpo.experiments", *args, "--jobs", "2", "--out", str(out)],
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    workers: list[int] = []
+    try:
+        rows = out / "runs" / "matrpo_seed0" / "rows.jsonl"
+        deadline = time.monotonic() + 120
+        while not (rows.exists() and rows.read_text().count("\n") >= 2):
+            assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got going"
+            time.sleep(0.005)
+        workers = pool_workers(proc.pid)
+        assert len(workers) == 2, workers  # one trains MATRPO, one is done with the random rows
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        gone = time.monotonic() + 30
+        while any(Path(f"/proc/{w}").exists() for w in workers) and time.monotonic() < gone:
+            time.sleep(0.05)
+        left = [w for w in workers if Path(f"/proc/{w}").exists()]
+        assert not left, f"workers outlived their sweep: {left}"
+    finally:
+        for w in workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(w, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert 2 <= len(rows.read_text().splitlines()) < 400
+
+
 def test_a_run_waits_for_its_lock_a_bounded_time(tmp_path):
     """A run waits while a worker of an earlier session finishes its iteration, and gives up
     naming the holder when one holds the lock too long (a stopped process)."""
@@ -463,6 +502,12 @@ def test_a_run_waits_for_its_lock_a_bounded_time(tmp_path):
     with run.locked(wait_s=30.0):
         assert (run.path / sweep.RUN_LOCK).read_text() == f"{os.getpid()}\n"
     holder.close()
+    # the default wait: at least RUN_LOCK_WAIT_S, longer for a run of slow iterations
+    assert run.lock_wait_s() == sweep.RUN_LOCK_WAIT_S
+    walls = [10.0, 420.0, 500.0]  # iterations of 10, 410 and 80 s
+    run.rows_path.write_text("".join(json.dumps({"iteration": k, "wall_s": w}) + "\n"
+                                     for k, w in enumerate(walls)))  # fmt: skip
+    assert run.lock_wait_s() == sweep.RUN_LOCK_WAIT_ITERATIONS * 410.0
 
 
 LOADED_LATE = """
