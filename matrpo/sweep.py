@@ -69,6 +69,8 @@ RUN_LOCK_POLL_S = 0.5
 """how often the waiting run tries the lock again."""
 FORMAT = 1
 """the manifest's format version."""
+RECENT_ITERATIONS = 50
+"""`status` estimates a method's pace from this many last iterations of its unfinished runs."""
 
 
 class Method(StrEnum):
@@ -456,13 +458,16 @@ def lock_holder(path: Path) -> str | None:
 def status(out: Path) -> str:
     """What `matrpo-experiment --status DIR` prints: runs done, running and unfinished, the
     iterations left and the time they will take at the seconds per iteration each method
-    has measured so far (the median of its iterations' wall-time steps, so that a paused or
-    suspended session does not count as training time). Reads files only; starts nothing."""
+    has measured (the median of wall-time steps, so that a paused or suspended session does
+    not count as training time): over the last RECENT_ITERATIONS of its unfinished runs, the
+    pace of now (a faster code, a busier machine), else over all its runs' iterations. Reads
+    files only; starts nothing."""
     out = Path(out)
     manifest = load_manifest(out)
     entries = manifest["runs"]
     table, left, measured = [], {}, {}
     per_method: dict[str, list[float]] = {}  # every iteration's seconds, per method
+    recent: dict[str, list[float]] = {}  # the last ones of its unfinished runs
     counts = {"done": 0, "running": 0, "unfinished": 0, "not started": 0, "failed": 0}
     for entry in entries:
         run = RunDir(out / RUNS / entry["name"], run_config(entry), entry["method"])
@@ -481,10 +486,13 @@ def status(out: Path) -> str:
         walls = [0.0, *(float(r["wall_s"]) for r in rows)]
         steps = [b - a for a, b in itertools.pairwise(walls)]
         per_method.setdefault(entry["method"], []).extend(steps)
+        if entry["status"] != RunStatus.DONE:
+            recent.setdefault(entry["method"], []).extend(steps[-RECENT_ITERATIONS:])
         left[entry["name"]] = (entry["method"], total - done)
         per_iter = f"{statistics.median(steps):9.2f}" if steps else f"{'–':>9s}"
         table.append(f"  {entry['name']:24s} {state:12s} {done:>6d}/{total:<6d} {per_iter}")
     for method, steps in per_method.items():
+        steps = recent.get(method) or steps
         if steps:
             measured[method] = statistics.median(steps)
     holder = lock_holder(out / RUNS / SWEEP_LOCK)
@@ -508,7 +516,8 @@ def status(out: Path) -> str:
         text = (
             f"estimated time left: {seconds / 3600:.2f} h of run time, about "
             f"{seconds / 3600 / jobs:.2f} h at {jobs} run(s) at a time "
-            "(from each method's measured seconds per iteration)"
+            "(from each method's measured seconds per iteration: the last "
+            f"{RECENT_ITERATIONS} of its unfinished runs, else all)"
         )
         if unmeasured:
             text += f"; not yet measured, so not counted: {', '.join(unmeasured)}"

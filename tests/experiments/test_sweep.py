@@ -7,6 +7,7 @@ import contextlib
 import csv
 import dataclasses
 import io
+import itertools
 import json
 import os
 import signal
@@ -613,6 +614,30 @@ def test_status_does_not_count_a_paused_session_as_training_time(tmp_path):
     assert "     10.00" in text  # the run's s/iter: the median step, not 640 / 5 = 128
     # 5 iterations left at 10 s, not at 128 s
     assert "estimated time left: 0.01 h of run time" in text
+
+
+def test_status_takes_the_pace_of_now_from_the_unfinished_runs(tmp_path):
+    """A finished run at 100 s per iteration, an unfinished one that ran 60 iterations at 100 s
+    and then 50 at 10 s (a faster code): the 890 iterations left take 10 s each."""
+    cfg = dataclasses.replace(tiny("matrpo"), iterations=1000)
+    runs = [
+        ("matrpo", dataclasses.replace(cfg, iterations=10)),
+        ("matrpo", dataclasses.replace(cfg, seed=1)),
+    ]
+    manifest = sweep.new_manifest("matrpo-experiment ...", [], runs, "here")
+    manifest["runs"][0]["status"] = "done"
+    sweep.save_manifest(tmp_path, manifest)
+    steps = {"matrpo_seed0": [100.0] * 10, "matrpo_seed1": [100.0] * 60 + [10.0] * 50}
+    for name, run_cfg in zip(steps, (r[1] for r in runs), strict=True):
+        run = sweep.RunDir(tmp_path / "runs" / name, run_cfg, "matrpo")
+        run.path.mkdir(parents=True)
+        walls = itertools.accumulate(steps[name])
+        run.rows_path.write_text(
+            "".join(json.dumps({"iteration": k, "wall_s": w}) + "\n" for k, w in enumerate(walls))
+        )
+    text = sweep.status(tmp_path)
+    assert "iterations left: 890" in text
+    assert f"estimated time left: {890 * 10 / 3600:.2f} h of run time" in text  # not 890 × 100
 
 
 def test_status_of_several_sweeps_prints_each(tmp_path, capsys):
