@@ -2,8 +2,8 @@
 
 The critic (`policy.Critic`) is fitted by Adam on ½·mean((V(o) − target)²) over minibatches of
 64 samples, about 470 steps per agent and iteration at the paper's 10k samples. On such small
-batches the work is the per-step bookkeeping, not the arithmetic: building and walking the
-autograd graph, and the Python around `Adam.step`, took about 2/3 of the fit's time
+batches much of a step's time is bookkeeping, not arithmetic: building and walking the
+autograd graph, and the Python around `Adam.step`. Without it the fit is 1.5–1.7× faster
 (`benchmarks/bench_critic.py`). These functions run the same kernels in the same order, with
 gradients off, so the fitted critic and the optimizer's state are bit-identical to
 `loss.backward(); optimizer.step()` (tests/agent_node/test_critic_fit.py checks this against
