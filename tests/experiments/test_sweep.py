@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -194,6 +195,26 @@ def snapshot(folder: Path) -> dict[str, tuple[int, int]]:
     }
 
 
+def start_sweep(args: list[str], out: Path, jobs: int, stderr: Any = subprocess.DEVNULL):
+    """matrpo-experiment ARGS --jobs JOBS --out OUT as its own process group (a kill of the
+    group takes its workers too)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "matrpo.experiments", *args, "--jobs", str(jobs), "--out", str(out)],
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=stderr,
+    )
+
+
+def wait_for_rows(proc: subprocess.Popen, rows: Path, n: int, timeout_s: float = 120.0) -> None:
+    """Wait until the sweep `proc` has written `n` rows of a run; fail if it exits or stalls."""
+    deadline = time.monotonic() + timeout_s
+    while not (rows.exists() and rows.read_text().count("\n") >= n):
+        assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got going"
+        time.sleep(0.005)
+
+
 def pool_workers(pid: int) -> list[int]:
     """The multiprocessing workers (spawn_main) among the children of process `pid`."""
     found = []
@@ -214,19 +235,10 @@ def test_a_sweep_whose_worker_is_killed_stops_and_resumes(tmp_path):
     args = ["--methods", "matrpo", "--seeds", "0", "1", "--iterations", "60", *TINY]
     out, log = tmp_path / "sweep", tmp_path / "sweep.log"
     with log.open("w") as err:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "matrpo.experiments", *args, "--jobs", "1", "--out", str(out)],
-            cwd=ROOT,
-            start_new_session=True,
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-        )
+        proc = start_sweep(args, out, 1, stderr=err)
     try:
         rows = out / "runs" / "matrpo_seed0" / "rows.jsonl"
-        deadline = time.monotonic() + 120
-        while not (rows.exists() and rows.read_text().count("\n") >= 2):
-            assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got going"
-            time.sleep(0.005)
+        wait_for_rows(proc, rows, 2)
         workers = pool_workers(proc.pid)
         assert len(workers) == 1, workers
         os.kill(workers[0], signal.SIGKILL)
@@ -255,18 +267,9 @@ def test_a_sweep_whose_worker_is_killed_stops_and_resumes(tmp_path):
 def test_a_killed_sweep_resumes_to_the_results_of_an_uninterrupted_one(tmp_path, capsys):
     args = ["--methods", "matrpo", "independent", "--seeds", "0", "--iterations", "20", *TINY]
     out = tmp_path / "cut"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "matrpo.experiments", *args, "--jobs", "1", "--out", str(out)],
-        cwd=ROOT,
-        start_new_session=True,  # its own process group: the kill takes the pool workers too
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = start_sweep(args, out, 1)
     rows = out / "runs" / "matrpo_seed0" / "rows.jsonl"
-    deadline = time.monotonic() + 120
-    while not (rows.exists() and rows.read_text().count("\n") >= 2):
-        assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got going"
-        time.sleep(0.005)
+    wait_for_rows(proc, rows, 2)
     os.killpg(proc.pid, signal.SIGKILL)  # the session ends: no handler, no clean-up
     proc.wait()
 
@@ -412,19 +415,10 @@ def test_a_stop_signal_to_the_sweep_process_alone_stops_its_workers(tmp_path, si
     and leaves no process behind; the runs resume from their checkpoints."""
     args = ["--methods", "matrpo", "--seeds", "0", "--iterations", "400", *TINY]
     out = tmp_path / "sweep"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "matrpo.experiments", *args, "--jobs", "1", "--out", str(out)],
-        cwd=ROOT,
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = start_sweep(args, out, 1)
     try:
         rows = out / "runs" / "matrpo_seed0" / "rows.jsonl"
-        deadline = time.monotonic() + 120
-        while not (rows.exists() and rows.read_text().count("\n") >= 2):
-            assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got going"
-            time.sleep(0.005)
+        wait_for_rows(proc, rows, 2)
         workers = pool_workers(proc.pid)
         assert len(workers) == 1, workers
         os.kill(proc.pid, sig)
@@ -448,20 +442,11 @@ def test_the_workers_of_a_sweep_killed_without_a_word_end(tmp_path):
     waited on its task queue for ever."""
     args = ["--methods", "matrpo", "--seeds", "0", "--iterations", "400", *TINY]
     out = tmp_path / "sweep"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "matrpo.experiments", *args, "--jobs", "2", "--out", str(out)],
-        cwd=ROOT,
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = start_sweep(args, out, 2)
     workers: list[int] = []
     try:
         rows = out / "runs" / "matrpo_seed0" / "rows.jsonl"
-        deadline = time.monotonic() + 120
-        while not (rows.exists() and rows.read_text().count("\n") >= 2):
-            assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got going"
-            time.sleep(0.005)
+        wait_for_rows(proc, rows, 2)
         workers = pool_workers(proc.pid)
         assert len(workers) == 2, workers  # one trains MATRPO, one is done with the random rows
         os.kill(proc.pid, signal.SIGKILL)
