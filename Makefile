@@ -55,7 +55,7 @@ test-oldest:
 	$(if $(TORCH_SPEC),$(OLDEST_VENV)/bin/python -m pip install '$(TORCH_SPEC)')
 	$(OLDEST_VENV)/bin/python -m pip install -r requirements/oldest.txt
 	$(OLDEST_VENV)/bin/python -m pip install --no-build-isolation --no-deps -e .
-	MATRPO_LOCK=requirements/oldest.txt $(OLDEST_VENV)/bin/python -m pytest
+	MATRPO_LOCK=requirements/oldest.txt $(OLDEST_VENV)/bin/python -m pytest $(PYTEST_JOBS)
 
 # A short MATRPO training of Cooperative Navigation (N = 3) over Zenoh with an embedded router:
 # separate processes for the router, the env server and each agent; leaves runs/demo/.
@@ -64,8 +64,12 @@ DEMO_ARGS ?= --task navigation --agents 3 --iterations 40 --episodes 20 --steps 
 demo: $(STAMP)
 	$(VENV)/bin/matrpo-run $(DEMO_ARGS)
 
+# make test runs the default suite on TEST_JOBS pytest-xdist workers, each taking whole files
+# (a file's module fixtures, such as its router, start once); TEST_JOBS=0 runs it in one process.
+TEST_JOBS ?= 2
+PYTEST_JOBS = -n $(TEST_JOBS) --dist loadfile
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest $(PYTEST_JOBS)
 
 test-all: $(STAMP)
 	$(PY) -m pytest -m ''

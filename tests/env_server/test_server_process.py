@@ -230,8 +230,12 @@ def test_server_stops_promptly_on_signal_while_it_waits_for_the_router(tmp_path)
     run_dir = tmp_path / "run"
     _, cfg_path = small_config(run_dir, start_timeout_s=60.0)
     server = start_server(cfg_path, run_dir, f"tcp/127.0.0.1:{free_port()}")  # no router
+    log = run_dir / "logs" / "env_server.log"
     try:
-        time.sleep(2.0)  # retrying the router by now
+        # its stop handler is set before the config is logged; the router is tried next (a
+        # fixed sleep before the signal lost the race to a slow start beside other tests)
+        assert wait_until(lambda: "resolved config" in log.read_text(), 30), log.read_text()
+        time.sleep(1.0)  # retrying the router by now
         assert server.poll() is None
         t0 = time.monotonic()
         server.send_signal(signal.SIGTERM)
