@@ -70,8 +70,9 @@ def test_the_random_reference_of_one_env_factory_is_not_taken_for_another(tmp_pa
             )  # fmt: skip
         )
 
-    spread = cfg("mpe2.simple_spread_v4:parallel_env")
-    speaker = cfg("mpe2.simple_speaker_listener_v4:parallel_env")
+    # mpe2's unversioned modules, which every release in pyproject.toml's range has
+    spread = cfg("mpe2.simple_spread.simple_spread:parallel_env")
+    speaker = cfg("mpe2.simple_speaker_listener.simple_speaker_listener:parallel_env")
     assert spread.env_kwargs() == speaker.env_kwargs()  # the same keyword arguments
     random_reference(spread, tmp_path)
     calls = []
