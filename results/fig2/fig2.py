@@ -166,6 +166,8 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
         lines.append(f"| {lab} | {n} / {total} | {fmt(mean)} ± {fmt(half)} | {share} |")
     for other in (lab for lab in finals if lab.startswith("centralized [")):
         ref = finals[other][0]  # another trust region: the same gap shares against it
+        if math.isnan(ref):  # none of its runs done yet
+            continue
         shares = [
             f"{lab} {(finals[lab][0] - rnd) / (ref - rnd):.0%}"
             for lab in finals

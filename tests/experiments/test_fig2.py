@@ -114,6 +114,13 @@ def test_matrpo_is_compared_with_every_centralized_row(tmp_path):
     _, planned = fig2.read_setting(tmp_path / "s")
     table = "\n".join(fig2.setting_table(planned))
     assert "Gap closed to centralized [centralized_joint] (-21.0) instead: matrpo 211%." in table
+    # a joint-bound sweep with no run done yet: no shares against it
+    write_sweep(tmp_path / "t" / "centralized_joint", {("centralized", 0): [-20.0] * 3})
+    write_sweep(tmp_path / "t" / "matrpo", {("matrpo", 0): [-10.0] * 10})
+    write_sweep(tmp_path / "t" / "baselines", {("random", 0): [-30.0] * 10})
+    table = "\n".join(fig2.setting_table(fig2.read_setting(tmp_path / "t")[1]))
+    assert "| centralized [centralized_joint] | 0 / 1 | – ± – | – |" in table
+    assert "instead" not in table and "nan" not in table
 
 
 def test_a_sweep_other_than_matrpo_or_baselines_labels_its_rows(tmp_path):
