@@ -3,7 +3,7 @@
 PYTHON ?= python3
 VENV ?= .venv
 # The CPU build of torch that lies on disk on our machines. Elsewhere choose your own:
-#   make demo TORCH_SPEC=            (keep whatever torch pip resolves / is installed)
+#   make demo TORCH_SPEC=            (keep the torch already in .venv; none is installed otherwise)
 #   make demo TORCH_SPEC='torch==2.13.0+cu126'   (any torch 2.13.x: pyproject.toml's range)
 TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python

@@ -22,9 +22,9 @@ Every process's folder and the logs are private to the user running the run (070
 0600 files, ``run_contract.rundir.private_dir``); config.json and the plot stay readable.
 
 The embedded router authenticates every process with its own user name and a fresh random
-password and enforces an access policy generated from the topology (``bus.access``; README,
-"Security"): the credentials live in ``<run-dir>/credentials/`` (mode 0700, files 0600) and
-each child finds its file through ``$MATRPO_CREDENTIALS``, never on a command line.
+password and enforces an access policy generated from the topology (``bus.access``;
+docs/security.md): the credentials live in ``<run-dir>/credentials/`` (mode 0700, secrets
+0600) and each child finds its file through ``$MATRPO_CREDENTIALS``, never on a command line.
 ``--no-auth`` turns this off; with ``--connect``, ``--credentials DIR`` (from ``matrpo-access``)
 gives the processes their credentials for an external router that enforces them.
 

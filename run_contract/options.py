@@ -31,7 +31,7 @@ def choices(kind: type[StrEnum]) -> tuple[str, ...]:
 
 
 class ScheduleKind(StrEnum):
-    """Which links an ADMM round activates (topology.schedule.make_schedule)."""
+    """Which links an ADMM round activates (topology.schedule.schedule)."""
 
     CYCLIC = "cyclic"
     """one link per round, in edge order."""
