@@ -248,7 +248,7 @@ def main() -> None:
         if rows:
             plot_methods(ax, rows, title, label_of=lambda r: r["label"])
         else:
-            ax.set_title(f"{title}: no run finished yet")
+            ax.set_title(f"{title}:\nno run finished yet")
             ax.set_axis_off()
         text += setting_table(planned) + ["", "Every run:", ""] + run_table(planned)
     fig.tight_layout()
