@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 from mpe2._mpe_utils.simple_env import SimpleEnv
@@ -11,8 +12,8 @@ from mpe2.simple_spread import simple_spread
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import aec_to_parallel
 
-from env_server.navigation import NavigationEnv, navigation_kwargs
-from env_server.treasure import TreasureEnv, treasure_kwargs
+from env_server.navigation import NavigationEnv
+from env_server.treasure import TreasureEnv
 from run_contract.tasks import TASKS, Task
 
 
@@ -24,11 +25,14 @@ def make_raw_env(task: str, **kwargs: Any) -> SimpleEnv:
     ``treasure`` accepts ``hunters=6, banks=2, treasures=None (= hunters),
     reward_mode="paper", max_cycles=100, render_mode=None, dynamic_rescaling=True``.
     """
-    if task == Task.NAVIGATION:
-        return NavigationEnv(**navigation_kwargs(kwargs))
-    if task == Task.TREASURE:
-        return TreasureEnv(**treasure_kwargs(kwargs))
-    raise ValueError(f"task must be one of {[str(t) for t in TASKS]}, got {task!r}")
+    envs = {Task.NAVIGATION: NavigationEnv, Task.TREASURE: TreasureEnv}
+    if task not in envs:
+        raise ValueError(f"task must be one of {[str(t) for t in TASKS]}, got {task!r}")
+    env = envs[Task(task)]
+    unknown = set(kwargs) - set(inspect.signature(env).parameters)
+    if unknown:
+        raise TypeError(f"unknown {task} arguments: {sorted(unknown)}")
+    return env(**kwargs)
 
 
 def make_aec_env(task: str, **kwargs: Any) -> AECEnv:

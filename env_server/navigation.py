@@ -23,8 +23,6 @@ Reward modes:
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from gymnasium.utils import EzPickle
 from mpe2._mpe_utils.core import Agent
@@ -106,19 +104,3 @@ class NavigationEnv(simple_spread.raw_env):
             dynamic_rescaling=dynamic_rescaling,
         )
         self.metadata["name"] = "matrpo_navigation_v0"
-
-
-def navigation_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Validate and normalise keyword arguments for :class:`NavigationEnv`."""
-    allowed = {
-        "n_agents",
-        "reward_mode",
-        "max_cycles",
-        "render_mode",
-        "local_ratio",
-        "dynamic_rescaling",
-    }
-    unknown = set(kwargs) - allowed
-    if unknown:
-        raise TypeError(f"unknown navigation arguments: {sorted(unknown)}")
-    return dict(kwargs)

@@ -31,8 +31,6 @@ Reward modes:
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from gymnasium.utils import EzPickle
 from mpe2._mpe_utils.simple_env import SimpleEnv
@@ -126,20 +124,3 @@ class TreasureEnv(collect_treasure.raw_env):
             dynamic_rescaling=dynamic_rescaling,
         )
         self.metadata["name"] = "matrpo_treasure_v0"
-
-
-def treasure_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Validate keyword arguments for :class:`TreasureEnv`."""
-    allowed = {
-        "hunters",
-        "banks",
-        "treasures",
-        "reward_mode",
-        "max_cycles",
-        "render_mode",
-        "dynamic_rescaling",
-    }
-    unknown = set(kwargs) - allowed
-    if unknown:
-        raise TypeError(f"unknown treasure arguments: {sorted(unknown)}")
-    return dict(kwargs)

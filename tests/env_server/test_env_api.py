@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from env_server import make_env, navigation_obs_dim, treasure_obs_dims
+from env_server import make_env, make_raw_env, navigation_obs_dim, treasure_obs_dims
 
 CASES = [
     ("navigation", {"n_agents": 3}),
@@ -75,5 +75,32 @@ def test_bad_arguments() -> None:
         make_env("navigation", reward_mode="team")
     with pytest.raises(ValueError):
         make_env("soccer")
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match=r"unknown treasure arguments: \['n_agents'\]"):
         make_env("treasure", n_agents=3)
+    with pytest.raises(TypeError, match=r"unknown navigation arguments: \['banks', 'hunters'\]"):
+        make_env("navigation", hunters=6, banks=2)
+
+
+def test_every_documented_argument_is_accepted() -> None:
+    """The arguments make_raw_env's docstring names build the env, none refused as unknown."""
+    nav = make_raw_env(
+        "navigation",
+        n_agents=4,
+        reward_mode="paper",
+        max_cycles=5,
+        render_mode=None,
+        local_ratio=0.5,
+        dynamic_rescaling=True,
+    )
+    assert len(nav.world.agents) == 4 and nav.max_cycles == 5
+    treasure = make_raw_env(
+        "treasure",
+        hunters=3,
+        banks=1,
+        treasures=2,
+        reward_mode="paper",
+        max_cycles=5,
+        render_mode=None,
+        dynamic_rescaling=True,
+    )
+    assert len(treasure.world.agents) == 4 and treasure.max_cycles == 5
