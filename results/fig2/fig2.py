@@ -11,9 +11,11 @@ on this machine (`runs/` is not committed).
 Per setting: the mean team return over seeds with its 95% Student-t band against environment
 steps, the random policy as a dashed line (one panel each); and a table of the final return
 (per seed the mean of the last 10% of iterations, then mean ± 95% half-width over seeds), the
-share of the random → centralized gap, whether the MATRPO and independent intervals are
-separated, and MATRPO − centralized with its 95% Welch interval (the paper's claim: MATRPO
-is about as good as centralized TRPO), against every centralized row (a sweep of centralized
+share of the random → centralized gap (none where the centralized row does not end above
+random: there is no gap to close), whether the MATRPO and independent intervals are
+separated, and MATRPO − centralized with its 95% Welch interval and whether it is above,
+within or below it (the paper's claim: MATRPO is about as good as centralized TRPO), against
+every centralized row (a sweep of centralized
 TRPO with another trust region is one). A run's label is its method, with its sweep's folder
 name when that is not `matrpo` or `baselines` (e.g. a paper-faithful MATRPO row). Below, every
 run: seeds, iterations, final return, wall time and the machine (per span of iterations where
@@ -149,6 +151,13 @@ def fmt(x: float, digits: int = 1) -> str:
     return "–" if math.isnan(x) else f"{x:.{digits}f}"
 
 
+def gap_share(value: float, rnd: float, ref: float) -> float:
+    """(value − random) / (ref − random): the share of the random → ref gap that `value`
+    closes; nan unless ref ends above the random policy (else there is no gap to close, and
+    the ratio's sign would flip the comparison)."""
+    return (value - rnd) / (ref - rnd) if ref > rnd else math.nan
+
+
 def setting_table(planned: Sequence[dict]) -> list[str]:
     done = [p for p in planned if p["status"] == "done" and p["iterations"] == p["planned"]]
     finals = {}
@@ -161,15 +170,21 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
     ]
     for lab, (mean, half, n) in finals.items():
         total = sum(1 for p in planned if p["label"] == lab)
-        gap = (mean - rnd) / (cen - rnd) if lab not in ("random", "centralized") else math.nan
+        gap = gap_share(mean, rnd, cen) if lab not in ("random", "centralized") else math.nan
         share = "–" if math.isnan(gap) else f"{gap:.0%}"
         lines.append(f"| {lab} | {n} / {total} | {fmt(mean)} ± {fmt(half)} | {share} |")
+    below = "no gap shares to {} ({}): it does not end above the random policy ({})."
+    if cen <= rnd:
+        lines += ["", below.format("centralized", fmt(cen), fmt(rnd)).capitalize()]
     for other in (lab for lab in finals if lab.startswith("centralized [")):
         ref = finals[other][0]  # another trust region: the same gap shares against it
-        if math.isnan(ref):  # none of its runs done yet
+        if math.isnan(ref) or math.isnan(rnd):  # none of its runs (or random's) done yet
+            continue
+        if ref <= rnd:
+            lines += ["", below.format(other, fmt(ref), fmt(rnd)).capitalize()]
             continue
         shares = [
-            f"{lab} {(finals[lab][0] - rnd) / (ref - rnd):.0%}"
+            f"{lab} {gap_share(finals[lab][0], rnd, ref):.0%}"
             for lab in finals
             if lab != "random" and not lab.startswith("centralized")
         ]
@@ -191,11 +206,14 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
             if not lab.startswith("matrpo") or len(mine) < 2 or len(central) < 2:
                 continue
             diff, half = welch_difference(mine, central)
-            verdict = (
-                f"not below {cen_lab} within the interval"
-                if diff + half >= 0
-                else f"below {cen_lab}"
-            )
+            if math.isnan(half):  # neither row spreads over its seeds
+                verdict = "no interval (no spread over seeds)"
+            elif diff - half > 0:
+                verdict = f"above {cen_lab}, the interval excludes 0"
+            elif diff + half >= 0:
+                verdict = f"not below {cen_lab} within the interval"
+            else:
+                verdict = f"below {cen_lab}"
             lines += [
                 "",
                 f"{lab} − {cen_lab}: {diff:+.1f} ± {fmt(half)} (Welch 95%): {verdict}.",

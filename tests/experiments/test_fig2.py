@@ -105,8 +105,8 @@ def test_matrpo_is_compared_with_every_centralized_row(tmp_path):
     table = "\n".join(fig2.setting_table(planned))
     # var(−10, −12)/2 + var(−20, −22)/2 = 2, Welch ν = 2: t(0.975, 2) · √2 = 6.1
     assert (
-        "matrpo − centralized [centralized_joint]: +10.0 ± 6.1 (Welch 95%): not below "
-        "centralized [centralized_joint] within the interval." in table
+        "matrpo − centralized [centralized_joint]: +10.0 ± 6.1 (Welch 95%): above "
+        "centralized [centralized_joint], the interval excludes 0." in table
     )
     assert "matrpo − centralized:" not in table  # no plain centralized row here
     # random −30 (below): matrpo's −11 closes (−11 + 30) / (−21 + 30) = 211% of that gap
@@ -121,6 +121,38 @@ def test_matrpo_is_compared_with_every_centralized_row(tmp_path):
     table = "\n".join(fig2.setting_table(fig2.read_setting(tmp_path / "t")[1]))
     assert "| centralized [centralized_joint] | 0 / 1 | – ± – | – |" in table
     assert "instead" not in table and "nan" not in table
+
+
+def test_no_gap_shares_to_a_centralized_row_below_random(tmp_path):
+    """A share of a negative gap would flip the comparison: matrpo above a centralized row
+    that ends below random would read as a negative share."""
+    fig2 = load_fig2()
+    write_sweep(tmp_path / "s" / "baselines", {("random", 0): [-30.0] * 10})
+    write_sweep(tmp_path / "s" / "centralized_joint", {("centralized", 0): [-40.0] * 10})
+    write_sweep(tmp_path / "s" / "matrpo", {("matrpo", 0): [-10.0] * 10})
+    table = "\n".join(fig2.setting_table(fig2.read_setting(tmp_path / "s")[1]))
+    assert (
+        "No gap shares to centralized [centralized_joint] (-40.0): it does not end above the"
+        " random policy (-30.0)." in table
+    )
+    assert "instead" not in table and "| matrpo | 1 / 1 | -10.0 ± – | – |" in table
+    # one seed a row: no Welch line; two flat seeds each: no interval, not "below"
+    assert "Welch" not in table
+    write_sweep(tmp_path / "u" / "baselines", {("centralized", s): [-50.0] * 10 for s in (0, 1)})
+    write_sweep(tmp_path / "u" / "matrpo", {("matrpo", s): [-10.0] * 10 for s in (0, 1)})
+    table = "\n".join(fig2.setting_table(fig2.read_setting(tmp_path / "u")[1]))
+    assert (
+        "matrpo − centralized: +40.0 ± – (Welch 95%): no interval (no spread over seeds)." in table
+    )
+    # the same for the plain centralized row: its column stays empty
+    write_sweep(
+        tmp_path / "t" / "baselines",
+        {("random", 0): [-30.0] * 10, ("centralized", 0): [-30.0] * 10},
+    )
+    write_sweep(tmp_path / "t" / "matrpo", {("matrpo", 0): [-10.0] * 10})
+    table = "\n".join(fig2.setting_table(fig2.read_setting(tmp_path / "t")[1]))
+    assert "| matrpo | 1 / 1 | -10.0 ± – | – |" in table
+    assert "No gap shares to centralized (-30.0): it does not end above the random policy" in table
 
 
 def test_a_sweep_other_than_matrpo_or_baselines_labels_its_rows(tmp_path):
