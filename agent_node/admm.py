@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from agent_node.trpo import next_fraction
 from run_contract.hyperparameters import UpdateConfig
 
 
@@ -121,9 +122,6 @@ class TrustRegionSolution:
 BRACKET_MARGIN = 0.01
 """`solve_trust_region`'s secant step stays this share of the bracket's width away from either
 end, so that every step shrinks the bracket (plain regula falsi can stall at one end)."""
-KL_ESTIMATE_MARGIN = 0.98
-"""`kl_line_search` aims its quadratic estimate of the step fraction this much inside the bound,
-since the KL is only second order in the fraction."""
 
 
 def solve_trust_region(
@@ -246,7 +244,7 @@ def kl_line_search(
 
     The full step is tried first; if its KL is above max_kl, the next α is the quadratic
     estimate sqrt(max_kl/kl) (the KL grows as α² near θ_old; × KL_ESTIMATE_MARGIN so that
-    the estimate lands inside), then α shrinks by `shrink` per try.
+    the estimate lands inside), then α shrinks by `shrink` per try (`trpo.next_fraction`).
 
     Returns:
         (θ, α, kl(θ)).
@@ -257,8 +255,7 @@ def kl_line_search(
         candidate_kl = kl(candidate)
         if candidate_kl <= max_kl:
             return candidate, fraction, candidate_kl
-        estimate = KL_ESTIMATE_MARGIN * fraction * math.sqrt(max_kl / candidate_kl)
-        fraction = estimate if fraction == 1.0 else fraction * shrink
+        fraction = next_fraction(fraction, candidate_kl, max_kl, shrink, kl_estimate=True)
     return theta_old.clone(), 0.0, 0.0
 
 

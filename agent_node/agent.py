@@ -386,6 +386,7 @@ class Agent:
             cg_tol=cfg.cg_tol,
             shrink=cfg.line_search_shrink,
             max_backtracks=cfg.line_search_backtracks,
+            kl_estimate=cfg.trpo_kl_estimate,
         )
         self.stats["trpo/kl"] = step.kl
         self.stats["trpo/improvement"] = step.improvement

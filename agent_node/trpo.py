@@ -1,7 +1,8 @@
 """The plain TRPO step used by the baselines (independent and centralized TRPO).
 
 Natural gradient s = F⁻¹g by conjugate gradient, the step scaled to the KL boundary
-½sᵀFs·α² = δ, then a backtracking line search on the exact surrogate and KL (Schulman et al.).
+½sᵀFs·α² = δ, then a backtracking line search on the exact surrogate and KL (Schulman et al.),
+shared with MATRPO's final line search (`next_fraction`).
 """
 
 from __future__ import annotations
@@ -14,6 +15,23 @@ import torch
 from torch import Tensor
 
 from agent_node.cg import conjugate_gradient
+
+KL_ESTIMATE_MARGIN = 0.98
+"""the quadratic estimate of the step fraction (`next_fraction`) aims this much inside the
+bound, since the KL is only second order in the fraction."""
+
+
+def next_fraction(
+    fraction: float, candidate_kl: float, max_kl: float, shrink: float, kl_estimate: bool
+) -> float:
+    """The step fraction a backtracking line search tries after `fraction` failed.
+
+    With `kl_estimate`, a full step (fraction 1) whose KL is above `max_kl` is followed by the
+    quadratic estimate KL_ESTIMATE_MARGIN·sqrt(max_kl/candidate_kl) (the KL grows as α² near
+    θ_old); otherwise, and after that, the fraction shrinks by `shrink` (Schulman et al.)."""
+    if kl_estimate and fraction == 1.0 and candidate_kl > max_kl:
+        return KL_ESTIMATE_MARGIN * fraction * math.sqrt(max_kl / candidate_kl)
+    return fraction * shrink
 
 
 @dataclass(frozen=True)
@@ -44,6 +62,7 @@ def trpo_step(
     shrink: float,
     max_backtracks: int,
     kl_factor: float = 1.0,
+    kl_estimate: bool = False,
 ) -> TRPOStep:
     """One trust-region step maximising `surrogate` subject to mean KL ≤ max_kl.
 
@@ -53,6 +72,8 @@ def trpo_step(
         max_kl: δ; cg_iters, cg_tol: conjugate-gradient budget.
         shrink, max_backtracks: line search θ_old + shrink^k·step.
         kl_factor: accept a candidate with KL ≤ kl_factor·δ.
+        kl_estimate: after a full step outside the KL bound, try the quadratic estimate of the
+            fraction before shrinking (`next_fraction`); False: shrink only.
     """
     solve = conjugate_gradient(fvp, grad, cg_iters, cg_tol)
     s = solve.x
@@ -68,5 +89,5 @@ def trpo_step(
         candidate_kl = kl(candidate)
         if candidate_kl <= kl_factor * max_kl and improvement > 0:
             return TRPOStep(candidate, candidate_kl, improvement, fraction, solve.residual)
-        fraction *= shrink
+        fraction = next_fraction(fraction, candidate_kl, kl_factor * max_kl, shrink, kl_estimate)
     return TRPOStep(theta_old, 0.0, 0.0, 0.0, solve.residual)

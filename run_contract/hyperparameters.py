@@ -97,6 +97,10 @@ class UpdateConfig:
     """step fraction multiplier per backtrack (ADMM guard and TRPO line search)."""
     line_search_backtracks: int = 10
     """maximum backtracks of the TRPO line search (baselines, and `final_line_search`)."""
+    trpo_kl_estimate: bool = False
+    """baselines' TRPO line search: after a full step outside the KL bound, try the quadratic
+    estimate of the fraction that reaches it (as MATRPO's final line search does) before
+    halving. False: halving only (Schulman et al.; every committed baseline)."""
     primal: PrimalStep = PrimalStep.GAUSS_NEWTON
     """the primal step's H̄ (problem 28): 'fisher': the stride-sampled Fisher + cg_damping·I
     in the closed form of eqs. 33–37 (exact only if H̄ = G); 'gauss_newton': H̄ = G + gn_damping·I

@@ -76,3 +76,61 @@ def test_line_search_backtracks_and_rejects():
         5,
     )
     assert out.fraction == 0.0 and torch.equal(out.theta, theta0)
+
+
+def test_kl_estimate_lands_inside_the_bound_where_halving_falls_short():
+    """An exact KL twice the quadratic model: the full step is outside (2δ). Halving accepts
+    fraction 1/2 (KL δ/2); the estimate tries 0.98·sqrt(1/2), KL 0.98²·δ (closed form)."""
+    fisher, grad = quadratic_problem(2)
+    max_kl = 0.01
+
+    def run(kl_estimate: bool):
+        return trpo_step(
+            torch.zeros(D),
+            grad,
+            lambda v: fisher @ v,
+            surrogate=lambda t: float(grad @ t),
+            kl=lambda t: float(t @ fisher @ t),  # 2 × ½tᵀFt
+            max_kl=max_kl,
+            cg_iters=100,
+            cg_tol=1e-14,
+            shrink=0.5,
+            max_backtracks=10,
+            kl_estimate=kl_estimate,
+        )
+
+    halving, estimate = run(False), run(True)
+    assert halving.fraction == 0.5 and halving.kl == pytest.approx(max_kl / 2, rel=1e-6)
+    assert estimate.fraction == pytest.approx(0.98 * math.sqrt(0.5), rel=1e-12)
+    assert estimate.kl == pytest.approx(0.98**2 * max_kl, rel=1e-6)
+    assert torch.allclose(estimate.theta, estimate.fraction / halving.fraction * halving.theta)
+
+
+def test_kl_estimate_is_not_used_when_the_surrogate_fails():
+    """A full step inside the KL whose surrogate does not improve: both searches halve."""
+    fisher, grad = quadratic_problem(3)
+    nat = torch.linalg.solve(fisher, grad)
+    full = math.sqrt(2 * 0.01 / float(nat @ fisher @ nat)) * nat
+
+    def surrogate(t):
+        s = float(grad @ t)
+        return s - 1.5 * s * s / float(grad @ full)  # improves only below fraction 2/3
+
+    outs = [
+        trpo_step(
+            torch.zeros(D),
+            grad,
+            lambda v: fisher @ v,
+            surrogate,
+            lambda t: float(0.5 * t @ fisher @ t),
+            0.01,
+            100,
+            1e-14,
+            0.5,
+            10,
+            kl_estimate=flag,
+        )
+        for flag in (False, True)
+    ]
+    assert outs[0].fraction == outs[1].fraction == 0.5
+    assert torch.equal(outs[0].theta, outs[1].theta)

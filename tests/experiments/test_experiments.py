@@ -277,3 +277,33 @@ def test_each_method_names_the_mode_its_learners_run():
     assert Method.RANDOM not in TRAINED and set(TRAINED) | {Method.RANDOM} == set(Method)
     with pytest.raises(SystemExit):  # every sweep adds the random policy; it is not asked for
         parse_args(["--methods", "random", "--out", "x"])
+
+
+@pytest.mark.parametrize("flag", [False, True])
+def test_the_baselines_step_with_the_line_search_their_config_names(flag, monkeypatch):
+    """Agent.trpo_update hands trpo_step the line search its config names, on a real batch."""
+    import dataclasses
+
+    import agent_node.agent
+    from agent_node import inprocess, trpo
+    from agent_node.steps import make_learners
+    from env_server import BatchedEnv
+    from run_contract.config import RunConfig
+
+    cfg = RunConfig(mode="centralized", iterations=1, episodes=4, steps=10)
+    cfg = dataclasses.replace(cfg, update=dataclasses.replace(cfg.update, trpo_kl_estimate=flag))
+    env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
+    agents = make_learners(cfg)
+    inprocess.rollout(cfg, env, agents, 0)
+    env.close()
+    inprocess.scale_advantages(cfg, agents)
+    seen = []
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["kl_estimate"])
+        return trpo.trpo_step(*args, **kwargs)
+
+    monkeypatch.setattr(agent_node.agent, "trpo_step", spy)
+    agents[0].trpo_update()
+    assert seen == [flag]
+    assert agents[0].stats["trpo/kl"] <= cfg.update.max_kl
