@@ -5,7 +5,10 @@
 # TRPO) and one of MATRPO with the defaults; then the paper-faithful MATRPO (the first ADMM
 # step) as a second row. Table I's delta/N, K and beta come from matrpo-experiment's defaults.
 # After each setting's baselines, centralized TRPO with the joint bound N * delta/N
-# (0.009, 0.018, 0.008, 0.012): the sum of MATRPO's per-agent bounds.
+# (0.009, 0.018, 0.008, 0.012): the sum of MATRPO's per-agent bounds. Then centralized TRPO
+# whose line search first tries the quadratic estimate of the KL boundary, as MATRPO's final
+# line search does (update.trpo_kl_estimate; the plain halving reaches 0.3-0.55 of delta):
+# treasure N = 8's right after its joint bound, the other settings' after N = 12's baselines.
 # Each sweep resumes where a session stopped it (matrpo-experiment --resume): rerun this file.
 # Stop it with SIGTERM or SIGINT to its process group (kill -TERM -PGID): every run keeps its
 # last finished iteration.
@@ -47,6 +50,8 @@ baselines() { sweep "$1/baselines" --methods centralized independent $2; }
 # against its default delta = delta/N (results/README.md): joint_bound SETTING ARGS KL
 joint_bound() { sweep "$1/centralized_joint" --methods centralized $2 --max-kl "$3"; }
 matrpo() { sweep "$1/matrpo" --methods matrpo $2; }
+# centralized TRPO with the line search of MATRPO's final step: estimate SETTING ARGS
+estimate() { sweep "$1/centralized_estimate" --methods centralized $2 --set update.trpo_kl_estimate=true; }
 paper_rows() {
     sweep nav3/matrpo_paper --methods matrpo $NAV3 $PAPER
     sweep nav6/matrpo_paper --methods matrpo $NAV6 $PAPER
@@ -56,9 +61,11 @@ paper_rows() {
 if [ "$LANES" = 1 ]; then
     baselines nav3 "$NAV3"; joint_bound nav3 "$NAV3" 0.009; matrpo nav3 "$NAV3"
     baselines nav6 "$NAV6"; joint_bound nav6 "$NAV6" 0.018; matrpo nav6 "$NAV6"
-    baselines treasure8 "$TR8"; joint_bound treasure8 "$TR8" 0.008; matrpo treasure8 "$TR8"
+    baselines treasure8 "$TR8"; joint_bound treasure8 "$TR8" 0.008; estimate treasure8 "$TR8"
+    matrpo treasure8 "$TR8"
     baselines treasure12 "$TR12"; joint_bound treasure12 "$TR12" 0.012
     matrpo treasure12 "$TR12"
+    estimate nav3 "$NAV3"; estimate nav6 "$NAV6"; estimate treasure12 "$TR12"
     paper_rows
 else
     lanes=()
@@ -66,7 +73,9 @@ else
         (baselines nav3 "$NAV3"; joint_bound nav3 "$NAV3" 0.009
          baselines nav6 "$NAV6"; joint_bound nav6 "$NAV6" 0.018
          baselines treasure8 "$TR8"; joint_bound treasure8 "$TR8" 0.008
+         estimate treasure8 "$TR8"
          baselines treasure12 "$TR12"; joint_bound treasure12 "$TR12" 0.012
+         estimate nav3 "$NAV3"; estimate nav6 "$NAV6"; estimate treasure12 "$TR12"
          paper_rows) & lanes+=($!)
     fi
     if [ "$ONLY" != baselines ]; then
