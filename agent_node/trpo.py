@@ -30,7 +30,7 @@ def next_fraction(
     quadratic estimate KL_ESTIMATE_MARGIN·sqrt(max_kl/candidate_kl) (the KL grows as α² near
     θ_old); otherwise, and after that, the fraction shrinks by `shrink` (Schulman et al.)."""
     if kl_estimate and fraction == 1.0 and candidate_kl > max_kl:
-        return KL_ESTIMATE_MARGIN * fraction * math.sqrt(max_kl / candidate_kl)
+        return KL_ESTIMATE_MARGIN * math.sqrt(max_kl / candidate_kl)
     return fraction * shrink
 
 

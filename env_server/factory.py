@@ -28,7 +28,7 @@ def make_raw_env(task: str, **kwargs: Any) -> SimpleEnv:
     envs = {Task.NAVIGATION: NavigationEnv, Task.TREASURE: TreasureEnv}
     if task not in envs:
         raise ValueError(f"task must be one of {[str(t) for t in TASKS]}, got {task!r}")
-    env = envs[Task(task)]
+    env = envs[task]
     unknown = set(kwargs) - set(inspect.signature(env).parameters)
     if unknown:
         raise TypeError(f"unknown {task} arguments: {sorted(unknown)}")

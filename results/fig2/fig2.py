@@ -15,12 +15,12 @@ share of the random → centralized gap (none where the centralized row does not
 random: there is no gap to close), whether the MATRPO and independent intervals are
 separated, and MATRPO − centralized with its 95% Welch interval and whether it is above,
 within or below it (the paper's claim: MATRPO is about as good as centralized TRPO), against
-every centralized row (a sweep of centralized
-TRPO with another trust region is one). A run's label is its method, with its sweep's folder
-name when that is not `matrpo` or `baselines` (e.g. a paper-faithful MATRPO row). Below, every
-run: seeds, iterations, final return, wall time and the machine (per span of iterations where
-sessions on different machines trained it; iterations trained before runs recorded their
-sessions show the machine the sweep was created on).
+every centralized row (a sweep of centralized TRPO with another trust region is one). A run's
+label is its method, with its sweep's folder name when that is not `matrpo` or `baselines`
+(e.g. a paper-faithful MATRPO row). Below, every run: seeds, iterations, final return, wall
+time and the machine (per span of iterations where sessions on different machines trained it;
+iterations trained before runs recorded their sessions show the machine the sweep was created
+on).
 """
 
 from __future__ import annotations
@@ -173,15 +173,15 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
         gap = gap_share(mean, rnd, cen) if lab not in ("random", "centralized") else math.nan
         share = "–" if math.isnan(gap) else f"{gap:.0%}"
         lines.append(f"| {lab} | {n} / {total} | {fmt(mean)} ± {fmt(half)} | {share} |")
-    below = "no gap shares to {} ({}): it does not end above the random policy ({})."
+    below = "No gap shares to {} ({}): it does not end above the random policy ({})."
     if cen <= rnd:
-        lines += ["", below.format("centralized", fmt(cen), fmt(rnd)).capitalize()]
+        lines += ["", below.format("centralized", fmt(cen), fmt(rnd))]
     for other in (lab for lab in finals if lab.startswith("centralized [")):
         ref = finals[other][0]  # another trust region: the same gap shares against it
         if math.isnan(ref) or math.isnan(rnd):  # none of its runs (or random's) done yet
             continue
         if ref <= rnd:
-            lines += ["", below.format(other, fmt(ref), fmt(rnd)).capitalize()]
+            lines += ["", below.format(other, fmt(ref), fmt(rnd))]
             continue
         shares = [
             f"{lab} {gap_share(finals[lab][0], rnd, ref):.0%}"
