@@ -7,6 +7,7 @@ the equivalence tests, the demo's sanity check and fast experiments.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -19,6 +20,7 @@ from agent_node.learner import run_admm
 from agent_node.steps import (
     act_on,
     advantage_scales,
+    make_learner,
     make_learners,
     pooled_scale,
     record_step,
@@ -102,6 +104,48 @@ def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: i
         record_update_time(agent, scaling)
 
 
+def agent_critic_learners(cfg: RunConfig) -> list[Agent]:
+    """The learners of `update_with_agent_critics`: agent q's independent-TRPO learner for
+    every q (only their critics are trained), then the centralized learner of `cfg`, which
+    acts for the whole team (the rollout writes its actions last)."""
+    if cfg.mode is not Mode.CENTRALIZED:
+        raise ValueError("the agent-critics reference runs a centralized learner")
+    own = dataclasses.replace(cfg, mode=Mode.INDEPENDENT)
+    return [make_learner(own, q) for q in range(cfg.agents)] + make_learners(cfg)
+
+
+def update_with_agent_critics(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
+    """Diagnostic reference, NOT a method of the paper: centralized TRPO (one policy on every
+    observation, one trust region) stepping on Σ_q Â^q from N per-agent critics, each on agent
+    q's own observation and reward as MATRPO's and `update_with_team_advantage`'s are, instead
+    of on Â from its one critic on the concatenated observations and the team reward (which is
+    not fitted). `agents` as `agent_critic_learners` builds them; the sum is scaled by its own
+    std, as centralized TRPO scales its advantages."""
+    *critics, central = agents
+    if (
+        not central.role.is_central
+        or len(critics) != cfg.agents
+        or any(c.role is not Mode.INDEPENDENT for c in critics)
+    ):
+        raise ValueError("expected agent q's independent learner for every q, then the central one")
+    start = time.perf_counter()
+    central.prepare()  # its batch: observations, actions (its own critic's advantages unused)
+    for critic in critics:
+        critic.prepare()
+    team = sum(c.batch_advantages() for c in critics)  # each centred: so is the sum
+    central.replace_advantages(team)
+    (scale,) = advantage_scales(cfg, [float((team * team).sum())], cfg.samples)
+    central.set_scale(scale)
+    scaling = time.perf_counter() - start
+    for critic in critics:
+        with timed(critic, "time/critic_s"):
+            critic.fit_critic()
+    with timed(central, "time/policy_step_s"):
+        central.trpo_update()
+    central.stats["time/critic_s"] = sum(c.stats["time/critic_s"] for c in critics)
+    record_update_time(central, scaling)
+
+
 @dataclass
 class IterationResult:
     """What the env server would log for one iteration, plus each learner's metrics."""
@@ -115,10 +159,14 @@ class IterationResult:
 
 
 def rollout(cfg: RunConfig, env: BatchedEnv, agents: list[Agent], iteration: int) -> np.ndarray:
-    """B episodes × T steps in lockstep; returns the (B, N) per-agent reward sums."""
+    """B episodes × T steps in lockstep; returns the (B, N) per-agent reward sums.
+
+    Each learner acts for the agents it views, in list order: where two act for one agent
+    (`agent_critic_learners`), the later one's actions are taken, and every learner records
+    the actions taken."""
     obs = env.reset(seed=cfg.reset_seed(iteration))
     totals = np.zeros((cfg.episodes, env.n_agents))
-    views = [cfg.mode.views(a.q, cfg.agents) for a in agents]
+    views = [a.role.views(a.q, cfg.agents) for a in agents]
     ended: np.ndarray | None = None  # step 0: every episode was just reset
     for _ in range(cfg.steps):
         acts = [act_on(a, [obs[v] for v in vs], ended) for a, vs in zip(agents, views, strict=True)]

@@ -159,17 +159,12 @@ def run_one(
 
     from agent_node import inprocess
     from agent_node.agent import load_checkpoint
-    from agent_node.steps import make_learners
 
     if cfg.mode != Method(method).mode:
         raise ValueError(f"method {method!r} does not run with mode {cfg.mode!r}")
-    update = (
-        inprocess.update_with_team_advantage
-        if method == Method.TEAM_ADVANTAGE
-        else inprocess.update_agents
-    )
+    make, update = Method(method).training()
     torch.set_num_threads(cfg.torch_threads)
-    agents = make_learners(cfg)
+    agents = make(cfg)
     if run_dir is None:
         rows: list[dict] = []
 
@@ -467,8 +462,9 @@ def build_parser(only_given: bool = False) -> argparse.ArgumentParser:
         nargs="+",
         choices=[str(m) for m in TRAINED],
         default=list(MODES),
-        help="methods to train (default: the three of the paper; team_advantage is a "
-        "diagnostic reference that pools the agents' advantages)",
+        help="methods to train (default: the three of the paper; team_advantage and "
+        "agent_critics are diagnostic references that pool the agents' advantages, stepped on "
+        "by independent agents and by the centralized learner)",
     )
     add("--task", choices=[str(t) for t in TASKS], default=Task.NAVIGATION, help="which task")
     add(

@@ -37,13 +37,17 @@ FORMAT = 1
 
 
 def export_final_policies(run: RunDir, path: Path) -> None:
-    """Write the policies of the finished run `run` (its learners' newest checkpoints, which
-    must all be at the run's last iteration) to `path`, atomically. SweepError if they are not
-    there or not at the end."""
+    """Write the policies of the finished run `run` (its acting learners' newest checkpoints,
+    which must all be at the run's last iteration) to `path`, atomically. SweepError if they
+    are not there or not at the end.
+
+    The acting learners are its config's (`RunConfig.learner_names`): a diagnostic's learners
+    that only fit critics (`agent_critics`) are left out, so its file is a centralized run's."""
+    acting = [run.path / name for name in run.cfg.learner_names()]
     if not run.learners:
         raise SweepError(f"{run.path.name}: the {run.method} policy has no parameters to keep")
     policies: list[dict[str, torch.Tensor]] = []
-    for learner in run.learners:
+    for learner in acting:
         checkpoint = learner / LATEST
         try:
             state = load_checkpoint(checkpoint)
@@ -62,7 +66,7 @@ def export_final_policies(run: RunDir, path: Path) -> None:
         "method": run.method,
         "iteration": run.cfg.iterations,
         "config": json.loads(json.dumps(run.cfg.to_dict())),  # plain data, as config.json
-        "learners": [learner.name for learner in run.learners],
+        "learners": [learner.name for learner in acting],
         "policies": policies,
     }
     path.parent.mkdir(parents=True, exist_ok=True)

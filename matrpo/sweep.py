@@ -40,7 +40,7 @@ import os
 import re
 import statistics
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -82,6 +82,10 @@ class Method(StrEnum):
     TEAM_ADVANTAGE = "team_advantage"
     """a diagnostic reference, not decentralized: independent-TRPO agents that all step on
     Σ_q Â^q, what MATRPO's consensus converges to (`inprocess.update_with_team_advantage`)."""
+    AGENT_CRITICS = "agent_critics"
+    """a diagnostic reference: centralized TRPO (one policy on every observation) stepping on
+    Σ_q Â^q from N per-agent critics, each on agent q's own observation and reward, instead
+    of on its one critic's team advantage (`inprocess.update_with_agent_critics`)."""
     RANDOM = "random"
     """the uniform-random policy: no learners, the reference line."""
 
@@ -90,7 +94,35 @@ class Method(StrEnum):
         """The RunConfig mode its learners run; None for the random policy."""
         if self is Method.RANDOM:
             return None
-        return Mode.INDEPENDENT if self is Method.TEAM_ADVANTAGE else Mode(self.value)
+        if self is Method.TEAM_ADVANTAGE:
+            return Mode.INDEPENDENT
+        if self is Method.AGENT_CRITICS:
+            return Mode.CENTRALIZED
+        return Mode(self.value)
+
+    def learner_names(self, cfg: RunConfig) -> list[str]:
+        """The learners of a run (their run-dir folders and policies, in the order of
+        `training`'s list): the config's, the per-agent critics' before the centralized
+        learner's for `agent_critics`, none for the random policy."""
+        if self is Method.RANDOM:
+            return []
+        if self is Method.AGENT_CRITICS:
+            return [*Mode.INDEPENDENT.learner_names(cfg.agents), *cfg.learner_names()]
+        return cfg.learner_names()
+
+    def training(self) -> tuple[Callable[[RunConfig], list[Any]], Callable[..., None]]:
+        """(build the learners from a config, one iteration's update): what
+        `agent_node.inprocess.train_inprocess` runs for this method."""
+        from agent_node import inprocess  # torch: not for --status
+        from agent_node.steps import make_learners
+
+        if self is Method.RANDOM:
+            raise ValueError("the random policy has no learners to train")
+        if self is Method.TEAM_ADVANTAGE:
+            return make_learners, inprocess.update_with_team_advantage
+        if self is Method.AGENT_CRITICS:
+            return inprocess.agent_critic_learners, inprocess.update_with_agent_critics
+        return make_learners, inprocess.update_agents
 
 
 TRAINED = tuple(m for m in Method if m is not Method.RANDOM)
@@ -255,7 +287,7 @@ class RunDir:
 
     def __init__(self, path: Path, cfg: RunConfig, method: str) -> None:
         self.path, self.cfg, self.method = Path(path), cfg, method
-        names = [] if method == Method.RANDOM else cfg.learner_names()
+        names = Method(method).learner_names(cfg)
         self.learners = [self.path / name for name in names]
         self.rows_path = self.path / ROWS
         self.sessions_path = self.path / SESSIONS

@@ -198,6 +198,80 @@ def test_team_advantage_method_is_labelled_and_runs_independent_agents(tmp_path)
     assert {r["method"] for r in rows} == {"team_advantage", "random"} and len(rows) == 4
 
 
+def test_agent_critics_reference_steps_the_central_policy_on_the_sum_of_agent_advantages():
+    """The centralized learner acts for the team and steps on Σ_q Â^q from agent q's own
+    critic (own observation, own reward)."""
+    from agent_node import inprocess
+    from agent_node.advantages import common_scale
+    from env_server import BatchedEnv
+
+    cfg = RunConfig(mode="centralized", iterations=1, episodes=3, steps=10)
+    cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, hidden=(8,)))
+
+    def rolled_out(make=inprocess.agent_critic_learners):
+        env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
+        agents = make(cfg)
+        inprocess.rollout(cfg, env, agents, 0)
+        return agents
+
+    ref = rolled_out()
+    assert [a.role for a in ref] == ["independent"] * cfg.agents + ["centralized"]
+    # every learner recorded the central learner's actions: the same as a centralized run's
+    (plain,) = rolled_out(make_learners)
+    assert torch.equal(
+        torch.from_numpy(np.stack(plain.rollout.actions)),
+        torch.from_numpy(np.stack(ref[-1].rollout.actions)),
+    )
+    for critic in ref[:-1]:
+        assert np.array_equal(np.stack(critic.rollout.actions), np.stack(plain.rollout.actions))
+    inprocess.update_with_agent_critics(cfg, ref, 0)
+    # by hand: each agent's own GAE, summed, scaled by the sum's own std; every critic fitted
+    hand = rolled_out()
+    *critics, central = hand
+    central.prepare()
+    for c in critics:
+        c.prepare()
+    team = torch.stack([c.batch_advantages() for c in critics]).sum(0)
+    central.replace_advantages(team / common_scale(float((team * team).sum()), cfg.samples))
+    for c in critics:
+        c.fit_critic()
+    central.trpo_update()
+    assert torch.equal(ref[-1].theta, central.theta)
+    for r, h in zip(ref, hand, strict=True):  # the agents' critics fitted, the central one not
+        for x, y in zip(r.critic.parameters(), h.critic.parameters(), strict=True):
+            assert torch.equal(x, y)
+    assert all(
+        torch.equal(x, y)
+        for x, y in zip(ref[-1].critic.parameters(), plain.critic.parameters(), strict=True)
+    )
+    inprocess.update_agents(cfg, [plain], 0)  # centralized TRPO on its own critic's advantages
+    assert not torch.allclose(plain.theta, central.theta)  # the agents' critics changed the step
+    with pytest.raises(ValueError):
+        inprocess.agent_critic_learners(dataclasses.replace(cfg, mode="independent"))
+    with pytest.raises(ValueError):
+        inprocess.update_with_agent_critics(cfg, ref[1:], 0)
+
+
+def test_agent_critics_method_runs_a_centralized_learner_and_keeps_its_policy(tmp_path):
+    from matrpo.policies import load_final_policies
+
+    args = parse_args([*ARGS[:1], "agent_critics", *ARGS[3:], "--out", str(tmp_path)])
+    assert [(m, c.mode) for m, c in configs(args)] == [("agent_critics", "centralized")] * 2
+    one_seed = [*ARGS[:1], "agent_critics", "--seeds", "0", *ARGS[6:]]
+    assert main([*one_seed, "--out", str(tmp_path)]) == 0
+    rows = list(csv.DictReader((tmp_path / "returns.csv").open()))
+    assert {r["method"] for r in rows} == {"agent_critics", "random"} and len(rows) == 4
+    # the policy that acts is kept: a centralized one (the agents' critic-only learners not)
+    cfg, method, learners = load_final_policies(tmp_path / "policies" / "agent_critics_seed0.pt")
+    assert method == "agent_critics" and [a.role for a in learners] == ["centralized"]
+    from agent_node.agent import load_checkpoint
+
+    last = load_checkpoint(tmp_path / "runs" / "agent_critics_seed0" / "central" / "checkpoint.pt")
+    kept = learners[0].policy.state_dict()
+    assert kept.keys() == last["policy"].keys()
+    assert all(torch.equal(kept[k], last["policy"][k]) for k in kept)
+
+
 def test_random_rows_equal_the_committed_paper_budget_rows():
     """The random policy's rows are what the committed sweeps hold (navigation N = 3, B = 100,
     T = 100, seed 0): a change of its action stream would show here."""
@@ -272,6 +346,7 @@ def test_each_method_names_the_mode_its_learners_run():
         Method.INDEPENDENT: Mode.INDEPENDENT,
         Method.CENTRALIZED: Mode.CENTRALIZED,
         Method.TEAM_ADVANTAGE: Mode.INDEPENDENT,
+        Method.AGENT_CRITICS: Mode.CENTRALIZED,
         Method.RANDOM: None,
     }
     assert Method.RANDOM not in TRAINED and set(TRAINED) | {Method.RANDOM} == set(Method)

@@ -72,8 +72,9 @@ def without_wall(rows) -> list[dict]:
     return [{k: v for k, v in r.items() if k not in TIMINGS} for r in rows]
 
 
-def final_states(run_dir: Path, cfg: RunConfig) -> list[dict]:
-    return [load_checkpoint(run_dir / n / "checkpoint.pt") for n in cfg.learner_names()]
+def final_states(run_dir: Path, cfg: RunConfig, method: str = "matrpo") -> list[dict]:
+    names = sweep.Method(method).learner_names(cfg)
+    return [load_checkpoint(run_dir / n / "checkpoint.pt") for n in names]
 
 
 @pytest.mark.parametrize(
@@ -82,6 +83,7 @@ def final_states(run_dir: Path, cfg: RunConfig) -> list[dict]:
         ("matrpo", "matrpo", "vector"),
         ("centralized", "centralized", "mpe2"),
         ("team_advantage", "independent", "vector"),
+        ("agent_critics", "centralized", "vector"),
     ],
 )
 def test_a_run_stopped_after_two_iterations_and_resumed_equals_an_uninterrupted_one(
@@ -93,7 +95,8 @@ def test_a_run_stopped_after_two_iterations_and_resumed_equals_an_uninterrupted_
         run_one(method, cfg, tmp_path / "cut", on_row=stop_after(2))
     cut = sweep.RunDir(tmp_path / "cut", cfg, method)
     assert len(cut.rows()) == 2 and cut.resume_point() == 2
-    at_two = final_states(cut.path, cfg)
+    at_two = final_states(cut.path, cfg, method)
+    assert len(at_two) == len(sweep.Method(method).learner_names(cfg))
     assert [s["iteration"] for s in at_two] == [2] * len(at_two)
     resumed = run_one(method, cfg, tmp_path / "cut")
     assert len(resumed) == cfg.iterations
@@ -102,12 +105,14 @@ def test_a_run_stopped_after_two_iterations_and_resumed_equals_an_uninterrupted_
     walls = [r["wall_s"] for r in resumed]
     assert walls == sorted(walls)  # the resumed session's time continues the first one's
     for a, b in zip(
-        final_states(tmp_path / "whole", cfg), final_states(cut.path, cfg), strict=True
+        final_states(tmp_path / "whole", cfg, method),
+        final_states(cut.path, cfg, method),
+        strict=True,
     ):
         assert a["iteration"] == cfg.iterations
         assert same_state(a, b)
     # the comparison can see a difference: the state at the stop is not the final one
-    assert not same_state(at_two, final_states(cut.path, cfg))
+    assert not same_state(at_two, final_states(cut.path, cfg, method))
 
 
 def test_a_run_killed_between_its_learners_checkpoints_resumes_from_the_last_common_one(tmp_path):
