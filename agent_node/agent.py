@@ -278,10 +278,6 @@ class Agent:
         """(M,) this iteration's centred, scaled advantages (a copy)."""
         return self._batch["adv"].clone()
 
-    def batch_targets(self) -> Tensor:
-        """(M,) this iteration's critic targets, the GAE λ-returns Â + V(o) (a copy)."""
-        return self._batch["targets"].clone()
-
     def replace_advantages(self, adv: Tensor) -> None:
         """Step on other advantages (M,), e.g. the team-advantage diagnostic reference."""
         if adv.shape != self._batch["adv"].shape:

@@ -10,9 +10,10 @@ iterations of the Fig. 2 budget (10k steps); after each rollout every critic is 
 training (`Agent.fit_critic`, after the advantages are computed). Each iteration's
 advantages are those a policy step would use: Â from the one critic, Σ_q Â^q from the
 per-agent ones, both centred and unscaled estimates of the same team advantage, so the
-better baseline gives the smaller variance. Reported: the mean over the last `LAST`
-iterations of Var(Â) and of 1 − Var(Â)/Var(λ-return) (the explained variance of the team's
-λ-return), mean ± 95% Student-t over seeds.
+better baseline gives the smaller variance. Reported: Var(Â) averaged over the last `LAST`
+iterations, mean ± 95% Student-t over seeds, and the ratio of the two per seed. (The
+explained variance of each design's λ-return targets would not compare them: the targets
+contain the design's own V.)
 """
 
 from __future__ import annotations
@@ -40,8 +41,8 @@ SEEDS = [0, 1, 2, 3, 4]
 
 
 def probe(seed: int) -> dict[str, float]:
-    """Var(Â) and explained variance of both critic designs, averaged over the last LAST
-    iterations, for seed `seed`'s initial centralized policy."""
+    """Var(Â) of both critic designs, averaged over the last LAST iterations, for seed
+    `seed`'s initial centralized policy."""
     args = parse_args(
         ["--methods", "centralized", "--task", "treasure", "--hunters", "6", "--banks", "2"]
         + ["--seeds", str(seed), "--iterations", str(ITERATIONS), "--episodes", "100"]
@@ -53,7 +54,7 @@ def probe(seed: int) -> dict[str, float]:
     env = open_env(cfg)
     agents = agent_critic_learners(cfg)
     *critics, central = agents
-    out: dict[str, list[float]] = {k: [] for k in ("var_joint", "var_sum", "ev_joint", "ev_sum")}
+    out: dict[str, list[float]] = {"var_joint": [], "var_sum": []}
     try:
         for k in range(ITERATIONS):
             rollout(cfg, env, agents, k)
@@ -62,13 +63,9 @@ def probe(seed: int) -> dict[str, float]:
                 c.prepare()
             joint = central.batch_advantages()
             team = sum(c.batch_advantages() for c in critics)
-            joint_target = central.batch_targets()
-            team_target = sum(c.batch_targets() for c in critics)
             if k >= ITERATIONS - LAST:
                 out["var_joint"].append(float(joint.var()))
                 out["var_sum"].append(float(team.var()))
-                out["ev_joint"].append(1 - float(joint.var() / joint_target.var()))
-                out["ev_sum"].append(1 - float(team.var() / team_target.var()))
             for a in agents:
                 a.fit_critic()
                 a.end_iteration()
@@ -84,15 +81,11 @@ def main() -> None:
         f"{ITERATIONS - LAST}-{ITERATIONS - 1} of {ITERATIONS} (critics fitted after each)"
     )
     print()
-    print("| critic | Var(Â) of the team advantage | explained variance of the team λ-return |")
-    print("|---|---|---|")
-    for name, v, e in (
-        ("one, on all observations", "var_joint", "ev_joint"),
-        ("sum of 8 per-agent", "var_sum", "ev_sum"),
-    ):
-        mv, hv, _ = fig2.interval([p[v] for p in per_seed])
-        me, he, _ = fig2.interval([p[e] for p in per_seed])
-        print(f"| {name} | {mv:.3f} ± {hv:.3f} | {me:.3f} ± {he:.3f} |")
+    print("| critic | Var(Â) of the team advantage |")
+    print("|---|---|")
+    for name, key in (("one, on all observations", "var_joint"), ("sum of 8 per-agent", "var_sum")):
+        mean, half, _ = fig2.interval([p[key] for p in per_seed])
+        print(f"| {name} | {mean:.1f} ± {half:.1f} |")
     ratio = [p["var_joint"] / p["var_sum"] for p in per_seed]
     mr, hr, _ = fig2.interval(ratio)
     print()

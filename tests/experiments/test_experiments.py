@@ -202,7 +202,7 @@ def test_agent_critics_reference_steps_the_central_policy_on_the_sum_of_agent_ad
     """The centralized learner acts for the team and steps on Σ_q Â^q from agent q's own
     critic (own observation, own reward)."""
     from agent_node import inprocess
-    from agent_node.advantages import common_scale, flatten_time_major
+    from agent_node.advantages import common_scale
     from env_server import BatchedEnv
 
     cfg = RunConfig(mode="centralized", iterations=1, episodes=3, steps=10)
@@ -231,11 +231,6 @@ def test_agent_critics_reference_steps_the_central_policy_on_the_sum_of_agent_ad
     central.prepare()
     for c in critics:
         c.prepare()
-        # the critic targets are the λ-returns Â + V(o) (what critic_probe.py reads)
-        with torch.no_grad():
-            values = c.critic(torch.from_numpy(np.stack(c.rollout.obs)))
-        raw = c.batch_targets() - flatten_time_major(values)
-        assert torch.allclose(raw - raw.mean(), c.batch_advantages(), atol=1e-5)
     team = torch.stack([c.batch_advantages() for c in critics]).sum(0)
     central.replace_advantages(team / common_scale(float((team * team).sum()), cfg.samples))
     for c in critics:
