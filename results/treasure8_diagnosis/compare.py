@@ -68,15 +68,20 @@ def main() -> None:
             finals[label].append(fig2.final_of(run))
     print(f"Treasure N = 8, iterations 0-{ITERATIONS - 1} (final: the last 10%)")
     print()
-    print("| row | seeds | final team return | row − MATRPO (Welch 95%) |")
-    print("|---|---|---|---|")
+    print("| row | seeds | final team return | row − MATRPO | row − centralized |")
+    print("|---|---|---|---|---|")
     for label, values in sorted(finals.items(), key=lambda kv: -sum(kv[1]) / len(kv[1])):
         mean, half, n = fig2.interval(values)
-        diff = "–"
-        if label != "matrpo" and finals.get("matrpo"):
-            d, h = fig2.welch_difference(values, finals["matrpo"])
-            diff = f"{fig2.fmt(d)} ± {fig2.fmt(h)}"
-        print(f"| {label} | {n} | {fig2.fmt(mean)} ± {fig2.fmt(half)} | {diff} |")
+        diffs = []
+        for ref in ("matrpo", "centralized"):
+            if label == ref or not finals.get(ref):
+                diffs.append("–")
+                continue
+            d, h = fig2.welch_difference(values, finals[ref])
+            diffs.append(f"{fig2.fmt(d)} ± {fig2.fmt(h)}")
+        print(f"| {label} | {n} | {fig2.fmt(mean)} ± {fig2.fmt(half)} | {' | '.join(diffs)} |")
+    print()
+    print("Differences: Welch 95% intervals.")
     fig, ax = plt.subplots(figsize=(8, 5))
     plot_methods(
         ax, rows, f"treasure collection N = 8, first {ITERATIONS} iterations", lambda r: r["label"]
