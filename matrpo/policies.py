@@ -5,14 +5,15 @@
 A run's folder (`runs/<name>/`: critics, optimiser and RNG states, 1–2 MB per run) is needed
 only to continue the run, so a finished run's folder stays on the machine that trained it;
 without it the run could be neither played nor analysed anywhere else. So when a run finishes
-the sweep writes its learners' final policy networks (80–170 KB per learner) to this file,
+the sweep writes its acting learners' final policy networks (80–170 KB per learner; the
+config's learners, so not the critic-only ones of `agent_critics`) to this file,
 which is committed with `returns.csv`: `matrpo-render` plays it and
 `results/fig2/behaviour.py` measures it on any machine. The file holds data only (read with
 ``torch.load(weights_only=True)``)::
 
     {"format": 1, "method": str, "iteration": int (iterations trained),
-     "config": the RunConfig as in config.json, "learners": [learner names, in id order],
-     "policies": [policy state_dict of each learner, in id order]}
+     "config": the RunConfig as in config.json, "learners": [acting learner names, in id
+     order], "policies": [policy state_dict of each acting learner, in id order]}
 """
 
 from __future__ import annotations

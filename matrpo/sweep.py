@@ -19,7 +19,8 @@ Layout::
                                   the machine and the code (the manifest keeps a finished
                                   run's, as its "sessions")
         agent_<q>/ or central/    checkpoint.pt (the newest) and checkpoints/iteration_<k>.pt
-                                  (the last two): policy, critic, optimiser, RNG state
+                                  (the last two): policy, critic, optimiser, RNG state (both
+                                  kinds for agent_critics: Method.learner_names)
         run.lock                  held (flock) by the worker process training the run
 
 After each iteration a run writes every learner's checkpoint (atomically), then appends its
@@ -101,9 +102,10 @@ class Method(StrEnum):
         return Mode(self.value)
 
     def learner_names(self, cfg: RunConfig) -> list[str]:
-        """The learners of a run (their run-dir folders and policies, in the order of
-        `training`'s list): the config's, the per-agent critics' before the centralized
-        learner's for `agent_critics`, none for the random policy."""
+        """The learners of a run (their run-dir folders, in the order of `training`'s list):
+        the config's, the per-agent critics' before the centralized learner's for
+        `agent_critics`, none for the random policy. The kept policy file holds the acting
+        ones, the config's (`matrpo.policies`)."""
         if self is Method.RANDOM:
             return []
         if self is Method.AGENT_CRITICS:
@@ -287,7 +289,10 @@ class RunDir:
 
     def __init__(self, path: Path, cfg: RunConfig, method: str) -> None:
         self.path, self.cfg, self.method = Path(path), cfg, method
-        names = Method(method).learner_names(cfg)
+        try:
+            names = Method(method).learner_names(cfg)
+        except ValueError as err:
+            raise SweepError(f"{self.path}: an unknown method {method!r}") from err
         self.learners = [self.path / name for name in names]
         self.rows_path = self.path / ROWS
         self.sessions_path = self.path / SESSIONS

@@ -3,7 +3,7 @@ same samples: centralized TRPO's one critic (the 8 agents' concatenated observat
 reward) against the sum of 8 per-agent critics (each on its agent's own observation and
 reward), as MATRPO, team_advantage and agent_critics use.
 
-    .venv/bin/python results/treasure8_diagnosis/critic_probe.py   # prints the table
+    .venv/bin/python results/treasure8_diagnosis/critic_probe.py   # critic_probe.txt
 
 Per seed (0-4) the centralized learner's initial policy acts, unchanged, for ITERATIONS
 iterations of the Fig. 2 budget (10k steps); after each rollout every critic is fitted as in

@@ -96,7 +96,8 @@ def test_a_run_stopped_after_two_iterations_and_resumed_equals_an_uninterrupted_
     cut = sweep.RunDir(tmp_path / "cut", cfg, method)
     assert len(cut.rows()) == 2 and cut.resume_point() == 2
     at_two = final_states(cut.path, cfg, method)
-    assert len(at_two) == len(sweep.Method(method).learner_names(cfg))
+    critics = [f"agent_{q}" for q in range(cfg.agents)] if method == "agent_critics" else []
+    assert [p.name for p in cut.learners] == critics + cfg.learner_names()
     assert [s["iteration"] for s in at_two] == [2] * len(at_two)
     resumed = run_one(method, cfg, tmp_path / "cut")
     assert len(resumed) == cfg.iterations
@@ -113,6 +114,12 @@ def test_a_run_stopped_after_two_iterations_and_resumed_equals_an_uninterrupted_
         assert same_state(a, b)
     # the comparison can see a difference: the state at the stop is not the final one
     assert not same_state(at_two, final_states(cut.path, cfg, method))
+
+
+def test_a_run_of_an_unknown_method_is_a_sweep_error(tmp_path):
+    """A manifest of another version naming a method this code lacks: --status reports it."""
+    with pytest.raises(sweep.SweepError, match="unknown method 'oracle'"):
+        sweep.RunDir(tmp_path / "oracle_seed0", tiny("matrpo"), "oracle")
 
 
 def test_a_run_killed_between_its_learners_checkpoints_resumes_from_the_last_common_one(tmp_path):
