@@ -13,7 +13,7 @@ torch thread each), and writes
                             (rewritten, atomically,
                             as each run finishes, so it can be committed at any time)
     <out>/commands.txt      each session's exact command line, the machine, the code (git
-                            commit) and its wall time
+                            commit) and its wall time (of each session that trains)
     <out>/learning_curves.png  mean and 95% confidence band per method (Student t over seeds)
     <out>/summary.txt       final returns per method and the gap MATRPO closes
     <out>/runs/<method>_seed<s>/  config.json, rows.jsonl (the rows so far) and each learner's
@@ -805,19 +805,25 @@ def run_sweep(
         else:
             for run in run_dirs:
                 run.check_config()
-            with (out / "commands.txt").open("a") as f:
-                f.write(f"resumed: {command}\nmachine: {session.machine}\ncode: {session.code}\n")
-        manifest["jobs"] = jobs
         for entry in entries:  # a run that failed before is trained again: pending, not failed
             if entry["status"] == RunStatus.FAILED:
                 entry["status"] = RunStatus.PENDING
                 entry.pop("error", None)
+        pending = [i for i, e in enumerate(entries) if e["status"] != RunStatus.DONE]
+        # a session records itself where it trains: a resume of a finished sweep (run.sh
+        # passes every finished setting again each session) leaves commands.txt as it was
+        recorded = new or bool(pending)
+        if not new and pending:
+            with (out / "commands.txt").open("a") as f:
+                f.write(f"resumed: {command}\nmachine: {session.machine}\ncode: {session.code}\n")
+        elif not pending:
+            log.info("%s: every run is done; nothing to train", out)
+        manifest["jobs"] = jobs
         sweep.save_manifest(out, manifest)
         write_returns(out, sweep_rows(out, manifest))
         for entry, run in zip(entries, run_dirs, strict=True):
             if entry["status"] == RunStatus.DONE:  # runs finished before the sweep kept policies
                 keep_final_policies(out, run)
-        pending = [i for i, e in enumerate(entries) if e["status"] != RunStatus.DONE]
         start, code = time.perf_counter(), ExitCode.OK
         restore = (
             on_stop_signals(exit_on_stop_signal)
@@ -838,9 +844,10 @@ def run_sweep(
             for signum, handler in restore.items():
                 signal.signal(signum, handler)
             wall = time.perf_counter() - start
-            with (out / "commands.txt").open("a") as f:
-                stopped = "" if code == ExitCode.OK else f" (exit code {int(code)})"
-                f.write(f"wall time: {wall:.0f} s{stopped}\n")
+            if recorded:
+                with (out / "commands.txt").open("a") as f:
+                    stopped = "" if code == ExitCode.OK else f" (exit code {int(code)})"
+                    f.write(f"wall time: {wall:.0f} s{stopped}\n")
         if all(e["status"] == RunStatus.DONE for e in entries):
             finish(out, manifest)
     return code

@@ -9,6 +9,7 @@ Layout::
                                   (rewritten atomically each time a run finishes)
     <out>/policies/<name>.pt      a finished run's final policies (`matrpo.policies`)
     <out>/commands.txt            each session's command, the machine, the session's wall time
+                                  (a session that finds every run done adds nothing)
     <out>/summary.txt, learning_curves.png   once every run is done
     <out>/runs/sweep.lock         held (flock) by the matrpo-experiment process running the sweep
     <out>/runs/<method>_seed<s>/  one run, the layout of a matrpo-run directory (matrpo-render

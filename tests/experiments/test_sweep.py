@@ -328,6 +328,11 @@ def test_a_killed_sweep_resumes_to_the_results_of_an_uninterrupted_one(tmp_path,
     assert (out / "summary.txt").exists() and (out / "learning_curves.png").exists()
     after = status_of(out, capsys)
     assert "iterations left: 0" in after and "(3 done)" in after
+    # a resume of the finished sweep trains nothing and records no session
+    record, returns = (out / "commands.txt").read_text(), (out / "returns.csv").read_text()
+    assert main(["--resume", str(out), "--jobs", "2"]) == 0
+    assert (out / "commands.txt").read_text() == record
+    assert (out / "returns.csv").read_text() == returns
     # matrpo-render plays a run of the sweep
     cfg, team = load_team(out / "runs" / "matrpo_seed0")
     assert cfg == cfgs[1] and team[0].iteration == 20
