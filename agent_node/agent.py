@@ -40,7 +40,7 @@ from agent_node.policy import (
     sample_actions,
     set_flat_params,
 )
-from agent_node.trpo import trpo_step
+from agent_node.trpo import TRPOStep, TrustRegionProblem, trpo_step
 from run_contract.hyperparameters import CriticConfig, NetworkConfig, UpdateConfig
 from run_contract.options import HistoryKind
 from run_contract.roles import Mode
@@ -55,6 +55,23 @@ N_ACTIONS = 5
 def derive_seed(*parts: int) -> int:
     """A 63-bit seed from integers (run seed, agent id, purpose...), stable across processes."""
     return int(np.random.SeedSequence(list(parts)).generate_state(2, np.uint64)[0] >> np.uint64(1))
+
+
+def solve_trust_region(problem: TrustRegionProblem, cfg: UpdateConfig) -> TRPOStep:
+    """`trpo_step` on `problem` with the bound, CG budget and line search of `cfg`."""
+    return trpo_step(
+        theta_old=problem.theta,
+        grad=problem.grad,
+        fvp=problem.fvp,
+        surrogate=problem.surrogate,
+        kl=problem.kl,
+        max_kl=cfg.max_kl,
+        cg_iters=cfg.cg_iters,
+        cg_tol=cfg.cg_tol,
+        shrink=cfg.line_search_shrink,
+        max_backtracks=cfg.line_search_backtracks,
+        kl_estimate=cfg.trpo_kl_estimate,
+    )
 
 
 SEED_INIT, SEED_ACT, SEED_CRITIC = 1, 2, 3
@@ -348,8 +365,9 @@ class Agent:
         self.theta = learner.theta.clone()
         set_flat_params(self.policy, self.theta)
 
-    def trpo_update(self) -> None:
-        """Plain TRPO on this learner's own heads (independent and centralized roles)."""
+    def trust_region_problem(self) -> TrustRegionProblem:
+        """This learner's TRPO problem on its batch at θ (independent and centralized roles):
+        its own heads, its advantages."""
         cfg, b = self.update_cfg, self._batch
         obs, actions, adv = b["obs"], b["actions"], b["adv"]
         logp_old, jt = make_weighted_jacobian_transpose(
@@ -367,28 +385,25 @@ class Agent:
         with torch.no_grad():
             params_old = head_params(self.policy, self.theta, obs)
 
-        def surrogate(theta: Tensor) -> float:
-            lr = log_ratios(self.policy, theta, obs, actions, logp_old).sum(0)
-            return float((lr.exp() * adv).mean())
+        def log_ratio(theta: Tensor) -> Tensor:
+            return log_ratios(self.policy, theta, obs, actions, logp_old).sum(0)
 
         def kl(theta: Tensor) -> float:
             with torch.no_grad():
                 return float(mean_kl(self.policy, theta, obs, params_old))
 
-        step = trpo_step(
-            theta_old=self.theta,
-            grad=grad,
-            fvp=fvp,
-            surrogate=surrogate,
-            kl=kl,
-            max_kl=cfg.max_kl,
-            cg_iters=cfg.cg_iters,
-            cg_tol=cfg.cg_tol,
-            shrink=cfg.line_search_shrink,
-            max_backtracks=cfg.line_search_backtracks,
-            kl_estimate=cfg.trpo_kl_estimate,
-        )
-        self.stats["trpo/kl"] = step.kl
+        return TrustRegionProblem(self.theta, grad, fvp, log_ratio, adv, kl)
+
+    def trpo_update(self) -> None:
+        """Plain TRPO on this learner's own heads (independent and centralized roles)."""
+        problem = self.trust_region_problem()
+        self.accept_step(solve_trust_region(problem, self.update_cfg))
+
+    def accept_step(self, step: TRPOStep, kl: float | None = None) -> None:
+        """Take a TRPO step's θ (of this learner's parameters) and record its metrics;
+        `kl`: this policy's own KL, when the step was taken jointly with other policies
+        (`inprocess.update_with_one_region`; else the step's)."""
+        self.stats["trpo/kl"] = step.kl if kl is None else kl
         self.stats["trpo/improvement"] = step.improvement
         self.stats["trpo/step_fraction"] = step.fraction
         self.stats["cg/residual"] = step.cg_residual

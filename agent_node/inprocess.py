@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent_node.agent import Agent, timed
+from agent_node.agent import Agent, solve_trust_region, timed
 from agent_node.learner import run_admm
 from agent_node.steps import (
     act_on,
@@ -25,6 +25,7 @@ from agent_node.steps import (
     pooled_scale,
     record_step,
 )
+from agent_node.trpo import joint_problem
 from env_server import BatchedEnv, open_env
 from run_contract.config import RunConfig
 from run_contract.roles import Mode
@@ -101,6 +102,43 @@ def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: i
             agent.fit_critic()
         with timed(agent, "time/policy_step_s"):
             agent.trpo_update()
+        record_update_time(agent, scaling)
+
+
+def update_with_one_region(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
+    """Diagnostic reference, NOT a decentralized method: the N independent-TRPO agents'
+    policies (each on its own observation) stepped as one product policy under one trust
+    region, on the team advantage Σ_q Â^q of `update_with_team_advantage`.
+
+    One `trpo_step` on `trpo.joint_problem` of the agents' problems: Σ_q KL_q ≤ δ (the one
+    bound of centralized TRPO, `update.max_kl`), one step size and one line search on the
+    product's surrogate, where team_advantage bounds each KL_q by δ. Against agent_critics
+    (one network on the concatenated observations under the same bound and advantages) it
+    isolates the network's input; against team_advantage, the one trust region. Each agent
+    records its own KL_q as `trpo/kl`. `cfg.mode` must be 'independent'. Used by
+    `matrpo-experiment --methods one_region` only.
+    """
+    if cfg.mode is not Mode.INDEPENDENT:
+        raise ValueError("the one-region reference runs independent-TRPO agents")
+    start = time.perf_counter()
+    scale = pooled_scale([a.prepare() for a in agents], cfg.samples)
+    for agent in agents:
+        agent.set_scale(scale)
+    team = sum(a.batch_advantages() for a in agents)
+    scaling = (time.perf_counter() - start) / len(agents)
+    for agent in agents:
+        agent.replace_advantages(team)
+        with timed(agent, "time/critic_s"):
+            agent.fit_critic()
+    start = time.perf_counter()
+    problems = [a.trust_region_problem() for a in agents]
+    step = solve_trust_region(joint_problem(problems), cfg.update)
+    elapsed = time.perf_counter() - start
+    sizes = [p.theta.numel() for p in problems]
+    for agent, problem, theta in zip(agents, problems, step.theta.split(sizes), strict=True):
+        own = dataclasses.replace(step, theta=theta)
+        agent.accept_step(own, kl=problem.kl(theta) if step.fraction else 0.0)
+        agent.stats["time/policy_step_s"] = elapsed / len(agents)
         record_update_time(agent, scaling)
 
 

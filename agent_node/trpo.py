@@ -8,7 +8,7 @@ shared with MATRPO's final line search (`next_fraction`).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -32,6 +32,75 @@ def next_fraction(
     if kl_estimate and fraction == 1.0 and candidate_kl > max_kl:
         return KL_ESTIMATE_MARGIN * math.sqrt(max_kl / candidate_kl)
     return fraction * shrink
+
+
+@dataclass(frozen=True)
+class TrustRegionProblem:
+    """One policy's TRPO problem at θ_old (eq. 9 of the paper, for one learner): what
+    `trpo_step` needs, with the surrogate kept as its parts so that problems compose
+    (`joint_problem`)."""
+
+    theta: Tensor
+    """(D,) θ_old."""
+    grad: Tensor
+    """(D,) ∇surrogate at θ_old."""
+    fvp: Callable[[Tensor], Tensor]
+    """v ↦ Fv, (D,) → (D,) (damped)."""
+    log_ratio: Callable[[Tensor], Tensor]
+    """θ ↦ (M,) log π(a_m|o_m; θ) − log π_old(a_m|o_m), summed over the policy's heads."""
+    adv: Tensor
+    """(M,) the advantages the surrogate weighs the ratios by."""
+    kl: Callable[[Tensor], float]
+    """θ ↦ mean KL of π(·; θ) from π_old."""
+
+    def surrogate(self, theta: Tensor) -> float:
+        """(1/M) Σ_m exp(log_ratio(θ))_m · adv_m."""
+        return float((self.log_ratio(theta).exp() * self.adv).mean())
+
+
+def joint_problem(problems: Sequence[TrustRegionProblem]) -> TrustRegionProblem:
+    """The problems of independent policies π_q (disjoint parameters, the same samples and
+    advantages) as one problem of their product π = Π_q π_q: θ = (θ_1, …, θ_N).
+
+    The product's log-ratio is Σ_q log_ratio_q, its KL Σ_q KL_q (the KL of a product of
+    independent factors), its Fisher block diagonal, and its surrogate's gradient at θ_old
+    the stacked gradients (each factor's ratio is 1 there). One `trpo_step` on it bounds the
+    sum of the KLs by δ with one step size and one line search for all, where N separate
+    steps bound each KL by δ.
+
+    Args:
+        problems: N ≥ 1 problems whose `adv` are equal (M,); thetas (D_q,).
+    Returns:
+        the problem over (Σ_q D_q,).
+    """
+    if not problems:
+        raise ValueError("joint_problem needs at least one problem")
+    adv = problems[0].adv
+    if any(not torch.equal(p.adv, adv) for p in problems[1:]):
+        raise ValueError("the problems of a product policy weigh its ratios by one advantage")
+    sizes = [p.theta.numel() for p in problems]
+
+    def parts(x: Tensor) -> tuple[Tensor, ...]:
+        return torch.split(x, sizes)
+
+    def fvp(v: Tensor) -> Tensor:
+        return torch.cat([p.fvp(x) for p, x in zip(problems, parts(v), strict=True)])
+
+    def log_ratio(theta: Tensor) -> Tensor:
+        terms = [p.log_ratio(x) for p, x in zip(problems, parts(theta), strict=True)]
+        return torch.stack(terms).sum(0)
+
+    def kl(theta: Tensor) -> float:
+        return sum(p.kl(x) for p, x in zip(problems, parts(theta), strict=True))
+
+    return TrustRegionProblem(
+        theta=torch.cat([p.theta for p in problems]),
+        grad=torch.cat([p.grad for p in problems]),
+        fvp=fvp,
+        log_ratio=log_ratio,
+        adv=adv,
+        kl=kl,
+    )
 
 
 @dataclass(frozen=True)

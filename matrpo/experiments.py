@@ -462,9 +462,10 @@ def build_parser(only_given: bool = False) -> argparse.ArgumentParser:
         nargs="+",
         choices=[str(m) for m in TRAINED],
         default=list(MODES),
-        help="methods to train (default: the three of the paper; team_advantage and "
-        "agent_critics are diagnostic references that pool the agents' advantages, stepped on "
-        "by independent agents and by the centralized learner)",
+        help="methods to train (default: the three of the paper; team_advantage, one_region "
+        "and agent_critics are diagnostic references that pool the agents' advantages, "
+        "stepped on by independent agents with a trust region each, by them as one policy "
+        "under one trust region, and by the centralized learner)",
     )
     add("--task", choices=[str(t) for t in TASKS], default=Task.NAVIGATION, help="which task")
     add(

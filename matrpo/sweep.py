@@ -84,6 +84,10 @@ class Method(StrEnum):
     TEAM_ADVANTAGE = "team_advantage"
     """a diagnostic reference, not decentralized: independent-TRPO agents that all step on
     Σ_q Â^q, what MATRPO's consensus converges to (`inprocess.update_with_team_advantage`)."""
+    ONE_REGION = "one_region"
+    """a diagnostic reference, not decentralized: the agents' own-observation policies
+    stepped on Σ_q Â^q as one product policy under one trust region, Σ_q KL_q ≤ δ, as
+    centralized TRPO bounds its one policy (`inprocess.update_with_one_region`)."""
     AGENT_CRITICS = "agent_critics"
     """a diagnostic reference: centralized TRPO (one policy on every observation) stepping on
     Σ_q Â^q from N per-agent critics, each on agent q's own observation and reward, instead
@@ -96,7 +100,7 @@ class Method(StrEnum):
         """The RunConfig mode its learners run; None for the random policy."""
         if self is Method.RANDOM:
             return None
-        if self is Method.TEAM_ADVANTAGE:
+        if self in (Method.TEAM_ADVANTAGE, Method.ONE_REGION):
             return Mode.INDEPENDENT
         if self is Method.AGENT_CRITICS:
             return Mode.CENTRALIZED
@@ -123,6 +127,8 @@ class Method(StrEnum):
             raise ValueError("the random policy has no learners to train")
         if self is Method.TEAM_ADVANTAGE:
             return make_learners, inprocess.update_with_team_advantage
+        if self is Method.ONE_REGION:
+            return make_learners, inprocess.update_with_one_region
         if self is Method.AGENT_CRITICS:
             return inprocess.agent_critic_learners, inprocess.update_with_agent_critics
         return make_learners, inprocess.update_agents

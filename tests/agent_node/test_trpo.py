@@ -134,3 +134,66 @@ def test_kl_estimate_is_not_used_when_the_surrogate_fails():
     ]
     assert outs[0].fraction == outs[1].fraction == 0.5
     assert torch.equal(outs[0].theta, outs[1].theta)
+
+
+def linear_policy_problem(seed: int, d: int, adv: torch.Tensor) -> tuple:
+    """A TrustRegionProblem with a quadratic KL ½(θ−θ₀)ᵀF(θ−θ₀) and log-ratio X(θ−θ₀), and
+    its dense parts (θ₀, F, X)."""
+    from agent_node.trpo import TrustRegionProblem
+
+    gen = torch.Generator().manual_seed(seed)
+    a = torch.randn(d, d, generator=gen, dtype=torch.float64)
+    fisher = a @ a.T / d + 0.3 * torch.eye(d, dtype=torch.float64)
+    x = torch.randn(adv.numel(), d, generator=gen, dtype=torch.float64) / d
+    theta0 = torch.randn(d, generator=gen, dtype=torch.float64)
+    problem = TrustRegionProblem(
+        theta=theta0,
+        grad=x.T @ adv / adv.numel(),
+        fvp=lambda v: fisher @ v,
+        log_ratio=lambda t: x @ (t - theta0),
+        adv=adv,
+        kl=lambda t: float(0.5 * (t - theta0) @ fisher @ (t - theta0)),
+    )
+    return problem, (theta0, fisher, x)
+
+
+def test_joint_problem_is_the_product_policy_s_problem_against_dense_blocks():
+    """The product of independent policies: block-diagonal Fisher, summed log-ratios and KLs,
+    stacked gradients; one trpo_step on it bounds the sum of the KLs and lands where the dense
+    block-diagonal natural gradient does."""
+    from agent_node.trpo import joint_problem
+
+    m, sizes = 40, (5, 3, 4)
+    adv = torch.randn(m, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    made = [linear_policy_problem(s, d, adv) for s, d in enumerate(sizes)]
+    joint = joint_problem([p for p, _ in made])
+    theta0 = torch.cat([t for _, (t, _, _) in made])
+    fisher = torch.block_diag(*[f for _, (_, f, _) in made])
+    x = torch.cat([xq for _, (_, _, xq) in made], dim=1)  # log π_joint ratio = Σ_q X_q δθ_q
+    v = torch.randn(sum(sizes), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    assert torch.equal(joint.theta, theta0)
+    assert torch.allclose(joint.fvp(v), fisher @ v, atol=1e-12)
+    assert torch.allclose(joint.log_ratio(theta0 + v), x @ v, atol=1e-12)
+    assert joint.kl(theta0 + v) == pytest.approx(float(0.5 * v @ fisher @ v), rel=1e-12)
+    # the surrogate's gradient at θ_old, by autograd of the product's surrogate
+    t = theta0.clone().requires_grad_(True)
+    (torch.exp(x @ (t - theta0)) * adv).mean().backward()
+    assert torch.allclose(joint.grad, t.grad, atol=1e-12)
+
+    max_kl = 0.01
+    out = trpo_step(joint.theta, joint.grad, joint.fvp, joint.surrogate, joint.kl, max_kl,
+                    100, 1e-14, 0.5, 10)  # fmt: skip
+    nat = torch.linalg.solve(fisher, t.grad)
+    full = math.sqrt(2 * max_kl / float(nat @ fisher @ nat)) * nat
+    assert out.fraction > 0
+    assert torch.allclose(out.theta, theta0 + out.fraction * full, atol=1e-9)
+    kls = [p.kl(part) for (p, _), part in zip(made, out.theta.split(sizes), strict=True)]
+    assert sum(kls) == pytest.approx(out.kl, rel=1e-9) and out.kl <= max_kl
+    # separate steps would take max_kl each: the one region takes a share of it per policy
+    assert all(k < max_kl for k in kls)
+
+    other = linear_policy_problem(5, 2, adv + 1)[0]
+    with pytest.raises(ValueError, match="one advantage"):
+        joint_problem([made[0][0], other])
+    with pytest.raises(ValueError):
+        joint_problem([])

@@ -189,6 +189,96 @@ def test_team_advantage_reference_steps_every_agent_on_the_sum_of_advantages():
         inprocess.update_with_team_advantage(dataclasses.replace(cfg, mode="matrpo"), ref, 0)
 
 
+def test_one_region_steps_the_agents_as_one_product_policy_against_a_dense_reference():
+    """update_with_one_region against the product policy's TRPO step computed densely: its
+    surrogate's gradient and its KL's Hessian (the Fisher) by autograd over all the agents'
+    parameters at once, the natural gradient by a dense solve, the line search by hand."""
+    import math
+
+    from agent_node import inprocess
+    from agent_node.advantages import common_scale
+    from agent_node.policy import head_log_probs, head_params
+    from env_server import BatchedEnv
+
+    cfg = RunConfig(mode="independent", iterations=1, episodes=2, steps=10)
+    cfg = dataclasses.replace(
+        cfg,
+        network=dataclasses.replace(cfg.network, hidden=(4,)),
+        # the whole batch in the Fisher and CG run to convergence: the dense solve's answer
+        update=dataclasses.replace(cfg.update, fisher_stride=1, cg_iters=500, cg_tol=1e-9),
+    )
+
+    def rolled_out():
+        env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
+        agents = make_learners(cfg)
+        inprocess.rollout(cfg, env, agents, 0)
+        return agents
+
+    ref = rolled_out()
+    inprocess.update_with_one_region(cfg, ref, 0)
+
+    hand = rolled_out()
+    sums = [a.prepare() for a in hand]
+    scale = common_scale(sum(sums), cfg.samples * len(hand))
+    team = torch.stack([a.batch_advantages() / scale for a in hand]).sum(0)
+    samples = [(a._batch["obs"], a._batch["actions"]) for a in hand]  # what each policy saw
+    sizes = [a.theta.numel() for a in hand]
+    theta0 = torch.cat([a.theta for a in hand]).double()
+
+    def joint_logp(theta):
+        parts = theta.float().split(sizes)
+        return sum(
+            head_log_probs(a.policy, t, o, act).sum(0)
+            for a, t, (o, act) in zip(hand, parts, samples, strict=True)
+        )
+
+    logits_old = [
+        torch.log_softmax(head_params(a.policy, a.theta, o), -1).detach()
+        for a, (o, _) in zip(hand, samples, strict=True)
+    ]
+
+    def joint_kl(theta):  # Σ_q (1/M) Σ_m Σ_heads KL(π_old ‖ π)
+        parts = theta.float().split(sizes)
+        total = 0.0
+        for a, t, (o, _), old in zip(hand, parts, samples, logits_old, strict=True):
+            new = torch.log_softmax(head_params(a.policy, t, o), -1)
+            total = total + (old.exp() * (old - new)).sum(-1).sum(-1).mean()
+        return total
+
+    logp0 = joint_logp(theta0).detach()
+
+    def surrogate(theta):
+        return (torch.exp(joint_logp(theta) - logp0) * team).mean()
+
+    grad = torch.autograd.functional.jacobian(surrogate, theta0).double()
+    fisher = torch.autograd.functional.hessian(joint_kl, theta0).double()
+    fisher += cfg.update.cg_damping * torch.eye(theta0.numel(), dtype=torch.float64)
+    nat = torch.linalg.solve(fisher, grad)
+    max_kl = cfg.update.max_kl
+    full = math.sqrt(2 * max_kl / float(nat @ fisher @ nat)) * nat
+    base, fraction = float(surrogate(theta0)), 1.0
+    for _ in range(cfg.update.line_search_backtracks):
+        candidate = theta0 + fraction * full
+        if float(joint_kl(candidate)) <= max_kl and float(surrogate(candidate)) > base:
+            break
+        fraction *= cfg.update.line_search_shrink
+    else:
+        raise AssertionError("the dense reference found no step: pick another seed")
+
+    got = torch.cat([a.theta for a in ref]).double()
+    assert [a.stats["trpo/step_fraction"] for a in ref] == [fraction] * len(ref)
+    assert torch.allclose(got - theta0, fraction * full, rtol=1e-3, atol=1e-6)
+    kls = [a.stats["trpo/kl"] for a in ref]  # each agent's share of the one bound
+    assert sum(kls) <= max_kl and all(0 < k < max_kl for k in kls)
+    assert sum(kls) == pytest.approx(float(joint_kl(got)), rel=1e-3)
+    # team_advantage steps each agent to its own bound: a different step
+    own = rolled_out()
+    inprocess.update_with_team_advantage(cfg, own, 0)
+    assert not torch.allclose(torch.cat([a.theta for a in own]).double(), got, atol=1e-6)
+    with pytest.raises(ValueError):
+        inprocess.update_with_one_region(dataclasses.replace(cfg, mode="matrpo"), ref, 0)
+
+
 def test_team_advantage_method_is_labelled_and_runs_independent_agents(tmp_path):
     args = parse_args([*ARGS[:1], "team_advantage", *ARGS[3:], "--out", str(tmp_path)])
     assert [(m, c.mode) for m, c in configs(args)] == [("team_advantage", "independent")] * 2
@@ -196,6 +286,16 @@ def test_team_advantage_method_is_labelled_and_runs_independent_agents(tmp_path)
     assert main([*one_seed, "--out", str(tmp_path)]) == 0
     rows = list(csv.DictReader((tmp_path / "returns.csv").open()))
     assert {r["method"] for r in rows} == {"team_advantage", "random"} and len(rows) == 4
+
+
+def test_one_region_method_is_labelled_and_runs_independent_agents(tmp_path):
+    args = parse_args([*ARGS[:1], "one_region", *ARGS[3:], "--out", str(tmp_path)])
+    assert [(m, c.mode) for m, c in configs(args)] == [("one_region", "independent")] * 2
+    one_seed = [*ARGS[:1], "one_region", "--seeds", "0", *ARGS[6:]]
+    assert main([*one_seed, "--out", str(tmp_path)]) == 0
+    rows = list(csv.DictReader((tmp_path / "returns.csv").open()))
+    assert {r["method"] for r in rows} == {"one_region", "random"} and len(rows) == 4
+    assert all(float(r["kl"]) > 0 for r in rows if r["method"] == "one_region")
 
 
 def test_agent_critics_reference_steps_the_central_policy_on_the_sum_of_agent_advantages():

@@ -83,6 +83,7 @@ def final_states(run_dir: Path, cfg: RunConfig, method: str = "matrpo") -> list[
         ("matrpo", "matrpo", "vector"),
         ("centralized", "centralized", "mpe2"),
         ("team_advantage", "independent", "vector"),
+        ("one_region", "independent", "vector"),
         ("agent_critics", "centralized", "vector"),
     ],
 )
