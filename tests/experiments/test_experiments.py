@@ -446,6 +446,7 @@ def test_each_method_names_the_mode_its_learners_run():
         Method.INDEPENDENT: Mode.INDEPENDENT,
         Method.CENTRALIZED: Mode.CENTRALIZED,
         Method.TEAM_ADVANTAGE: Mode.INDEPENDENT,
+        Method.ONE_REGION: Mode.INDEPENDENT,
         Method.AGENT_CRITICS: Mode.CENTRALIZED,
         Method.RANDOM: None,
     }
