@@ -79,6 +79,22 @@ def update_agents(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
         record_update_time(agent, scaling)
 
 
+def share_team_advantage(cfg: RunConfig, agents: list[Agent]) -> float:
+    """Give every independent-TRPO agent the team advantage Σ_q Â^q (each agent's GAE under
+    the pooled scale, as MATRPO's) to step on, for the diagnostic references; returns each
+    agent's share of the seconds it took. `cfg.mode` must be 'independent'."""
+    if cfg.mode is not Mode.INDEPENDENT:
+        raise ValueError("the team-advantage references run independent-TRPO agents")
+    start = time.perf_counter()
+    scale = pooled_scale([a.prepare() for a in agents], cfg.samples)
+    for agent in agents:
+        agent.set_scale(scale)
+    team = sum(a.batch_advantages() for a in agents)
+    for agent in agents:  # the critics fit their own targets: only the policy steps change
+        agent.replace_advantages(team)
+    return (time.perf_counter() - start) / len(agents)
+
+
 def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: int) -> None:
     """Diagnostic reference, NOT a decentralized method: independent-TRPO agents (own head,
     own critic) that all step on the team advantage Σ_q Â^q (pooled scale, as MATRPO).
@@ -88,16 +104,8 @@ def update_with_team_advantage(cfg: RunConfig, agents: list[Agent], iteration: i
     with the agents' private advantages pooled in one place. `cfg.mode` must be
     'independent'. Used by `matrpo-experiment --methods team_advantage` only.
     """
-    if cfg.mode is not Mode.INDEPENDENT:
-        raise ValueError("the team-advantage reference runs independent-TRPO agents")
-    start = time.perf_counter()
-    scale = pooled_scale([a.prepare() for a in agents], cfg.samples)
+    scaling = share_team_advantage(cfg, agents)
     for agent in agents:
-        agent.set_scale(scale)
-    team = sum(a.batch_advantages() for a in agents)
-    scaling = (time.perf_counter() - start) / len(agents)
-    for agent in agents:
-        agent.replace_advantages(team)
         with timed(agent, "time/critic_s"):
             agent.fit_critic()
         with timed(agent, "time/policy_step_s"):
@@ -118,16 +126,8 @@ def update_with_one_region(cfg: RunConfig, agents: list[Agent], iteration: int) 
     records its own KL_q as `trpo/kl`. `cfg.mode` must be 'independent'. Used by
     `matrpo-experiment --methods one_region` only.
     """
-    if cfg.mode is not Mode.INDEPENDENT:
-        raise ValueError("the one-region reference runs independent-TRPO agents")
-    start = time.perf_counter()
-    scale = pooled_scale([a.prepare() for a in agents], cfg.samples)
+    scaling = share_team_advantage(cfg, agents)
     for agent in agents:
-        agent.set_scale(scale)
-    team = sum(a.batch_advantages() for a in agents)
-    scaling = (time.perf_counter() - start) / len(agents)
-    for agent in agents:
-        agent.replace_advantages(team)
         with timed(agent, "time/critic_s"):
             agent.fit_critic()
     start = time.perf_counter()

@@ -48,6 +48,17 @@ ARGS = [
 ]
 
 
+def rolled_out(cfg: RunConfig, make=make_learners) -> list:
+    """The learners `make` builds from `cfg`, after one rollout of iteration 0."""
+    from agent_node import inprocess
+    from env_server import BatchedEnv
+
+    env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
+    agents = make(cfg)
+    inprocess.rollout(cfg, env, agents, 0)
+    return agents
+
+
 def test_runner_writes_rows_equal_to_direct_runs_and_a_plot(tmp_path):
     assert main([*ARGS, "--out", str(tmp_path)]) == 0
     with (tmp_path / "returns.csv").open() as f:
@@ -158,21 +169,14 @@ def test_command_line_overrides_replace_table_one_values(tmp_path):
 def test_team_advantage_reference_steps_every_agent_on_the_sum_of_advantages():
     from agent_node import inprocess
     from agent_node.advantages import common_scale
-    from env_server import BatchedEnv
 
     cfg = RunConfig(mode="independent", iterations=1, episodes=3, steps=10)
     cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, hidden=(8,)))
 
-    def rolled_out():
-        env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
-        agents = make_learners(cfg)
-        inprocess.rollout(cfg, env, agents, 0)
-        return agents
-
-    ref = rolled_out()
+    ref = rolled_out(cfg)
     inprocess.update_with_team_advantage(cfg, ref, 0)
     # by hand: own GAE, one pooled scale, the sum over agents, then each agent's plain TRPO step
-    hand = rolled_out()
+    hand = rolled_out(cfg)
     sums = [a.prepare() for a in hand]
     scale = common_scale(sum(sums), cfg.samples * len(hand))
     advs = [a.batch_advantages() / scale for a in hand]
@@ -180,7 +184,7 @@ def test_team_advantage_reference_steps_every_agent_on_the_sum_of_advantages():
         a.replace_advantages(torch.stack(advs).sum(0))
         a.fit_critic()
         a.trpo_update()
-    own = rolled_out()
+    own = rolled_out(cfg)
     inprocess.update_agents(cfg, own, 0)  # independent TRPO on own advantages
     for r, h, o in zip(ref, hand, own, strict=True):
         assert torch.equal(r.theta, h.theta)
@@ -198,7 +202,6 @@ def test_one_region_steps_the_agents_as_one_product_policy_against_a_dense_refer
     from agent_node import inprocess
     from agent_node.advantages import common_scale
     from agent_node.policy import head_log_probs, head_params
-    from env_server import BatchedEnv
 
     cfg = RunConfig(mode="independent", iterations=1, episodes=2, steps=10)
     cfg = dataclasses.replace(
@@ -208,16 +211,10 @@ def test_one_region_steps_the_agents_as_one_product_policy_against_a_dense_refer
         update=dataclasses.replace(cfg.update, fisher_stride=1, cg_iters=500, cg_tol=1e-9),
     )
 
-    def rolled_out():
-        env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
-        agents = make_learners(cfg)
-        inprocess.rollout(cfg, env, agents, 0)
-        return agents
-
-    ref = rolled_out()
+    ref = rolled_out(cfg)
     inprocess.update_with_one_region(cfg, ref, 0)
 
-    hand = rolled_out()
+    hand = rolled_out(cfg)
     sums = [a.prepare() for a in hand]
     scale = common_scale(sum(sums), cfg.samples * len(hand))
     team = torch.stack([a.batch_advantages() / scale for a in hand]).sum(0)
@@ -272,7 +269,7 @@ def test_one_region_steps_the_agents_as_one_product_policy_against_a_dense_refer
     assert sum(kls) <= max_kl and all(0 < k < max_kl for k in kls)
     assert sum(kls) == pytest.approx(float(joint_kl(got)), rel=1e-3)
     # team_advantage steps each agent to its own bound: a different step
-    own = rolled_out()
+    own = rolled_out(cfg)
     inprocess.update_with_team_advantage(cfg, own, 0)
     assert not torch.allclose(torch.cat([a.theta for a in own]).double(), got, atol=1e-6)
     with pytest.raises(ValueError):
@@ -303,21 +300,14 @@ def test_agent_critics_reference_steps_the_central_policy_on_the_sum_of_agent_ad
     critic (own observation, own reward)."""
     from agent_node import inprocess
     from agent_node.advantages import common_scale
-    from env_server import BatchedEnv
 
     cfg = RunConfig(mode="centralized", iterations=1, episodes=3, steps=10)
     cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, hidden=(8,)))
 
-    def rolled_out(make=inprocess.agent_critic_learners):
-        env = BatchedEnv(cfg.task, cfg.episodes, cfg.seed, **cfg.env_kwargs())
-        agents = make(cfg)
-        inprocess.rollout(cfg, env, agents, 0)
-        return agents
-
-    ref = rolled_out()
+    ref = rolled_out(cfg, inprocess.agent_critic_learners)
     assert [a.role for a in ref] == ["independent"] * cfg.agents + ["centralized"]
     # every learner recorded the central learner's actions: the same as a centralized run's
-    (plain,) = rolled_out(make_learners)
+    (plain,) = rolled_out(cfg, make_learners)
     assert torch.equal(
         torch.from_numpy(np.stack(plain.rollout.actions)),
         torch.from_numpy(np.stack(ref[-1].rollout.actions)),
@@ -326,7 +316,7 @@ def test_agent_critics_reference_steps_the_central_policy_on_the_sum_of_agent_ad
         assert np.array_equal(np.stack(critic.rollout.actions), np.stack(plain.rollout.actions))
     inprocess.update_with_agent_critics(cfg, ref, 0)
     # by hand: each agent's own GAE, summed, scaled by the sum's own std; every critic fitted
-    hand = rolled_out()
+    hand = rolled_out(cfg, inprocess.agent_critic_learners)
     *critics, central = hand
     central.prepare()
     for c in critics:
