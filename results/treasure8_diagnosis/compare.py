@@ -25,6 +25,10 @@ from matrpo.experiments import plot_methods  # noqa: E402
 ITERATIONS = 100
 """the iterations every run is cut to: the diagnostic sweeps' length."""
 FOLDERS = [HERE.parent / "fig2" / "treasure8", HERE]
+CHAIN = ["matrpo", "team_advantage", "one_region", "agent_critics", "centralized"]
+"""from MATRPO to centralized TRPO one change at a time: consensus → the shared advantage
+stepped by each agent under its own bound → the agents' policies under one bound → one
+network on every observation under that bound → its own critic's advantages."""
 
 
 def cut_rows() -> list[dict]:
@@ -80,6 +84,15 @@ def main() -> None:
             d, h = fig2.welch_difference(values, finals[ref])
             diffs.append(f"{fig2.fmt(d)} ± {fig2.fmt(h)}")
         print(f"| {label} | {n} | {fig2.fmt(mean)} ± {fig2.fmt(half)} | {' | '.join(diffs)} |")
+    print()
+    print("One change at a time (each row minus the next; Welch):")
+    print()
+    print("| step | difference |")
+    print("|---|---|")
+    chain = [label for label in CHAIN if finals.get(label)]
+    for a, b in zip(chain[:-1], chain[1:], strict=True):
+        d, h = fig2.welch_difference(finals[a], finals[b])
+        print(f"| {a} − {b} | {fig2.fmt(d)} ± {fig2.fmt(h)} |")
     print()
     print("Differences: Welch 95% intervals.")
     fig, ax = plt.subplots(figsize=(8, 5))
