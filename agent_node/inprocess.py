@@ -122,8 +122,9 @@ def update_with_one_region(cfg: RunConfig, agents: list[Agent], iteration: int) 
     bound of centralized TRPO, `update.max_kl`), one step size and one line search on the
     product's surrogate, where team_advantage bounds each KL_q by δ. Against agent_critics
     (one network on the concatenated observations under the same bound and advantages) it
-    isolates the network's input; against team_advantage, the one trust region. Each agent
-    records its own KL_q as `trpo/kl`. `cfg.mode` must be 'independent'. Used by
+    isolates the policy network; against team_advantage, the one trust region. Each agent
+    records its own KL_q as `trpo/kl`, and the joint step's improvement, step fraction and CG
+    residual. `cfg.mode` must be 'independent'. Used by
     `matrpo-experiment --methods one_region` only.
     """
     scaling = share_team_advantage(cfg, agents)

@@ -7,7 +7,8 @@ Every row is a sweep of the Fig. 2 setting (6 hunters + 2 banks, 10k steps per i
 seeds 0-4, Table I's delta/N, K and beta); each run is cut to its first `ITERATIONS`
 iterations, so a 500-iteration Fig. 2 run and a 100-iteration run here are compared over the
 same iterations. Final return: per seed the mean of the last 10% of those iterations, then
-mean +- 95% Student-t half-width over seeds; the Welch 95% interval of each row minus MATRPO.
+mean +- 95% Student-t half-width over seeds; the Welch 95% intervals of each row minus MATRPO
+and minus centralized TRPO, and of each step of CHAIN (one change at a time).
 """
 
 from __future__ import annotations

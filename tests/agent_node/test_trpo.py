@@ -189,8 +189,8 @@ def test_joint_problem_is_the_product_policy_s_problem_against_dense_blocks():
     assert torch.allclose(out.theta, theta0 + out.fraction * full, atol=1e-9)
     kls = [p.kl(part) for (p, _), part in zip(made, out.theta.split(sizes), strict=True)]
     assert sum(kls) == pytest.approx(out.kl, rel=1e-9) and out.kl <= max_kl
-    # separate steps would take max_kl each: the one region takes a share of it per policy
-    assert all(k < max_kl for k in kls)
+    # each policy's share is positive: the one step moves every factor
+    assert all(k > 0 for k in kls)
 
     other = linear_policy_problem(5, 2, adv + 1)[0]
     with pytest.raises(ValueError, match="one advantage"):
