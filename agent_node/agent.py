@@ -57,23 +57,6 @@ def derive_seed(*parts: int) -> int:
     return int(np.random.SeedSequence(list(parts)).generate_state(2, np.uint64)[0] >> np.uint64(1))
 
 
-def solve_trust_region(problem: TrustRegionProblem, cfg: UpdateConfig) -> TRPOStep:
-    """`trpo_step` on `problem` with the bound, CG budget and line search of `cfg`."""
-    return trpo_step(
-        theta_old=problem.theta,
-        grad=problem.grad,
-        fvp=problem.fvp,
-        surrogate=problem.surrogate,
-        kl=problem.kl,
-        max_kl=cfg.max_kl,
-        cg_iters=cfg.cg_iters,
-        cg_tol=cfg.cg_tol,
-        shrink=cfg.line_search_shrink,
-        max_backtracks=cfg.line_search_backtracks,
-        kl_estimate=cfg.trpo_kl_estimate,
-    )
-
-
 SEED_INIT, SEED_ACT, SEED_CRITIC = 1, 2, 3
 
 
@@ -97,6 +80,23 @@ def action_spaces_of(
         raise ValueError(f"need {n_agents} action spaces, got {len(spaces)}")
     check_action_spaces(spaces)  # over all agents, also those the policy does not model
     return spaces
+
+
+def solve_trust_region(problem: TrustRegionProblem, cfg: UpdateConfig) -> TRPOStep:
+    """`trpo_step` on `problem` with the bound, CG budget and line search of `cfg`."""
+    return trpo_step(
+        theta_old=problem.theta,
+        grad=problem.grad,
+        fvp=problem.fvp,
+        surrogate=problem.surrogate,
+        kl=problem.kl,
+        max_kl=cfg.max_kl,
+        cg_iters=cfg.cg_iters,
+        cg_tol=cfg.cg_tol,
+        shrink=cfg.line_search_shrink,
+        max_backtracks=cfg.line_search_backtracks,
+        kl_estimate=cfg.trpo_kl_estimate,
+    )
 
 
 class Rollout:

@@ -814,11 +814,11 @@ def run_sweep(
         # a session records itself where it trains: a resume of a finished sweep (run.sh
         # passes every finished setting again each session) leaves commands.txt as it was
         recorded = new or bool(pending)
-        if not new and pending:
+        if not pending:
+            log.info("%s: every run is done; nothing to train", out)
+        elif not new:
             with (out / "commands.txt").open("a") as f:
                 f.write(f"resumed: {command}\nmachine: {session.machine}\ncode: {session.code}\n")
-        elif not pending:
-            log.info("%s: every run is done; nothing to train", out)
         manifest["jobs"] = jobs
         sweep.save_manifest(out, manifest)
         write_returns(out, sweep_rows(out, manifest))
