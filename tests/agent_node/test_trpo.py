@@ -28,7 +28,8 @@ def test_step_lands_on_the_kl_boundary_along_the_natural_gradient():
         grad,
         lambda v: fisher @ v,
         surrogate=lambda t: float(grad @ t),
-        kl=lambda t: float(0.5 * t @ fisher @ t),
+        # just inside the model: the full step's KL is δ(1 − 1e-9), not δ up to float rounding
+        kl=lambda t: float((1 - 1e-9) * 0.5 * t @ fisher @ t),
         max_kl=max_kl,
         cg_iters=100,
         cg_tol=1e-14,
@@ -107,7 +108,9 @@ def test_kl_estimate_lands_inside_the_bound_where_halving_falls_short():
 
 
 def test_kl_estimate_is_not_used_when_the_surrogate_fails():
-    """A full step inside the KL whose surrogate does not improve: both searches halve."""
+    """A full step inside the KL whose surrogate does not improve: both searches halve. The
+    exact KL is half the quadratic model, so the full step's KL is δ/2, not δ up to rounding
+    (on an AVX-512 CPU ½ tᵀFt of the full step came out above δ, and the estimate was tried)."""
     fisher, grad = quadratic_problem(3)
     nat = torch.linalg.solve(fisher, grad)
     full = math.sqrt(2 * 0.01 / float(nat @ fisher @ nat)) * nat
@@ -122,7 +125,7 @@ def test_kl_estimate_is_not_used_when_the_surrogate_fails():
             grad,
             lambda v: fisher @ v,
             surrogate,
-            lambda t: float(0.5 * t @ fisher @ t),
+            lambda t: float(0.25 * t @ fisher @ t),
             0.01,
             100,
             1e-14,
@@ -133,6 +136,7 @@ def test_kl_estimate_is_not_used_when_the_surrogate_fails():
         for flag in (False, True)
     ]
     assert outs[0].fraction == outs[1].fraction == 0.5
+    assert outs[0].kl == pytest.approx(0.01 / 8, rel=1e-6)  # ¼ (½)² tᵀFt of the full step
     assert torch.equal(outs[0].theta, outs[1].theta)
 
 
