@@ -7,7 +7,7 @@
 # After each setting's baselines, centralized TRPO with the joint bound N * delta/N
 # (0.009, 0.018, 0.008, 0.012): the sum of MATRPO's per-agent bounds. Then centralized TRPO
 # whose line search first tries the quadratic estimate of the KL boundary, as MATRPO's final
-# line search does (update.trpo_kl_estimate; the plain halving reaches 0.3-0.55 of delta):
+# line search does (update.trpo_kl_estimate; the plain halving reaches 0.3-0.55 of delta, 0.8 on N = 12):
 # treasure N = 8's right after its joint bound, the other settings' after N = 12's baselines.
 # Each sweep resumes where a session stopped it (matrpo-experiment --resume): rerun this file.
 # Stop it with SIGTERM or SIGINT to its process group (kill -TERM -PGID): every run keeps its
