@@ -186,7 +186,8 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
         shares = [
             f"{lab} {gap_share(finals[lab][0], rnd, ref):.0%}"
             for lab in finals
-            if lab != "random" and not lab.startswith("centralized")
+            # a row with no run done yet has no share to give
+            if lab != "random" and not lab.startswith("centralized") and finals[lab][2] > 0
         ]
         lines += ["", f"Gap closed to {other} ({fmt(ref)}) instead: " + ", ".join(shares) + "."]
     mat, ind = finals.get("matrpo"), finals.get("independent")

@@ -114,6 +114,13 @@ def test_matrpo_is_compared_with_every_centralized_row(tmp_path):
     _, planned = fig2.read_setting(tmp_path / "s")
     table = "\n".join(fig2.setting_table(planned))
     assert "Gap closed to centralized [centralized_joint] (-21.0) instead: matrpo 211%." in table
+    # a second MATRPO row with no run done yet gives no share (not "nan%")
+    write_sweep(tmp_path / "s" / "matrpo_paper", {("matrpo", 0): [-10.0] * 3})
+    _, planned = fig2.read_setting(tmp_path / "s")
+    table = "\n".join(fig2.setting_table(planned))
+    assert "| matrpo [matrpo_paper] | 0 / 1 | – ± – | – |" in table
+    assert "Gap closed to centralized [centralized_joint] (-21.0) instead: matrpo 211%." in table
+    assert "nan" not in table
     # a joint-bound sweep with no run done yet: no shares against it
     write_sweep(tmp_path / "t" / "centralized_joint", {("centralized", 0): [-20.0] * 3})
     write_sweep(tmp_path / "t" / "matrpo", {("matrpo", 0): [-10.0] * 10})
