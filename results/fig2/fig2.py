@@ -190,12 +190,26 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
             if lab != "random" and not lab.startswith("centralized") and finals[lab][2] > 0
         ]
         lines += ["", f"Gap closed to {other} ({fmt(ref)}) instead: " + ", ".join(shares) + "."]
+
+    def unfinished(*labels: str) -> str:
+        """Which rows of `labels` have planned seeds still out ("" when none): a verdict is
+        given only over all of a row's seeds (a result needs 5 or more)."""
+        out = [
+            f"{lab} {finals[lab][2]} of {n}"
+            for lab in labels
+            if finals[lab][2] < (n := sum(1 for p in planned if p["label"] == lab))
+        ]
+        return f"seeds done: {', '.join(out)}, no verdict yet" if out else ""
+
     mat, ind = finals.get("matrpo"), finals.get("independent")
     if mat and ind and mat[2] > 1 and ind[2] > 1:
         apart = mat[0] - mat[1] > ind[0] + ind[1] or mat[0] + mat[1] < ind[0] - ind[1]
+        verdict = unfinished("matrpo", "independent") or (
+            f"intervals {'separated' if apart else 'overlap'}"
+        )
         lines.append("")
         lines.append(
-            f"MATRPO vs independent: intervals {'separated' if apart else 'overlap'} "
+            f"MATRPO vs independent: {verdict} "
             f"({fmt(mat[0])} ± {fmt(mat[1])} against {fmt(ind[0])} ± {fmt(ind[1])})."
         )
     # every MATRPO row against every centralized row (e.g. one with another trust region)
@@ -207,7 +221,9 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
             if not lab.startswith("matrpo") or len(mine) < 2 or len(central) < 2:
                 continue
             diff, half = welch_difference(mine, central)
-            if math.isnan(half):  # neither row spreads over its seeds
+            if partial := unfinished(lab, cen_lab):
+                verdict = partial
+            elif math.isnan(half):  # neither row spreads over its seeds
                 verdict = "no interval (no spread over seeds)"
             elif diff - half > 0:
                 verdict = f"above {cen_lab}, the interval excludes 0"
@@ -250,7 +266,8 @@ def main() -> None:
         "",
         "Final team return: per seed the mean over the last 10% of iterations, then mean ± 95%",
         "Student-t half-width over the finished seeds. Gap closed: (method − random) /",
-        "(centralized − random). Only runs that finished every planned iteration count.",
+        "(centralized − random). Only runs that finished every planned iteration count;",
+        "a comparison gives its verdict once every planned seed of both rows is done.",
         "Machine: per span of a run's iterations, from the records of the sessions that",
         "trained it; iterations before its first record show the machine its sweep recorded",
         "when created.",

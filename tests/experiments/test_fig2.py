@@ -6,6 +6,7 @@ import csv
 import importlib.util
 import json
 import math
+import shutil
 from pathlib import Path
 
 import pytest
@@ -78,10 +79,28 @@ def test_final_returns_gap_and_separation_from_the_sweeps(tmp_path):
     assert math.isnan(final[("matrpo", 2)])
     table = "\n".join(fig2.setting_table(planned))
     assert "| matrpo | 2 / 3 | -11.0 ± 12.7 | 89% |" in table  # t(0.975, 1) · 1 = 12.7
-    assert "intervals separated" in table
-    # Welch: var(−10, −12)/2 = 1 against centralized's 0, so 1 degree of freedom: t · 1 = 12.7
-    assert "matrpo − centralized: -11.0 ± 12.7 (Welch 95%): not below centralized" in table
+    # Welch: var(−10, −12)/2 = 1 against centralized's 0, so 1 degree of freedom: t · 1 = 12.7;
+    # with a seed still out the numbers are shown and the verdict waits
+    assert "matrpo − centralized: -11.0 ± 12.7 (Welch 95%): seeds done: matrpo 2 of 3," in table
+    assert "MATRPO vs independent: seeds done: matrpo 2 of 3, no verdict yet" in table
     assert {r["label"] for r in rows} == {"random", "centralized", "independent", "matrpo"}
+    # the third seed ends at +19: −10, −12, +19 have mean −1, SD √301 = 17.35, so the interval
+    # is t(0.975, 2) · 17.35 / √3 = 43.1 (Welch against centralized's zero spread: the same)
+    shutil.rmtree(tmp_path / "nav3" / "matrpo")
+    write_sweep(
+        tmp_path / "nav3" / "matrpo",
+        {
+            ("random", 0): flat + [-100.0],
+            ("random", 1): flat + [-100.0],
+            ("matrpo", 0): flat + [-10.0],
+            ("matrpo", 1): flat + [-12.0],
+            ("matrpo", 2): flat + [19.0],
+        },
+    )
+    table = "\n".join(fig2.setting_table(fig2.read_setting(tmp_path / "nav3")[1]))
+    assert "| matrpo | 3 / 3 | -1.0 ± 43.1 | 99% |" in table
+    assert "MATRPO vs independent: intervals separated" in table  # −44.1 > −91 + 12.7
+    assert "matrpo − centralized: -1.0 ± 43.1 (Welch 95%): not below centralized" in table
 
 
 def test_random_rows_that_differ_between_sweeps_are_an_error(tmp_path):
@@ -230,3 +249,28 @@ def test_the_machine_of_each_run_is_per_span_of_the_sessions_that_trained_it(tmp
     (folder / "manifest.json").write_text(json.dumps(manifest))
     _, planned = fig2.read_setting(tmp_path / "s")
     assert planned[0]["machine"] == "test machine"
+
+
+def test_no_verdict_until_every_planned_seed_of_both_rows_is_done(tmp_path):
+    fig2 = load_fig2()
+    matrpo = {("matrpo", 0): [-10.0] * 10, ("matrpo", 1): [-12.0] * 10, ("matrpo", 2): None}
+    baselines = {
+        ("centralized", 0): [-50.0] * 10,
+        ("centralized", 1): [-52.0] * 10,
+        ("independent", 0): [-80.0] * 10,
+        ("independent", 1): [-82.0] * 10,
+    }
+    write_sweep(tmp_path / "s" / "matrpo", matrpo)
+    write_sweep(tmp_path / "s" / "baselines", baselines)
+    table = "\n".join(fig2.setting_table(fig2.read_setting(tmp_path / "s")[1]))
+    # two of three MATRPO seeds: the numbers are shown, the verdict waits for the third
+    assert "matrpo − centralized: +40.0 ± 6.1 (Welch 95%): seeds done: matrpo 2 of 3, no " in table
+    assert "MATRPO vs independent: seeds done: matrpo 2 of 3, no verdict yet (-11.0" in table
+    assert "above centralized" not in table and "separated" not in table
+    matrpo[("matrpo", 2)] = [-11.0] * 10
+    write_sweep(tmp_path / "t" / "matrpo", matrpo)
+    write_sweep(tmp_path / "t" / "baselines", baselines)
+    table = "\n".join(fig2.setting_table(fig2.read_setting(tmp_path / "t")[1]))
+    assert "no verdict" not in table
+    assert "MATRPO vs independent: intervals separated" in table
+    assert "(Welch 95%): above centralized, the interval excludes 0." in table
