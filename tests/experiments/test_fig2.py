@@ -61,16 +61,14 @@ def test_final_returns_gap_and_separation_from_the_sweeps(tmp_path):
             ("independent", 1): flat + [-92.0],
         },
     )
-    write_sweep(
-        tmp_path / "nav3" / "matrpo",
-        {
-            ("random", 0): flat + [-100.0],
-            ("random", 1): flat + [-100.0],
-            ("matrpo", 0): flat + [-10.0],
-            ("matrpo", 1): flat + [-12.0],
-            ("matrpo", 2): None,
-        },
-    )
+    matrpo = {
+        ("random", 0): flat + [-100.0],
+        ("random", 1): flat + [-100.0],
+        ("matrpo", 0): flat + [-10.0],
+        ("matrpo", 1): flat + [-12.0],
+        ("matrpo", 2): None,
+    }
+    write_sweep(tmp_path / "nav3" / "matrpo", matrpo)
     rows, planned = fig2.read_setting(tmp_path / "nav3")
     # the random policy is kept once although both sweeps have it
     assert sum(1 for p in planned if p["method"] == "random") == 2
@@ -87,16 +85,7 @@ def test_final_returns_gap_and_separation_from_the_sweeps(tmp_path):
     # the third seed ends at +19: −10, −12, +19 have mean −1, SD √301 = 17.35, so the interval
     # is t(0.975, 2) · 17.35 / √3 = 43.1 (Welch against centralized's zero spread: the same)
     shutil.rmtree(tmp_path / "nav3" / "matrpo")
-    write_sweep(
-        tmp_path / "nav3" / "matrpo",
-        {
-            ("random", 0): flat + [-100.0],
-            ("random", 1): flat + [-100.0],
-            ("matrpo", 0): flat + [-10.0],
-            ("matrpo", 1): flat + [-12.0],
-            ("matrpo", 2): flat + [19.0],
-        },
-    )
+    write_sweep(tmp_path / "nav3" / "matrpo", {**matrpo, ("matrpo", 2): flat + [19.0]})
     table = "\n".join(fig2.setting_table(fig2.read_setting(tmp_path / "nav3")[1]))
     assert "| matrpo | 3 / 3 | -1.0 ± 43.1 | 99% |" in table
     assert "MATRPO vs independent: intervals separated" in table  # −44.1 > −91 + 12.7
