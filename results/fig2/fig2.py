@@ -28,6 +28,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -163,16 +164,18 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
     finals = {}
     for lab in sorted({p["label"] for p in planned}):
         finals[lab] = interval([p["final"] for p in done if p["label"] == lab])
+    seeds_planned = Counter(p["label"] for p in planned)
     rnd, cen = finals.get("random", (math.nan,))[0], finals.get("centralized", (math.nan,))[0]
     lines = [
         "| method | seeds done / planned | final team return (± 95%) | gap closed |",
         "|---|---|---|---|",
     ]
     for lab, (mean, half, n) in finals.items():
-        total = sum(1 for p in planned if p["label"] == lab)
         gap = gap_share(mean, rnd, cen) if lab not in ("random", "centralized") else math.nan
         share = "–" if math.isnan(gap) else f"{gap:.0%}"
-        lines.append(f"| {lab} | {n} / {total} | {fmt(mean)} ± {fmt(half)} | {share} |")
+        lines.append(
+            f"| {lab} | {n} / {seeds_planned[lab]} | {fmt(mean)} ± {fmt(half)} | {share} |"
+        )
     below = "No gap shares to {} ({}): it does not end above the random policy ({})."
     if cen <= rnd:
         lines += ["", below.format("centralized", fmt(cen), fmt(rnd))]
@@ -195,9 +198,9 @@ def setting_table(planned: Sequence[dict]) -> list[str]:
         """Which rows of `labels` have planned seeds still out ("" when none): a verdict is
         given only over all of a row's seeds (a result needs 5 or more)."""
         out = [
-            f"{lab} {finals[lab][2]} of {n}"
+            f"{lab} {finals[lab][2]} of {seeds_planned[lab]}"
             for lab in labels
-            if finals[lab][2] < (n := sum(1 for p in planned if p["label"] == lab))
+            if finals[lab][2] < seeds_planned[lab]
         ]
         return f"seeds done: {', '.join(out)}, no verdict yet" if out else ""
 
