@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Commit what the Fig. 2 sweeps have so far: every sweep's manifest, returns.csv, commands.txt,
-# kept policies (and summary and plot once complete); fig2.png, tables.md and behaviour.md regenerated from them; the folders of
+# kept policies (and summary and plot once complete); fig2.png, tables.md, behaviour.md and dynamics.md regenerated from them; the folders of
 # finished runs taken out of the index (their rows are in returns.csv, their policies kept).
 #
 #   bash results/fig2/commit.sh "message"        # any time, while run.sh runs
@@ -44,7 +44,8 @@ if [ "$stop" = 1 ]; then
 fi
 .venv/bin/python "$OUT/fig2.py" > /dev/null
 .venv/bin/python "$OUT/behaviour.py" > /dev/null
-git add "$OUT/fig2.png" "$OUT/tables.md" "$OUT/behaviour.md"
+.venv/bin/python "$OUT/dynamics.py" > /dev/null
+git add "$OUT/fig2.png" "$OUT/tables.md" "$OUT/behaviour.md" "$OUT/dynamics.md"
 for manifest in "$OUT"/*/*/manifest.json; do
     sweep=$(dirname "$manifest")
     git add "$manifest" "$sweep/commands.txt"

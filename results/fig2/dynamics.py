@@ -51,9 +51,11 @@ def finished_runs(sweep: Path) -> dict[int, list[dict]]:
     }
     by_seed: dict[int, list[dict]] = {}
     returns = sweep / "returns.csv"
-    for row in csv.DictReader(returns.open()) if returns.exists() else []:
-        if row["method"] == "matrpo" and int(row["seed"]) in done:
-            by_seed.setdefault(int(row["seed"]), []).append(row)
+    if returns.exists():
+        with returns.open() as f:
+            for row in csv.DictReader(f):
+                if row["method"] == "matrpo" and int(row["seed"]) in done:
+                    by_seed.setdefault(int(row["seed"]), []).append(row)
     out = {}
     for seed, rows in sorted(by_seed.items()):
         rows.sort(key=lambda r: int(r["iteration"]))
@@ -85,6 +87,12 @@ def run_figures(rows: Sequence[dict]) -> dict:
     }
 
 
+def nan_median(values: np.ndarray) -> float:
+    """The median of the values present; NaN when there are none (no warning)."""
+    present = values[~np.isnan(values)]
+    return float(np.median(present)) if present.size else math.nan
+
+
 def span_medians(rows: Sequence[dict]) -> list[dict]:
     """Per span of SPAN iterations: its first and last iteration and the medians of COLUMNS
     and of the wall seconds per iteration."""
@@ -93,7 +101,7 @@ def span_medians(rows: Sequence[dict]) -> list[dict]:
     out = []
     for start in range(0, len(rows), SPAN):
         chunk = rows[start : start + SPAN]
-        medians = {name: float(np.nanmedian(column(chunk, name))) for name in COLUMNS}
+        medians = {name: nan_median(column(chunk, name)) for name in COLUMNS}
         medians["s_per_iteration"] = float(np.median(per_iteration[start : start + SPAN]))
         out.append({"from": start, "to": start + len(chunk) - 1, **medians})
     return out

@@ -65,7 +65,10 @@ def read_setting(folder: Path) -> tuple[list[dict], list[dict]]:
         sweep = manifest_path.parent.name
         manifest = json.loads(manifest_path.read_text())
         returns = manifest_path.parent / "returns.csv"
-        finished = list(csv.DictReader(returns.open())) if returns.exists() else []
+        finished: list[dict] = []
+        if returns.exists():
+            with returns.open() as f:
+                finished = list(csv.DictReader(f))
         by_run: dict[tuple[str, str], list[dict]] = {}
         for r in finished:
             by_run.setdefault((r["method"], r["seed"]), []).append(r)

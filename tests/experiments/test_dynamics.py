@@ -125,3 +125,11 @@ def test_a_run_with_missing_iterations_is_an_error(dynamics, tmp_path):
         writer.writerows(rows)
     with pytest.raises(ValueError, match="seed 0 has not every iteration once"):
         dynamics.finished_runs(sweep)
+
+
+@pytest.mark.filterwarnings("error")
+def test_csvs_before_the_admm_columns_show_dashes(dynamics, tmp_path):
+    sweep = tmp_path / "nav3" / "matrpo"
+    write_sweep(sweep, {0: [row[:2] + [""] * 4 for row in paper_rows()]}, total=7)
+    text = dynamics.render(tmp_path)
+    assert "| 0 | 0–2 | – | – | – | – | 2.0 |" in text

@@ -26,7 +26,7 @@ def scratch_repo(tmp_path: Path) -> tuple[Path, Path]:
     repo = tmp_path / "repo"
     fig2 = repo / "results" / "fig2"
     fig2.mkdir(parents=True)
-    for name in ("commit.sh", "fig2.py", "behaviour.py"):
+    for name in ("commit.sh", "fig2.py", "behaviour.py", "dynamics.py"):
         shutil.copy(ROOT / "results" / "fig2" / name, fig2 / name)
     (repo / ".venv").symlink_to(Path(ROOT / ".venv").resolve())
     (repo / ".gitignore").write_text(".venv\nruns/\n")
@@ -75,7 +75,11 @@ def test_commit_keeps_results_and_drops_finished_runs_folders(tmp_path):
     files = set(git(repo, "ls-files").split())
     rel = sweep.relative_to(repo)
     assert {f"{rel}/returns.csv", f"{rel}/manifest.json", "results/fig2/tables.md"} <= files
-    assert "results/fig2/fig2.png" in files and "results/fig2/behaviour.md" in files
+    assert {
+        "results/fig2/fig2.png",
+        "results/fig2/behaviour.md",
+        "results/fig2/dynamics.md",
+    } <= files
     assert not any(f.startswith(f"{rel}/runs/matrpo_seed0/") for f in files)  # finished
     assert not any(f.startswith(f"{rel}/runs/matrpo_seed1/") for f in files)  # only with --stop
     assert git(repo, "log", "-1", "--format=%s").strip() == "results so far"
