@@ -9,21 +9,9 @@ from pathlib import Path
 
 import pytest
 
+from matrpo.experiments import FIELDS
+
 ROOT = Path(__file__).resolve().parents[2]
-FIELDS = [
-    "method",
-    "task",
-    "n_agents",
-    "seed",
-    "iteration",
-    "env_steps",
-    "team_return",
-    "wall_s",
-    "admm_residual",
-    "kl",
-    "acting_kl",
-    "update_s",
-]
 
 
 @pytest.fixture
