@@ -8,7 +8,7 @@
 #                                                # other fig2 sweep of this checkout, then
 #                                                # commit, with the unfinished runs' folders
 #
-# --stop also commits the unfinished runs' folders (their checkpoints, 2-5 MB per run): a later
+# --stop also commits the unfinished runs' folders (their checkpoints, 3-24 MB per run): a later
 # session continues them from a fresh clone. Without it the index keeps the folders of the last
 # session's end, a consistent older state, and the history does not grow by a copy per commit.
 # A folder is added the same way if a worker is still writing: each learner keeps its last two
